@@ -1,0 +1,12 @@
+# Defaults of the hapfi_planner node (ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml).
+hapfi_planner:
+  ros__parameters:
+    checkpoint: ""               # checkpoint folder; "" = the shipped models/hapfi-full
+    device: "cpu"                # torch device: cpu, cuda, cuda:0, ...
+    history_length: 0            # l, the number of past steps averaged; 0 = the checkpoint's own
+    trigger: "executed"          # executed: plan after each hapfi/executed report; frame: on every new frame
+    sync_slop_s: 0.02            # image and detections pair when their stamps differ by at most this
+    frame_timeout_s: 2.0         # wait this long for a suitable frame, then plan from the newest (stale_frame)
+    score_threshold: 0.3         # detections scored below this are ignored
+    image_reliability: "best_effort"       # best_effort or reliable (must be compatible with the camera)
+    instruction_durability: "transient_local"  # transient_local or volatile (volatile to hear plain publishers)

@@ -1,0 +1,258 @@
+"""Read ALFRED json_2.1.0 trajectories into sub-goal episodes (one per annotation).
+
+A source is a ``json_2.1.0`` folder (``<root>/<split>/<task>/<trial>/traj_data.json``,
+or a folder holding ``json_2.1.0``) or one of the ``.tar.xz`` files of the shared data.
+"""
+
+from __future__ import annotations
+
+import json
+import tarfile
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, RECEPTACLE_INDEX
+
+NAVIGATE_TARGETS = ("location", "object")
+TRAJECTORY_FILE = "traj_data.json"
+
+
+@dataclass(frozen=True)
+class Step:
+    """One sub-goal of an episode and its link back to the trajectory."""
+
+    subgoal: SubGoal
+    high_idx: int
+    #: Index into the trajectory's ``images``: the first frame of this step, i.e. what the
+    #: agent saw when the previous sub-goal had finished (the last frame for ``Stop``).
+    image_index: int
+    #: ALFRED's GotoLocation destination the agent is at once this sub-goal is done.
+    location: str
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One annotation of one trajectory: the instruction and its sub-goal sequence."""
+
+    episode_id: str
+    task_id: str
+    task_type: str
+    split: str
+    annotation_index: int
+    instruction: str
+    floor_plan: str
+    navigate_target: str
+    steps: tuple[Step, ...]
+    pddl_params: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def subgoals(self) -> list[SubGoal]:
+        return [step.subgoal for step in self.steps]
+
+    def metadata(self, source: str = "real") -> dict[str, Any]:
+        """The ``alfred/episode`` JSON of DESIGN §3."""
+        return {
+            "episode": self.episode_id, "task_id": self.task_id, "task_type": self.task_type,
+            "split": self.split, "annotation": self.annotation_index,
+            "instruction": self.instruction, "floor_plan": self.floor_plan,
+            "navigate_target": self.navigate_target, "steps": len(self.steps), "source": source,
+        }
+
+
+@dataclass
+class LoadReport:
+    """What loading a split found besides the episodes."""
+
+    trajectories: int = 0
+    skipped_without_plan: int = 0
+    unmapped: Counter = field(default_factory=Counter)
+
+
+def object_type(object_id: str) -> str:
+    """``Apple|+1|+2|+3`` -> ``Apple``; ``Sink|...|SinkBasin`` -> ``SinkBasin``; sliced pieces too."""
+    parts = object_id.split("|")
+    name = parts[-1].split("_")[0] if len(parts) > 4 else parts[0]
+    return name
+
+
+def split_folder(root: Path, split: str) -> Path:
+    for candidate in (root / split, root / "json_2.1.0" / split):
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError(f"no split folder {split!r} under {root} (expected {root}/{split} "
+                            f"or {root}/json_2.1.0/{split})")
+
+
+def iter_raw_trajectories(source: str | Path, split: str) -> Iterator[tuple[str, dict]]:
+    """Yield ``(name, traj_data)`` for every trajectory of ``split``, sorted by name."""
+    source = Path(source)
+    if not source.exists():
+        raise FileNotFoundError(f"ALFRED data not found: {source}")
+    if source.is_file():
+        found: list[tuple[str, dict]] = []
+        with tarfile.open(source, "r:*") as archive:
+            for member in archive:
+                parts = member.name.split("/")
+                if member.isfile() and parts[-1] == TRAJECTORY_FILE and split in parts[:-3]:
+                    found.append((member.name, _parse_json(archive.extractfile(member).read(), member.name)))
+        if not found:
+            raise FileNotFoundError(f"{source} holds no {split!r} trajectories")
+        yield from sorted(found, key=lambda item: item[0])
+        return
+    for path in sorted(split_folder(source, split).glob(f"*/*/{TRAJECTORY_FILE}")):
+        yield str(path), _parse_json(path.read_bytes(), str(path))
+
+
+def _parse_json(data: bytes, name: str) -> dict:
+    try:
+        value = json.loads(data)
+    except json.JSONDecodeError as error:
+        raise InvalidInput(f"{name}: not valid JSON ({error})") from None
+    if not isinstance(value, dict):
+        raise InvalidInput(f"{name}: expected a JSON object")
+    return value
+
+
+def _field(data: Any, path: str, name: str) -> Any:
+    value = data
+    for key in path.split("."):
+        if isinstance(value, dict) and key in value:
+            value = value[key]
+        elif isinstance(value, list) and key.isdigit() and int(key) < len(value):
+            value = value[int(key)]
+        else:
+            raise InvalidInput(f"{name}: missing field {path!r}")
+    return value
+
+
+def _canonical(name: str, unmapped: Counter) -> str | None:
+    canonical = CANONICAL_NAME.get(name.lower())
+    if canonical is None:
+        unmapped[name] += 1
+    return canonical
+
+
+def _first_images(images: list[dict], name: str) -> dict[int, int]:
+    first: dict[int, int] = {}
+    for index, image in enumerate(images):
+        first.setdefault(int(_field(image, "low_idx", name)), index)
+    return first
+
+
+def raw_steps(traj: dict, name: str, unmapped: Counter) -> list[tuple[str, str, str, int, int, str]] | None:
+    """The trajectory's sub-goals under the ``location`` convention, with their links.
+
+    Returns ``(action, object, receptacle, high_idx, image_index, location)`` tuples, or
+    ``None`` where a target does not map into the vocabularies (counted in ``unmapped``).
+    """
+    high = _field(traj, "plan.high_pddl", name)
+    low = _field(traj, "plan.low_actions", name)
+    images = traj.get("images") or []
+    first_image = _first_images(images, name)
+    last_image = max(len(images) - 1, 0)
+    first_low_of_high: dict[int, int] = {}
+    for low_idx, action in enumerate(low):
+        first_low_of_high.setdefault(int(_field(action, "high_idx", name)), low_idx)
+
+    def image_at(low_idx: int) -> int:
+        return first_image.get(low_idx, last_image)
+
+    steps: list[tuple[str, str, str, int, int, str]] = []
+    location = EMPTY
+    ok = True
+    for high_action in high:
+        high_idx = int(_field(high_action, "high_idx", name))
+        kind = _field(high_action, "discrete_action.action", name)
+        if kind == "GotoLocation":
+            destination = _canonical(str(_field(high_action, "discrete_action.args.0", name)), unmapped)
+            if destination is None:
+                ok = False
+                continue
+            location = destination
+            steps.append(("Navigate", destination, EMPTY, high_idx,
+                          image_at(first_low_of_high.get(high_idx, len(low))), location))
+            continue
+        for low_idx, action in enumerate(low):
+            if int(action["high_idx"]) != high_idx:
+                continue
+            api = _field(action, "api_action", name)
+            if api.get("action") not in INTERACTIONS:
+                continue
+            target = _canonical(object_type(str(_field(api, "objectId", name))), unmapped)
+            receptacle = EMPTY
+            if api["action"] == "PutObject":
+                receptacle = _canonical(object_type(str(_field(api, "receptacleObjectId", name))), unmapped)
+                if receptacle is not None and receptacle not in RECEPTACLE_INDEX:
+                    unmapped[receptacle] += 1
+                    receptacle = None
+            if target is None or receptacle is None:
+                ok = False
+                continue
+            steps.append((api["action"], target, receptacle, high_idx, image_at(low_idx), location))
+    final_high = int(_field(high[-1], "high_idx", name)) if high else 0
+    steps.append(("Stop", EMPTY, EMPTY, final_high, last_image, location))
+    return steps if ok else None
+
+
+def navigate_to_object(steps: list[tuple]) -> list[tuple]:
+    """Rewrite each Navigate destination to the next interaction's target (its receptacle for a Put)."""
+    rewritten = list(steps)
+    for index, step in enumerate(steps):
+        if step[0] != "Navigate":
+            continue
+        for later in steps[index + 1:]:
+            if later[0] in INTERACTIONS:
+                target = later[2] if later[0] == "PutObject" else later[1]
+                rewritten[index] = ("Navigate", target, *step[2:])
+                break
+    return rewritten
+
+
+def episodes_from_trajectory(traj: dict, name: str, split: str, navigate_target: str = "location",
+                             unmapped: Counter | None = None) -> list[Episode]:
+    """One episode per annotation of a trajectory; ``[]`` for a test file without a plan."""
+    if navigate_target not in NAVIGATE_TARGETS:
+        raise InvalidInput(f"navigate target must be one of {NAVIGATE_TARGETS}, got {navigate_target!r}")
+    unmapped = Counter() if unmapped is None else unmapped
+    raw = raw_steps(traj, name, unmapped)
+    if raw is None:
+        return []
+    if navigate_target == "object":
+        raw = navigate_to_object(raw)
+    try:
+        steps = tuple(Step(SubGoal(a, o, r), high_idx, image, location)
+                      for a, o, r, high_idx, image, location in raw)
+    except InvalidInput as error:
+        raise InvalidInput(f"{name}: {error}") from None
+    task_id = str(_field(traj, "task_id", name))
+    trial = Path(name).parent.name or task_id
+    anns = _field(traj, "turk_annotations.anns", name)
+    episodes = []
+    for index, ann in enumerate(anns):
+        instruction = _field(ann, "task_desc", name)
+        if not isinstance(instruction, str):
+            raise InvalidInput(f"{name}: field 'turk_annotations.anns.{index}.task_desc' is not text")
+        episodes.append(Episode(
+            episode_id=f"{trial}:{index}", task_id=task_id,
+            task_type=str(_field(traj, "task_type", name)), split=split, annotation_index=index,
+            instruction=instruction.strip(), floor_plan=str(traj.get("scene", {}).get("floor_plan", "")),
+            navigate_target=navigate_target, steps=steps, pddl_params=dict(traj.get("pddl_params", {})),
+        ))
+    return episodes
+
+
+def load_episodes(source: str | Path, split: str, navigate_target: str = "location",
+                  report: LoadReport | None = None) -> list[Episode]:
+    """All episodes of a split; trajectories without a plan (test splits) are skipped and counted."""
+    report = LoadReport() if report is None else report
+    episodes: list[Episode] = []
+    for name, traj in iter_raw_trajectories(source, split):
+        report.trajectories += 1
+        if "plan" not in traj:
+            report.skipped_without_plan += 1
+            continue
+        episodes.extend(episodes_from_trajectory(traj, name, split, navigate_target, report.unmapped))
+    return episodes

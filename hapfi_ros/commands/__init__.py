@@ -1,0 +1,1 @@
+"""Sub-commands of the ``hapfi`` command; each module has ``register(subparsers)``."""

@@ -1,0 +1,28 @@
+"""Arguments and output helpers shared by the sub-commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from hapfi_ros.alfred.trajectories import NAVIGATE_TARGETS
+
+
+def add_alfred_args(parser: argparse.ArgumentParser, split: str | None = "valid_seen") -> None:
+    """``--alfred-dir`` and ``--split``, as every command that reads ALFRED takes them."""
+    parser.add_argument("--alfred-dir", required=True,
+                        help="a json_2.1.0 folder (holding the split folders) or an ALFRED .tar.xz file")
+    if split is not None:
+        parser.add_argument("--split", default=split, help=f"split to read (default {split})")
+
+
+def add_navigate_arg(parser: argparse.ArgumentParser, default: str | None = "location") -> None:
+    parser.add_argument("--navigate-target", choices=NAVIGATE_TARGETS, default=default,
+                        help="Navigate destination: ALFRED's location (e.g. CounterTop) or the next "
+                             "interaction's object (e.g. Apple)" + (f"; default {default}" if default else ""))
+
+
+def print_json_last(result: dict[str, Any]) -> None:
+    """Print one JSON object as the last line of standard output."""
+    print(json.dumps(result, sort_keys=True))

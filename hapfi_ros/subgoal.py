@@ -1,0 +1,72 @@
+"""The sub-goal: action, object and receptacle, its JSON form and its history string."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+from hapfi_ros.vocab import ACTION_INDEX, EMPTY, OBJECT_INDEX, RECEPTACLE_INDEX
+
+
+class InvalidInput(ValueError):
+    """Input from a user, a file or a topic that cannot be used; the message says why."""
+
+
+@dataclass(frozen=True)
+class SubGoal:
+    """One sub-goal; for ``Navigate`` the object is the destination."""
+
+    action: str
+    object: str = EMPTY
+    receptacle: str = EMPTY
+
+    def __post_init__(self) -> None:
+        if self.action not in ACTION_INDEX:
+            raise InvalidInput(f"unknown action {self.action!r}")
+        if self.object not in OBJECT_INDEX:
+            raise InvalidInput(f"unknown object {self.object!r}")
+        if self.receptacle not in RECEPTACLE_INDEX:
+            raise InvalidInput(f"unknown receptacle {self.receptacle!r}")
+
+    @property
+    def indices(self) -> tuple[int, int, int]:
+        """Class indices (action, object, receptacle)."""
+        return ACTION_INDEX[self.action], OBJECT_INDEX[self.object], RECEPTACLE_INDEX[self.receptacle]
+
+    def words(self) -> str:
+        """This sub-goal in the history string: ``"PutObject Apple Fridge"``; ``empty`` left out."""
+        return " ".join(w for w in (self.action, self.object, self.receptacle) if w != EMPTY)
+
+    def to_dict(self, **extra: Any) -> dict[str, Any]:
+        """The DESIGN §3 sub-goal JSON object; ``extra`` adds keys such as ``episode``, ``step``."""
+        return {**extra, "action": self.action, "object": self.object, "receptacle": self.receptacle}
+
+    def to_json(self, **extra: Any) -> str:
+        return json.dumps(self.to_dict(**extra))
+
+    @classmethod
+    def from_dict(cls, data: Any) -> SubGoal:
+        """Read the ``action``/``object``/``receptacle`` keys of a sub-goal JSON object."""
+        if not isinstance(data, dict):
+            raise InvalidInput(f"a sub-goal must be a JSON object, got {type(data).__name__}")
+        fields = {}
+        for key, default in (("action", None), ("object", EMPTY), ("receptacle", EMPTY)):
+            value = data.get(key, default)
+            if not isinstance(value, str):
+                raise InvalidInput(f"sub-goal field {key!r} must be a string, got {value!r:.80}")
+            fields[key] = value
+        return cls(**fields)
+
+    @classmethod
+    def from_json(cls, text: str) -> SubGoal:
+        try:
+            data = json.loads(text)
+        except (json.JSONDecodeError, RecursionError) as error:
+            raise InvalidInput(f"sub-goal is not valid JSON: {error}") from None
+        return cls.from_dict(data)
+
+
+def history_string(history: Iterable[SubGoal]) -> str:
+    """The sub-goal history S_<n for the language encoder: ``"Navigate Fridge OpenObject Fridge"``."""
+    return " ".join(subgoal.words() for subgoal in history)

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Builds this package alone with colcon in a temporary workspace and checks the ament layout
+# that `ros2 run hapfi_ros <entry point>` relies on, then runs the installed `hapfi --help`.
+set -euo pipefail
+here="$(cd "$(dirname "$0")/.." && pwd)"
+venv="$here/.venv"
+ws="$(mktemp -d)"
+trap 'rm -rf "$ws"' EXIT
+mkdir -p "$ws/src/hapfi_ros"
+# Only this package: colcon would otherwise also find the ROS packages inside .venv/share.
+tar -C "$here" --exclude=./.venv --exclude=./.git --exclude=./build --exclude=./install --exclude=./log \
+    --exclude='*.egg-info' --exclude=__pycache__ -cf - . | tar -C "$ws/src/hapfi_ros" -xf -
+cd "$ws"
+PATH="$venv/bin:$PATH" colcon --log-base "$ws/log" build --base-paths src --event-handlers console_cohesion- \
+    > "$ws/colcon.out" 2>&1 || { cat "$ws/colcon.out"; echo "colcon build failed"; exit 1; }
+status=0
+for path in lib/hapfi_ros/hapfi \
+            share/ament_index/resource_index/packages/hapfi_ros share/hapfi_ros/package.xml \
+            share/hapfi_ros/config; do
+    if [ -e "install/hapfi_ros/$path" ]; then echo "ok      install/hapfi_ros/$path"; else echo "MISSING install/hapfi_ros/$path"; status=1; fi
+done
+[ "$status" = 0 ] || exit 1
+# shellcheck disable=SC1091
+PATH="$venv/bin:$PATH" bash -c "source install/setup.bash && install/hapfi_ros/lib/hapfi_ros/hapfi --help > /dev/null"
+echo "colcon check passed"
