@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any
 
 from hapfi_ros.vocab import ACTION_INDEX, EMPTY, OBJECT_INDEX, RECEPTACLE_INDEX
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 import json
 import tarfile
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from hapfi_ros.subgoal import InvalidInput, SubGoal
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, RECEPTACLE_INDEX

@@ -1,0 +1,25 @@
+"""Shared test fixtures: the project's own ALFRED fixtures and the real ALFRED data when present."""
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE_ALFRED = REPO / "test" / "fixtures" / "alfred"
+SHARED_ALFRED = REPO.parent / "shared" / "data" / "alfred"
+TRAIN_TAR = SHARED_ALFRED / "alfred-json_2.1.0-train.tar.xz"
+VALID_SEEN_TAR = SHARED_ALFRED / "alfred-json_2.1.0-valid_seen.tar.xz"
+
+
+@pytest.fixture(scope="session")
+def valid_seen_tar() -> Path:
+    if not VALID_SEEN_TAR.exists():
+        pytest.skip(f"real ALFRED data not found at {SHARED_ALFRED} (CI has it beside the checkout)")
+    return VALID_SEEN_TAR
+
+
+@pytest.fixture(scope="session")
+def train_tar() -> Path:
+    if not TRAIN_TAR.exists():
+        pytest.skip(f"real ALFRED data not found at {SHARED_ALFRED} (CI has it beside the checkout)")
+    return TRAIN_TAR
