@@ -1,0 +1,1 @@
+"""Training, evaluation and baselines: the shared metric and scorer, template planners, datasets, trainer."""
