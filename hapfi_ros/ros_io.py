@@ -1,0 +1,199 @@
+"""What the nodes read from and write to topics, as plain Python (no rclpy needed here).
+
+Images are converted straight from the message buffer (``np.frombuffer`` + reshape, honouring the
+row ``step``); detections and executed reports are JSON strings parsed with size limits. Every bad
+input raises :class:`~hapfi_ros.subgoal.InvalidInput` with a message saying what is wrong, so a node
+can count it and go on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+
+#: Image encodings the planner accepts and their channel counts.
+ENCODINGS: dict[str, int] = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+#: Largest image side accepted (guards against absurd headers).
+MAX_IMAGE_SIDE = 8192
+#: Largest detections message accepted, in bytes of UTF-8 JSON.
+MAX_DETECTIONS_BYTES = 1 << 20
+#: Most boxes accepted in one detections message.
+MAX_DETECTIONS = 1000
+#: Largest executed report / instruction accepted, in bytes.
+MAX_REPORT_BYTES = 16 << 10
+MAX_INSTRUCTION_BYTES = 16 << 10
+NS_PER_S = 1_000_000_000
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    """A ROS time (``builtin_interfaces/Time``) as integer nanoseconds."""
+    return int(sec) * NS_PER_S + int(nanosec)
+
+
+def ns_to_stamp(stamp_ns: int) -> dict[str, int]:
+    """Integer nanoseconds as the ``{"sec", "nanosec"}`` JSON of DESIGN §3."""
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+    return {"sec": sec, "nanosec": nanosec}
+
+
+def stamp_from_json(value: Any, what: str = "stamp") -> int:
+    """Read a ``{"sec": int, "nanosec": int}`` JSON stamp as nanoseconds."""
+    if not isinstance(value, dict):
+        raise InvalidInput(f"{what} must be an object {{\"sec\": ..., \"nanosec\": ...}}, got {value!r:.80}")
+    sec, nanosec = value.get("sec"), value.get("nanosec", 0)
+    for name, number in (("sec", sec), ("nanosec", nanosec)):
+        if not isinstance(number, int) or isinstance(number, bool) or number < 0:
+            raise InvalidInput(f"{what}.{name} must be a non-negative integer, got {number!r:.80}")
+    if nanosec >= NS_PER_S:
+        raise InvalidInput(f"{what}.nanosec must be below 1e9, got {nanosec}")
+    return stamp_to_ns(sec, nanosec)
+
+
+def rgb_from_image(encoding: str, height: int, width: int, step: int, data: Any) -> np.ndarray:
+    """An (H, W, 3) uint8 RGB view of a ``sensor_msgs/Image`` buffer (rgb8, bgr8 or mono8).
+
+    ``data`` is the message's ``data`` field (``array.array``, ``bytes`` or ``memoryview``); rows are
+    ``step`` bytes apart (padding ignored). No per-pixel Python; rgb8 is a zero-copy view.
+    """
+    channels = ENCODINGS.get(encoding)
+    if channels is None:
+        raise InvalidInput(f"image encoding {encoding!r} not accepted; publish one of {sorted(ENCODINGS)}")
+    if not (0 < height <= MAX_IMAGE_SIDE and 0 < width <= MAX_IMAGE_SIDE):
+        raise InvalidInput(f"image size {width}x{height} out of range (1..{MAX_IMAGE_SIDE} per side)")
+    row_bytes = width * channels
+    if step < row_bytes:
+        raise InvalidInput(f"image step {step} is smaller than width*channels = {row_bytes}")
+    buffer = np.frombuffer(data, dtype=np.uint8)
+    if buffer.size < step * height:
+        raise InvalidInput(f"image data holds {buffer.size} bytes, {step * height} expected "
+                           f"(step {step} x height {height})")
+    pixels = buffer[: step * height].reshape(height, step)[:, :row_bytes].reshape(height, width, channels)
+    if encoding == "bgr8":
+        return pixels[..., ::-1]
+    if encoding == "mono8":
+        return np.broadcast_to(pixels, (height, width, 3))
+    return pixels
+
+
+def rgb_from_image_msg(msg: Any) -> np.ndarray:
+    """:func:`rgb_from_image` on a ``sensor_msgs/Image`` message."""
+    return rgb_from_image(msg.encoding, msg.height, msg.width, msg.step, msg.data)
+
+
+def _load_json(text: str, limit: int, what: str) -> Any:
+    size = len(text.encode("utf-8"))
+    if size > limit:
+        raise InvalidInput(f"{what} is {size} bytes, more than the {limit} accepted")
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as error:
+        raise InvalidInput(f"{what} is not valid JSON: {error}") from None
+
+
+@dataclass(frozen=True)
+class Detections:
+    """One detections message: boxes in pixel coordinates of a ``width`` x ``height`` image."""
+
+    stamp_ns: int
+    frame_id: str
+    width: int
+    height: int
+    boxes: tuple[dict[str, Any], ...]
+
+    def as_list(self) -> list[dict[str, Any]]:
+        """The boxes as ``[{"label", "score", "bbox"}]``, the form the model's rasterizer reads."""
+        return [dict(box) for box in self.boxes]
+
+
+def _number(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InvalidInput(f"{what} must be a finite number, got {value!r:.80}")
+    return float(value)
+
+
+def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections:
+    """Parse the detections JSON of DESIGN §3 (labels checked against nothing: the model maps them)."""
+    data = _load_json(text, limit, "detections message")
+    if not isinstance(data, dict):
+        raise InvalidInput("detections message must be a JSON object with stamp, width, height, detections")
+    stamp_ns = stamp_from_json(data.get("stamp"), "detections stamp")
+    sizes = []
+    for key in ("width", "height"):
+        value = data.get(key)
+        if not isinstance(value, int) or isinstance(value, bool) or not 0 < value <= MAX_IMAGE_SIDE:
+            raise InvalidInput(f"detections {key} must be an integer in 1..{MAX_IMAGE_SIDE}, got {value!r:.80}")
+        sizes.append(value)
+    frame_id = data.get("frame_id", "")
+    if not isinstance(frame_id, str):
+        raise InvalidInput(f"detections frame_id must be a string, got {frame_id!r:.80}")
+    items = data.get("detections", [])
+    if not isinstance(items, list):
+        raise InvalidInput("detections.detections must be a list of {label, score, bbox}")
+    if len(items) > MAX_DETECTIONS:
+        raise InvalidInput(f"{len(items)} detections in one message, at most {MAX_DETECTIONS} accepted")
+    boxes = []
+    for number, item in enumerate(items):
+        if not isinstance(item, dict):
+            raise InvalidInput(f"detection {number} must be an object {{label, score, bbox}}")
+        label = item.get("label")
+        if not isinstance(label, str) or not label:
+            raise InvalidInput(f"detection {number}: label must be a non-empty string, got {label!r:.80}")
+        score = _number(item.get("score", 1.0), f"detection {number} score")
+        bbox = item.get("bbox")
+        if not isinstance(bbox, list) or len(bbox) != 4:
+            raise InvalidInput(f"detection {number}: bbox must be [x_min, y_min, x_max, y_max]")
+        box = [_number(value, f"detection {number} bbox") for value in bbox]
+        if box[2] < box[0] or box[3] < box[1]:
+            raise InvalidInput(f"detection {number}: bbox {box} has x_max < x_min or y_max < y_min")
+        boxes.append({"label": label, "score": score, "bbox": box})
+    return Detections(stamp_ns, frame_id, sizes[0], sizes[1], tuple(boxes))
+
+
+@dataclass(frozen=True)
+class ExecutedReport:
+    """A ``hapfi/executed`` report: the sub-goal the robot finished, whether it thinks it worked, when."""
+
+    subgoal: SubGoal
+    success: bool
+    stamp_ns: int
+
+
+def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
+    """Parse ``{"action", "object", "receptacle", "success", "stamp"}``."""
+    data = _load_json(text, limit, "executed report")
+    if not isinstance(data, dict):
+        raise InvalidInput("executed report must be a JSON object {action, object, receptacle, success, stamp}")
+    subgoal = SubGoal.from_dict(data)
+    success = data.get("success", True)
+    if not isinstance(success, bool):
+        raise InvalidInput(f"executed report success must be true or false, got {success!r:.80}")
+    return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"))
+
+
+def executed_json(subgoal: SubGoal, stamp_ns: int, success: bool = True) -> str:
+    """The ``hapfi/executed`` JSON for a finished sub-goal."""
+    return subgoal.to_json(success=success, stamp=ns_to_stamp(stamp_ns))
+
+
+def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> str:
+    """The instruction text, stripped; empty or oversized instructions are rejected."""
+    if len(text.encode("utf-8")) > limit:
+        raise InvalidInput(f"instruction longer than {limit} bytes")
+    instruction = text.strip()
+    if not instruction:
+        raise InvalidInput("instruction is empty")
+    return instruction
+
+
+def parse_episode(text: str, limit: int = MAX_REPORT_BYTES) -> dict[str, Any]:
+    """The ``alfred/episode`` JSON: an object with a string ``episode`` id."""
+    data = _load_json(text, limit, "episode message")
+    if not isinstance(data, dict) or not isinstance(data.get("episode"), str):
+        raise InvalidInput("episode message must be a JSON object with a string \"episode\" id")
+    return data

@@ -1,0 +1,210 @@
+"""The planner's step protocol (DESIGN §2) as a plain object: which frame answers which request.
+
+A frame is an image paired with the detections of the same stamp (within ``sync_slop_ns``). The
+assembler keeps a few recent frames and at most one open request:
+
+- :meth:`StepAssembler.reset` (a new instruction) empties everything and opens step 0, answered by the
+  first frame that arrives afterwards (never one of the previous episode);
+- :meth:`StepAssembler.request_next` (an executed report with its stamp) opens step n, answered by the
+  first frame stamped at or after the report and newer than the frame used for step n-1, already in
+  the buffer or still to come; without a stamp (``trigger: frame``) by the newest frame newer than
+  the last one used;
+- :meth:`StepAssembler.poll` answers an open request from the newest frame it has once
+  ``frame_timeout_ns`` has passed (``stale``).
+
+Each request is answered exactly once (a :class:`StepReady`). Duplicated frames (a driver
+re-publishing while it waits) and lost frames are harmless; frames arriving while no request is open
+only refresh the bounded buffer. Times are passed in (``now_ns``, a monotonic clock) so the object is
+deterministic; it is not thread-safe (the node holds a lock around it).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from hapfi_ros.ros_io import Detections
+from hapfi_ros.subgoal import InvalidInput
+
+
+@dataclass(frozen=True)
+class Frame:
+    """An image and, when paired, its detections; ``rgb`` is (H, W, 3) uint8."""
+
+    stamp_ns: int
+    rgb: Any
+    detections: Detections | None = None
+
+
+@dataclass(frozen=True)
+class StepReady:
+    """A request answered: plan ``step`` of episode number ``episode`` from ``frame``."""
+
+    episode: int
+    step: int
+    frame: Frame | None
+    stale: bool = False
+
+
+@dataclass
+class _Request:
+    step: int
+    #: The frame must be stamped at or after this (the executed report's stamp), when given.
+    at_or_after_ns: int | None
+    #: The frame must be newer than this (the frame used for the previous step), when given.
+    newer_than_ns: int | None
+    opened_ns: int
+
+
+class StepAssembler:
+    """Pairs images with detections and answers each step request exactly once (module docstring)."""
+
+    def __init__(self, sync_slop_ns: int, frame_timeout_ns: int, needs_image: bool = True,
+                 needs_detections: bool = True, pick_newest: bool = False, buffer_size: int = 4) -> None:
+        if sync_slop_ns < 0 or frame_timeout_ns <= 0 or buffer_size < 1:
+            raise InvalidInput("sync_slop_s must be >= 0, frame_timeout_s > 0 and the buffer at least 1 frame")
+        self.sync_slop_ns = sync_slop_ns
+        self.frame_timeout_ns = frame_timeout_ns
+        self.needs_image = needs_image
+        self.needs_detections = needs_detections and needs_image
+        self.pick_newest = pick_newest
+        self.frames: deque[Frame] = deque(maxlen=buffer_size)
+        self._images: deque[tuple[int, Any]] = deque(maxlen=buffer_size)
+        self._detections: deque[Detections] = deque(maxlen=buffer_size)
+        self.episode = -1
+        self.step = -1
+        self._request: _Request | None = None
+        self._last_used_ns: int | None = None
+        self.frames_received = 0
+        self.frames_dropped = 0
+        self.duplicates = 0
+        self.stale_steps = 0
+        self.superseded = 0
+
+    @property
+    def waiting(self) -> bool:
+        """Whether a request is open."""
+        return self._request is not None
+
+    def reset(self, now_ns: int) -> list[StepReady]:
+        """A new instruction: forget every frame, start a new episode and ask for step 0."""
+        self.frames.clear()
+        self._images.clear()
+        self._detections.clear()
+        self.episode += 1
+        self.step = 0
+        self._last_used_ns = None
+        self._request = _Request(0, None, None, now_ns)
+        return self._answer_from_buffer()
+
+    def request_next(self, at_or_after_ns: int | None, now_ns: int) -> list[StepReady]:
+        """The previous sub-goal is done (at ``at_or_after_ns`` when known): ask for the next step.
+
+        A request still open is answered first from the newest frame (stale), or dropped and
+        counted in ``superseded`` when there is none, so that no step is answered twice.
+        """
+        if self.episode < 0:
+            raise InvalidInput("executed report before any instruction; publish the instruction first")
+        answered: list[StepReady] = []
+        if self._request is not None:
+            fallback = self._newest()
+            if fallback is None:
+                self.superseded += 1
+                self._request = None
+            else:
+                answered.append(self._answer(fallback, stale=True))
+        self.step += 1
+        self._request = _Request(self.step, at_or_after_ns, self._last_used_ns, now_ns)
+        return answered + self._answer_from_buffer()
+
+    def add_image(self, stamp_ns: int, rgb: Any) -> list[StepReady]:
+        """An image arrived; pair it with its detections (or wait for them) and answer if it fits."""
+        self.frames_received += 1
+        if any(frame.stamp_ns == stamp_ns for frame in self.frames) or any(
+                stamp == stamp_ns for stamp, _ in self._images):
+            self.duplicates += 1
+            return []
+        if not self.needs_detections:
+            return self._add_frame(Frame(stamp_ns, rgb))
+        detections = self._take_close(self._detections, stamp_ns, lambda item: item.stamp_ns)
+        if detections is None:
+            self._keep(self._images, (stamp_ns, rgb))
+            return []
+        return self._add_frame(Frame(stamp_ns, rgb, detections))
+
+    def add_detections(self, detections: Detections) -> list[StepReady]:
+        """A detections message arrived; pair it with its image (or wait for it)."""
+        if not self.needs_detections:
+            return []
+        stamp_ns = detections.stamp_ns
+        if any(abs(frame.stamp_ns - stamp_ns) <= self.sync_slop_ns for frame in self.frames) or any(
+                item.stamp_ns == stamp_ns for item in self._detections):
+            self.duplicates += 1
+            return []
+        image = self._take_close(self._images, stamp_ns, lambda item: item[0])
+        if image is None:
+            self._keep(self._detections, detections)
+            return []
+        return self._add_frame(Frame(image[0], image[1], detections))
+
+    def poll(self, now_ns: int) -> list[StepReady]:
+        """Answer the open request from the newest frame once it has waited ``frame_timeout_ns``."""
+        request = self._request
+        if request is None or now_ns - request.opened_ns < self.frame_timeout_ns:
+            return []
+        fallback = self._newest()
+        return [] if fallback is None else [self._answer(fallback, stale=True)]
+
+    def _keep(self, pending: deque, item: Any) -> None:
+        if len(pending) == pending.maxlen:
+            self.frames_dropped += 1
+        pending.append(item)
+
+    def _take_close(self, pending: deque, stamp_ns: int, stamp_of) -> Any:
+        """Remove and return the pending item closest to ``stamp_ns`` within the slop, if any."""
+        close = [item for item in pending if abs(stamp_of(item) - stamp_ns) <= self.sync_slop_ns]
+        if not close:
+            return None
+        best = min(close, key=lambda item: abs(stamp_of(item) - stamp_ns))
+        pending.remove(best)
+        return best
+
+    def _add_frame(self, frame: Frame) -> list[StepReady]:
+        self.frames.append(frame)
+        return self._answer_from_buffer()
+
+    def _fits(self, frame: Frame, request: _Request) -> bool:
+        if request.at_or_after_ns is not None and frame.stamp_ns < request.at_or_after_ns:
+            return False
+        return request.newer_than_ns is None or frame.stamp_ns > request.newer_than_ns
+
+    def _answer_from_buffer(self) -> list[StepReady]:
+        request = self._request
+        if request is None:
+            return []
+        if not self.needs_image:
+            return [self._answer(None, stale=False)]
+        fitting = [frame for frame in self.frames if self._fits(frame, request)]
+        if not fitting:
+            return []
+        choose = max if self.pick_newest else min
+        return [self._answer(choose(fitting, key=lambda frame: frame.stamp_ns), stale=False)]
+
+    def _newest(self) -> Frame | None:
+        """The newest complete frame of this episode, else the newest image still without detections."""
+        if self.frames:
+            return max(self.frames, key=lambda frame: frame.stamp_ns)
+        if self._images:
+            stamp_ns, rgb = max(self._images, key=lambda item: item[0])
+            return Frame(stamp_ns, rgb)
+        return None
+
+    def _answer(self, frame: Frame | None, stale: bool) -> StepReady:
+        assert self._request is not None
+        ready = StepReady(self.episode, self._request.step, frame, stale)
+        self._request = None
+        if frame is not None:
+            self._last_used_ns = max(frame.stamp_ns, self._last_used_ns or frame.stamp_ns)
+        self.stale_steps += stale
+        return ready

@@ -1,0 +1,145 @@
+"""Image conversion from message buffers, bounded JSON parsing and stamps (no ROS graph needed)."""
+
+from __future__ import annotations
+
+import array
+import json
+
+import numpy as np
+import pytest
+
+from hapfi_ros.ros_io import (
+    MAX_DETECTIONS,
+    ExecutedReport,
+    executed_json,
+    ns_to_stamp,
+    parse_detections,
+    parse_episode,
+    parse_executed,
+    parse_instruction,
+    rgb_from_image,
+    rgb_from_image_msg,
+    stamp_from_json,
+)
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+
+RNG = np.random.default_rng(0)
+
+
+def padded_rows(pixels: np.ndarray, pad: int) -> bytes:
+    """Rows of ``pixels`` (H, W, C) with ``pad`` junk bytes after each, as a camera driver may send."""
+    height = pixels.shape[0]
+    rows = pixels.reshape(height, -1)
+    junk = np.full((height, pad), 77, dtype=np.uint8)
+    return np.concatenate([rows, junk], axis=1).tobytes()
+
+
+def test_rgb8_is_a_view_of_the_buffer_and_honours_step():
+    pixels = RNG.integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    data = padded_rows(pixels, pad=3)
+    rgb = rgb_from_image("rgb8", 5, 7, 7 * 3 + 3, data)
+    assert rgb.shape == (5, 7, 3) and rgb.dtype == np.uint8
+    np.testing.assert_array_equal(rgb, pixels)
+
+
+def test_bgr8_and_mono8_become_rgb():
+    pixels = RNG.integers(0, 256, (4, 6, 3), dtype=np.uint8)
+    bgr = array.array("B", pixels[..., ::-1].tobytes())
+    np.testing.assert_array_equal(rgb_from_image("bgr8", 4, 6, 18, bgr), pixels)
+    gray = RNG.integers(0, 256, (4, 6), dtype=np.uint8)
+    rgb = rgb_from_image("mono8", 4, 6, 8, padded_rows(gray[..., None], pad=2))
+    assert rgb.shape == (4, 6, 3)
+    for channel in range(3):
+        np.testing.assert_array_equal(rgb[..., channel], gray)
+
+
+def test_sensor_msgs_image_message_converts():
+    from sensor_msgs.msg import Image
+
+    pixels = RNG.integers(0, 256, (3, 2, 3), dtype=np.uint8)
+    msg = Image(height=3, width=2, encoding="rgb8", step=6, data=pixels.tobytes())
+    np.testing.assert_array_equal(rgb_from_image_msg(msg), pixels)
+
+
+@pytest.mark.parametrize("encoding, height, width, step, size, message", [
+    ("rgba8", 2, 2, 8, 16, "encoding"),
+    ("rgb8", 0, 2, 6, 0, "out of range"),
+    ("rgb8", 2, 2, 5, 12, "smaller than"),
+    ("rgb8", 2, 2, 6, 11, "12 expected"),
+    ("mono8", 100000, 1, 1, 100000, "out of range"),
+])
+def test_bad_image_sizes_are_rejected(encoding, height, width, step, size, message):
+    with pytest.raises(InvalidInput, match=message):
+        rgb_from_image(encoding, height, width, step, bytes(size))
+
+
+def detections_text(**overrides) -> str:
+    data = {"stamp": {"sec": 3, "nanosec": 500}, "frame_id": "camera", "width": 300, "height": 200,
+            "detections": [{"label": "Apple", "score": 0.9, "bbox": [1, 2, 30, 40]}]}
+    data.update(overrides)
+    return json.dumps(data)
+
+
+def test_detections_parse():
+    detections = parse_detections(detections_text())
+    assert detections.stamp_ns == 3_000_000_500
+    assert (detections.width, detections.height, detections.frame_id) == (300, 200, "camera")
+    assert detections.as_list() == [{"label": "Apple", "score": 0.9, "bbox": [1.0, 2.0, 30.0, 40.0]}]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "JSON object"),
+    (detections_text(stamp={"sec": -1}), "non-negative"),
+    (detections_text(stamp={"sec": 1, "nanosec": 2_000_000_000}), "below 1e9"),
+    (detections_text(width=0), "width"),
+    (detections_text(height="200"), "height"),
+    (detections_text(detections={"label": "Apple"}), "must be a list"),
+    (detections_text(detections=[{"label": "", "bbox": [0, 0, 1, 1]}]), "label"),
+    (detections_text(detections=[{"label": "Apple", "bbox": [0, 0, 1]}]), "bbox"),
+    (detections_text(detections=[{"label": "Apple", "bbox": [5, 0, 1, 1]}]), "x_max < x_min"),
+    (detections_text(detections=[{"label": "Apple", "score": "high", "bbox": [0, 0, 1, 1]}]), "finite"),
+    (detections_text(detections=[{"label": "A", "bbox": [0, 0, 1, 1]}] * (MAX_DETECTIONS + 1)), "at most"),
+    ("[" * 100000 + "]" * 100000, "not valid JSON"),
+])
+def test_bad_detections_are_rejected(text, message):
+    with pytest.raises(InvalidInput, match=message):
+        parse_detections(text)
+
+
+def test_oversized_detections_are_rejected_before_parsing():
+    with pytest.raises(InvalidInput, match="more than the 100 accepted"):
+        parse_detections(detections_text(frame_id="x" * 200), limit=100)
+
+
+def test_executed_report_round_trip():
+    subgoal = SubGoal("PutObject", "Apple", "Fridge")
+    report = parse_executed(executed_json(subgoal, 7_000_000_123, success=False))
+    assert report == ExecutedReport(subgoal, False, 7_000_000_123)
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"action": "Fly", "stamp": {"sec": 1, "nanosec": 0}}, "unknown action"),
+    ({"action": "Stop", "success": "yes", "stamp": {"sec": 1, "nanosec": 0}}, "true or false"),
+    ({"action": "Stop"}, "stamp"),
+])
+def test_bad_executed_reports_are_rejected(data, message):
+    with pytest.raises(InvalidInput, match=message):
+        parse_executed(json.dumps(data))
+
+
+def test_stamps_round_trip():
+    assert stamp_from_json(ns_to_stamp(12_345_678_901)) == 12_345_678_901
+    assert ns_to_stamp(1_000_000_001) == {"sec": 1, "nanosec": 1}
+    with pytest.raises(InvalidInput):
+        stamp_from_json({"sec": True, "nanosec": 0})
+
+
+def test_instruction_and_episode_messages():
+    assert parse_instruction("  Put an apple in the fridge. \n") == "Put an apple in the fridge."
+    for bad in ("   ", "x" * 20000):
+        with pytest.raises(InvalidInput):
+            parse_instruction(bad)
+    assert parse_episode('{"episode": "trial_T1:0", "steps": 3}')["episode"] == "trial_T1:0"
+    with pytest.raises(InvalidInput, match="episode"):
+        parse_episode('{"steps": 3}')
