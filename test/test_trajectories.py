@@ -72,7 +72,7 @@ def test_test_split_files_are_skipped_and_counted() -> None:
 
 
 def test_a_broken_file_names_the_file_and_the_field() -> None:
-    with pytest.raises(InvalidInput, match=r"trial_T0000_000003/traj_data.json: missing field 'plan.low_actions'"):
+    with pytest.raises(InvalidInput, match=r"trial_T0000_000101/traj_data.json: missing field 'plan.low_actions'"):
         load_episodes(FIXTURE_ALFRED, "broken")
 
 
