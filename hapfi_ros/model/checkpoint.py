@@ -1,0 +1,101 @@
+"""Checkpoint folders: model.safetensors, config.json, tokenizer.json, vocab.json (never pickle)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from tokenizers import Tokenizer
+
+from hapfi_ros.model.config import HAPFIConfig
+from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.vocab import vocabulary
+
+WEIGHTS, CONFIG, TOKENIZER, VOCAB = "model.safetensors", "config.json", "tokenizer.json", "vocab.json"
+CHECKPOINT_FILES: tuple[str, ...] = (WEIGHTS, CONFIG, TOKENIZER, VOCAB)
+
+
+class CheckpointError(InvalidInput):
+    """A checkpoint folder that cannot be loaded; the message names the folder and what is wrong."""
+
+
+def save_checkpoint(folder: str | Path, model: HAPFI, tokenizer: Tokenizer,
+                    metadata: dict[str, Any] | None = None) -> None:
+    """Write the four checkpoint files into ``folder`` (created if needed)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()}
+    save_file(tensors, folder / WEIGHTS)
+    config = {**model.config.to_dict(), "metadata": metadata or {}}
+    (folder / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    tokenizer.save(str(folder / TOKENIZER))
+    (folder / VOCAB).write_text(json.dumps(vocabulary(), indent=1) + "\n")
+
+
+def _read_json(path: Path, folder: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CheckpointError(f"checkpoint {folder}: {path.name} is not valid JSON ({error})") from None
+
+
+def _shape_problems(loaded: dict[str, Any], expected: dict[str, Any]) -> list[str]:
+    problems = []
+    missing = sorted(set(expected) - set(loaded))
+    unexpected = sorted(set(loaded) - set(expected))
+    if missing:
+        problems.append(f"{len(missing)} tensor(s) missing (first: {', '.join(missing[:3])})")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected tensor(s) (first: {', '.join(unexpected[:3])})")
+    wrong = [f"{name} {tuple(loaded[name].shape)} instead of {tuple(tensor.shape)}"
+             for name, tensor in expected.items() if name in loaded and loaded[name].shape != tensor.shape]
+    if wrong:
+        problems.append(f"{len(wrong)} tensor(s) of the wrong shape (first: {'; '.join(wrong[:3])})")
+    return problems
+
+
+def load_checkpoint(folder: str | Path, device: str = "cpu") -> tuple[HAPFI, Tokenizer, dict[str, Any]]:
+    """(model in eval mode on ``device``, tokenizer, metadata) from a folder written by save_checkpoint."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointError(f"checkpoint {folder} is not a folder; give the folder that holds "
+                              f"{', '.join(CHECKPOINT_FILES)}")
+    missing = [name for name in CHECKPOINT_FILES if not (folder / name).is_file()]
+    if missing:
+        raise CheckpointError(f"checkpoint {folder} is missing {', '.join(missing)} "
+                              f"(a checkpoint holds {', '.join(CHECKPOINT_FILES)})")
+    if _read_json(folder / VOCAB, folder) != vocabulary():
+        raise CheckpointError(f"checkpoint {folder}: vocab.json does not match hapfi_ros.vocab (the model was "
+                              "trained with other action/object/receptacle lists); retrain it with this version")
+    config_data = _read_json(folder / CONFIG, folder)
+    if not isinstance(config_data, dict):
+        raise CheckpointError(f"checkpoint {folder}: config.json must hold a JSON object")
+    metadata = config_data.pop("metadata", {})
+    if not isinstance(metadata, dict):
+        raise CheckpointError(f"checkpoint {folder}: config.json 'metadata' must be a JSON object")
+    try:
+        config = HAPFIConfig.from_dict(config_data)
+    except InvalidInput as error:
+        raise CheckpointError(f"checkpoint {folder}: config.json: {error}") from None
+    try:
+        tokenizer = Tokenizer.from_file(str(folder / TOKENIZER))
+    except Exception as error:  # tokenizers raises a bare Exception for unreadable files
+        raise CheckpointError(f"checkpoint {folder}: tokenizer.json cannot be read ({error})") from None
+    if tokenizer.get_vocab_size() != config.text_vocab_size:
+        raise CheckpointError(f"checkpoint {folder}: tokenizer.json has {tokenizer.get_vocab_size()} tokens but "
+                              f"config.json says text_vocab_size {config.text_vocab_size}")
+    try:
+        tensors = load_file(folder / WEIGHTS)
+    except (SafetensorError, OSError) as error:
+        raise CheckpointError(f"checkpoint {folder}: model.safetensors cannot be read ({error})") from None
+    model = HAPFI(config, load_pretrained=False)
+    problems = _shape_problems(tensors, model.state_dict())
+    if problems:
+        raise CheckpointError(f"checkpoint {folder}: model.safetensors does not fit config.json: "
+                              + "; ".join(problems))
+    model.load_state_dict(tensors, strict=True)
+    return model.to(device).eval(), tokenizer, metadata

@@ -1,0 +1,130 @@
+"""The encoders: RGB ViT (E^O), box ViT (E^B), stage-2 ViT on the fused grid, BERT (E^I, E^S)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from transformers import BertConfig, BertLayer, BertModel, ViTConfig, ViTModel
+
+from hapfi_ros.model.config import HAPFIConfig
+from hapfi_ros.subgoal import InvalidInput
+
+
+def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
+               channels: int) -> ViTConfig:
+    return ViTConfig(hidden_size=config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
+                     intermediate_size=mlp, hidden_dropout_prob=config.dropout,
+                     attention_probs_dropout_prob=config.dropout, image_size=image_size,
+                     patch_size=patch_size, num_channels=channels)
+
+
+def bert_config(config: HAPFIConfig) -> BertConfig:
+    return BertConfig(vocab_size=config.text_vocab_size, hidden_size=config.text_width,
+                      num_hidden_layers=config.text_layers, num_attention_heads=config.text_heads,
+                      intermediate_size=config.text_mlp, hidden_dropout_prob=config.dropout,
+                      attention_probs_dropout_prob=config.dropout,
+                      max_position_embeddings=config.max_text_tokens, pad_token_id=0,
+                      attn_implementation="sdpa")
+
+
+def patch_tokens(vit: ViTModel, pixels: Tensor) -> Tensor:
+    """ViT output without the [CLS] token: (N, C, H, W) -> (N, P, D)."""
+    return vit(pixel_values=pixels).last_hidden_state[:, 1:]
+
+
+class RGBEncoder(nn.Module):
+    """O_k -> E^O: a ViT, from a local pretrained folder when given, else from scratch."""
+
+    def __init__(self, config: HAPFIConfig, load_pretrained: bool = True):
+        super().__init__()
+        wanted = vit_config(config, config.rgb_layers, config.rgb_heads, config.rgb_mlp, config.image_size,
+                            config.patch_size, 3)
+        if config.pretrained_vit is not None and load_pretrained:
+            self.vit = self._pretrained(Path(config.pretrained_vit), wanted)
+        else:
+            self.vit = ViTModel(wanted, add_pooling_layer=False)
+
+    @staticmethod
+    def _pretrained(folder: Path, wanted: ViTConfig) -> ViTModel:
+        if not (folder / "config.json").is_file():
+            raise InvalidInput(f"pretrained_vit {folder} is not a local ViT folder (no config.json); "
+                               "give a folder saved with ViTModel.save_pretrained, or none to train from scratch")
+        vit = ViTModel.from_pretrained(folder, add_pooling_layer=False, local_files_only=True)
+        fields = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size",
+                  "image_size", "patch_size", "num_channels")
+        wrong = [f"{name} {getattr(vit.config, name)} (config wants {getattr(wanted, name)})"
+                 for name in fields if getattr(vit.config, name) != getattr(wanted, name)]
+        if wrong:
+            raise InvalidInput(f"pretrained_vit {folder} does not match the model config: {', '.join(wrong)}")
+        return vit
+
+    def forward(self, rgb: Tensor) -> Tensor:
+        # rgb (N, 3, S, S) in [0, 1] -> (N, P, Dv); normalised to [-1, 1] as ViT checkpoints expect
+        return patch_tokens(self.vit, rgb * 2.0 - 1.0)
+
+
+class BoxEncoder(nn.Module):
+    """B_k -> E^B: class ids embedded per pixel, then a ViT from scratch."""
+
+    def __init__(self, config: HAPFIConfig):
+        super().__init__()
+        self.n_classes = config.n_box_classes
+        self.class_embedding = nn.Embedding(config.n_box_classes, config.box_class_dim)
+        self.vit = ViTModel(vit_config(config, config.box_layers, config.box_heads, config.box_mlp,
+                                       config.image_size, config.patch_size, config.box_class_dim),
+                            add_pooling_layer=False)
+
+    def forward(self, boxes: Tensor) -> Tensor:
+        # boxes (N, S, S) int64 class ids -> (N, P, Dv)
+        if boxes.numel() and (int(boxes.min()) < 0 or int(boxes.max()) >= self.n_classes):
+            raise InvalidInput(f"box class ids must lie in 0..{self.n_classes - 1}")
+        return patch_tokens(self.vit, self.class_embedding(boxes).permute(0, 3, 1, 2))
+
+
+class GridEncoder(nn.Module):
+    """Stage-2 ViT: the fused visual tokens, as a 14x14 grid of (2)Dv channels, one patch per cell."""
+
+    def __init__(self, config: HAPFIConfig, channels: int):
+        super().__init__()
+        self.grid = config.grid_size
+        self.vit = ViTModel(vit_config(config, config.stage2_layers, config.stage2_heads, config.stage2_mlp,
+                                       config.grid_size, 1, channels), add_pooling_layer=False)
+
+    def forward(self, tokens: Tensor) -> Tensor:
+        # tokens (B, P, C) -> grid (B, C, 14, 14) -> (B, P, Dv)
+        grid = tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], self.grid, self.grid)
+        return patch_tokens(self.vit, grid)
+
+
+class TextEncoder(nn.Module):
+    """BERT from scratch: token ids -> contextual embeddings, padding set to zero."""
+
+    def __init__(self, config: HAPFIConfig):
+        super().__init__()
+        if config.text_vocab_size <= 0:
+            raise InvalidInput("text_vocab_size is not set: give the tokenizer's tokenizer.get_vocab_size()")
+        self.max_tokens = config.max_text_tokens
+        self.bert = BertModel(bert_config(config), add_pooling_layer=False)
+
+    def forward(self, ids: Tensor, mask: Tensor) -> Tensor:
+        # ids (B, T) int64, mask (B, T) bool -> (B, T, Dt)
+        if ids.shape[1] > self.max_tokens:
+            raise InvalidInput(f"{ids.shape[1]} text tokens is more than the model's {self.max_tokens}")
+        hidden = self.bert(input_ids=ids, attention_mask=mask.long()).last_hidden_state
+        return hidden * mask.unsqueeze(-1)
+
+
+class TextLayer(nn.Module):
+    """The single BERT layer of stage 2, with a padding mask."""
+
+    def __init__(self, config: HAPFIConfig):
+        super().__init__()
+        self.layer = BertLayer(bert_config(config))
+
+    def forward(self, text: Tensor, mask: Tensor) -> Tensor:
+        # text (B, T, Dt), mask (B, T) bool -> (B, T, Dt)
+        additive = torch.zeros(mask.shape, dtype=text.dtype, device=text.device)
+        additive = additive.masked_fill(~mask, torch.finfo(text.dtype).min)[:, None, None, :]
+        return self.layer(text, attention_mask=additive)

@@ -1,0 +1,173 @@
+"""HAPFI: History-Aware Planning based on Fused Information (the paper's Method section).
+
+V = concat_channels(mean E_<n, E_n) with E_k = E^O_k + E^B_k per frame, L = E^I + E^S_<n,
+two Mutually Attentive Fusion blocks around a stage-2 ViT (V) and BERT layer (L), then F =
+concat(pool V_f2, pool L_f2) into three 3-layer MLP heads. Only the inputs of the configured
+Table 1 row have modules; the language-only row has no V and so no fusion.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as functional
+from torch import Tensor, nn
+
+from hapfi_ros.model.config import HAPFIConfig
+from hapfi_ros.model.encoders import BoxEncoder, GridEncoder, RGBEncoder, TextEncoder, TextLayer
+from hapfi_ros.model.fusion import FusionBlock
+from hapfi_ros.subgoal import InvalidInput
+
+HEADS: tuple[str, ...] = ("action", "object", "receptacle")
+
+
+class MLPHead(nn.Module):
+    """Three-layer perceptron: F -> class logits."""
+
+    def __init__(self, width: int, hidden: int, classes: int, dropout: float):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Dropout(dropout),
+                                 nn.Linear(hidden, hidden), nn.GELU(), nn.Dropout(dropout),
+                                 nn.Linear(hidden, classes))
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.net(features)
+
+
+def _pad_tokens(x: Tensor, length: int) -> Tensor:
+    """Right-pad dim 1 of (B, T, ...) with zeros (False for masks) to ``length``."""
+    padding = [0, 0] * (x.dim() - 2) + [0, length - x.shape[1]]
+    return functional.pad(x, padding)
+
+
+def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    # x (B, T, D), mask (B, T) bool -> (B, D)
+    weights = mask.unsqueeze(-1).to(x.dtype)
+    return (x * weights).sum(1) / weights.sum(1).clamp(min=1.0)
+
+
+class HAPFI(nn.Module):
+    def __init__(self, config: HAPFIConfig, load_pretrained: bool = True):
+        """``load_pretrained=False`` builds the RGB ViT from ``config`` alone (weights come from a checkpoint)."""
+        super().__init__()
+        self.config = config
+        self.text = TextEncoder(config)
+        self.text_stage2 = TextLayer(config)
+        self.rgb = RGBEncoder(config, load_pretrained) if config.uses_rgb else None
+        self.boxes = BoxEncoder(config) if config.uses_boxes else None
+        self.empty_history = (nn.Parameter(torch.randn(config.num_patches, config.vision_width) * 0.02)
+                              if config.uses_visual_history else None)
+        if config.uses_vision:
+            fused_width = config.vision_width * (2 if config.uses_visual_history else 1)
+            fusion = (config.fusion_width, config.fusion_heads, config.dropout, config.fusion_layer_scale)
+            self.fusion1 = FusionBlock(fused_width, config.text_width, *fusion)
+            self.grid = GridEncoder(config, fused_width)
+            self.fusion2 = FusionBlock(config.vision_width, config.text_width, *fusion)
+            feature_width = config.vision_width + config.text_width
+        else:
+            self.fusion1 = self.grid = self.fusion2 = None
+            feature_width = config.text_width
+        classes = {"action": config.n_actions, "object": config.n_objects, "receptacle": config.n_receptacles}
+        self.heads = nn.ModuleDict({name: MLPHead(feature_width, config.head_hidden, classes[name],
+                                                  config.dropout) for name in HEADS})
+        for module in (self.text_stage2, self.heads):
+            module.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, std=0.02)
+            nn.init.zeros_(module.bias)
+
+    def encode_frames(self, rgb: Tensor | None, boxes: Tensor | None) -> Tensor:
+        """Per-frame visual embedding E^O + E^B (only the row's encoders): (N, P, Dv).
+
+        rgb (N, 3, S, S) float in [0, 1]; boxes (N, S, S) int64 class ids.
+        """
+        if not self.config.uses_vision:
+            raise InvalidInput(f"row {self.config.row!r} uses no camera frames")
+        embedding = None
+        if self.rgb is not None:
+            if rgb is None:
+                raise InvalidInput(f"row {self.config.row!r} needs the RGB image")
+            embedding = self.rgb(rgb)
+        if self.boxes is not None:
+            if boxes is None:
+                raise InvalidInput(f"row {self.config.row!r} needs the box image (detections)")
+            box_embedding = self.boxes(boxes)
+            embedding = box_embedding if embedding is None else embedding + box_embedding
+        return embedding
+
+    def encode_instruction(self, ids: Tensor, mask: Tensor) -> Tensor:
+        """E^I: (B, T) ids and bool mask -> (B, T, Dt), zero at padding."""
+        return self.text(ids, mask)
+
+    def forward(self, instruction_ids: Tensor | None, instruction_mask: Tensor,
+                subgoal_ids: Tensor | None = None, subgoal_mask: Tensor | None = None,
+                current: Tensor | None = None, history: Tensor | None = None,
+                history_count: Tensor | None = None, targets: tuple[Tensor, Tensor, Tensor] | None = None,
+                instruction_embedding: Tensor | None = None) -> tuple[dict[str, Tensor], Tensor | None]:
+        """Logits of the three heads, and the mean cross-entropy when ``targets`` are given.
+
+        instruction (B, Ti) ids/mask, or its cached ``instruction_embedding`` (B, Ti, Dt);
+        subgoal (B, Ts) ids/mask; current (B, P, Dv) = encode_frames of the current frame;
+        history (B, P, Dv) = mean of the past frames' embeddings, history_count (B,) int64 with
+        0 = no past (a learned empty-history embedding stands in). Inputs the row does not use are ignored.
+        """
+        config = self.config
+        text = (instruction_embedding if instruction_embedding is not None
+                else self.encode_instruction(instruction_ids, instruction_mask))   # (B, Ti, Dt)
+        text_mask = instruction_mask
+        if config.uses_subgoals:
+            if subgoal_ids is None or subgoal_mask is None:
+                raise InvalidInput(f"row {config.row!r} needs the sub-goal history (subgoal_ids, subgoal_mask)")
+            subgoals = self.text(subgoal_ids, subgoal_mask)                         # (B, Ts, Dt)
+            length = max(text.shape[1], subgoals.shape[1])
+            text = _pad_tokens(text, length) + _pad_tokens(subgoals, length)      # L (B, T, Dt)
+            text_mask = _pad_tokens(text_mask, length) | _pad_tokens(subgoal_mask, length)
+        if not config.uses_vision:
+            text = self.text_stage2(text, text_mask)
+            features = _masked_mean(text, text_mask)                                 # F (B, Dt)
+        else:
+            if current is None:
+                raise InvalidInput(f"row {config.row!r} needs the current frame embedding (current)")
+            vision = current                                                         # (B, P, Dv)
+            if config.uses_visual_history:
+                if history is None or history_count is None:
+                    raise InvalidInput(f"row {config.row!r} needs the visual history (history, history_count)")
+                has_past = (history_count > 0)[:, None, None]
+                past = torch.where(has_past, history, self.empty_history.to(history.dtype))
+                vision = torch.cat([past, current], dim=-1)                          # V (B, P, 2Dv)
+            vision, text = self.fusion1(vision, text, None, text_mask)               # V_f1, L_f1
+            vision, text = self.grid(vision), self.text_stage2(text, text_mask)      # (B, P, Dv), (B, T, Dt)
+            vision, text = self.fusion2(vision, text, None, text_mask)               # V_f2, L_f2
+            features = torch.cat([vision.mean(1), _masked_mean(text, text_mask)], -1)  # F (B, Dv + Dt)
+        logits = {name: head(features) for name, head in self.heads.items()}
+        loss = None
+        if targets is not None:
+            loss = sum(functional.cross_entropy(logits[name], target)
+                       for name, target in zip(HEADS, targets, strict=True)) / len(HEADS)
+        return logits, loss
+
+    @staticmethod
+    def history_means(frames: Tensor, history_length: int) -> tuple[Tensor, Tensor]:
+        """History term of every step of ONE episode from windowed running sums.
+
+        frames (T, P, D) in step order -> means (T, P, D), counts (T,) int64: step t averages frames
+        max(0, t - l) .. t - 1; step 0 has count 0 and a zero mean.
+        """
+        if history_length < 1:
+            raise InvalidInput(f"history_length must be at least 1, got {history_length}")
+        steps = torch.arange(frames.shape[0], device=frames.device)
+        start = (steps - history_length).clamp(min=0)
+        sums = torch.cat([frames.new_zeros((1, *frames.shape[1:]), dtype=torch.float64),
+                          frames.to(torch.float64).cumsum(0)])                      # sums[k] = frames[:k] summed
+        counts = steps - start
+        means = (sums[steps] - sums[start]) / counts.clamp(min=1).to(torch.float64)[:, None, None]
+        return means.to(frames.dtype), counts
+
+    def configure_optimizer(self, lr: float, weight_decay: float = 0.01) -> torch.optim.AdamW:
+        """AdamW with weight decay on matrices and embeddings (>= 2-D), none on biases, norms, gammas."""
+        parameters = [p for p in self.parameters() if p.requires_grad]
+        groups = [{"params": [p for p in parameters if p.dim() >= 2], "weight_decay": weight_decay},
+                  {"params": [p for p in parameters if p.dim() < 2], "weight_decay": 0.0}]
+        return torch.optim.AdamW(groups, lr=lr)

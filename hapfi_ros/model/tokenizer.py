@@ -1,0 +1,55 @@
+"""The WordPiece tokenizer for instructions and sub-goal histories, trained on the training instructions."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import torch
+from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+
+from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.vocab import ACTIONS, EMPTY, OBJECTS, RECEPTACLES
+
+PAD, UNK, CLS, SEP = "[PAD]", "[UNK]", "[CLS]", "[SEP]"
+SPECIAL_TOKENS: tuple[str, ...] = (PAD, UNK, CLS, SEP)  # ids 0, 1, 2, 3
+KEEP_CHOICES: tuple[str, ...] = ("start", "end")
+
+
+def train_tokenizer(texts: Iterable[str], vocab_size: int = 4000) -> Tokenizer:
+    """A lower-casing WordPiece tokenizer trained on ``texts``; [PAD] = 0, [UNK], [CLS], [SEP].
+
+    Every action, object and receptacle name is one whole-word token (``PutObject`` -> ``putobject``,
+    ``Apple`` -> ``apple``), so the sub-goal history and the instruction share the names' tokens.
+    """
+    tokenizer = Tokenizer(models.WordPiece(unk_token=UNK))
+    tokenizer.normalizer = normalizers.BertNormalizer(lowercase=True)
+    tokenizer.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
+    tokenizer.decoder = decoders.WordPiece()
+    trainer = trainers.WordPieceTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS))
+    tokenizer.train_from_iterator(texts, trainer=trainer)
+    names = sorted({name.lower() for name in ACTIONS + OBJECTS + RECEPTACLES if name != EMPTY})
+    tokenizer.add_tokens([AddedToken(name, single_word=True, normalized=True) for name in names])
+    return tokenizer
+
+
+def encode_texts(tokenizer: Tokenizer, texts: Sequence[str], max_tokens: int,
+                 keep: str = "start") -> tuple[torch.Tensor, torch.Tensor]:
+    """Texts -> ids (B, max_tokens) int64 and mask (B, max_tokens) bool, as ``[CLS] tokens [SEP] [PAD]...``.
+
+    Longer texts are cut to fit: ``keep="start"`` keeps the first tokens (instructions), ``keep="end"``
+    the most recent ones (the sub-goal history).
+    """
+    if keep not in KEEP_CHOICES:
+        raise InvalidInput(f"keep must be one of {', '.join(KEEP_CHOICES)}, got {keep!r}")
+    if max_tokens < 2:
+        raise InvalidInput(f"max_tokens must be at least 2 ([CLS] and [SEP]), got {max_tokens}")
+    cls_id, sep_id = tokenizer.token_to_id(CLS), tokenizer.token_to_id(SEP)
+    if cls_id is None or sep_id is None or tokenizer.token_to_id(PAD) != 0:
+        raise InvalidInput("the tokenizer lacks [CLS]/[SEP] or has [PAD] != 0; make it with train_tokenizer")
+    ids = torch.zeros((len(texts), max_tokens), dtype=torch.int64)
+    room = max_tokens - 2
+    for row, encoding in enumerate(tokenizer.encode_batch(list(texts), add_special_tokens=False)):
+        body = encoding.ids[:room] if keep == "start" else encoding.ids[-room:] if room else []
+        tokens = [cls_id, *body, sep_id]
+        ids[row, :len(tokens)] = torch.tensor(tokens, dtype=torch.int64)
+    return ids, ids != 0
