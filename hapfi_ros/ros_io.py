@@ -176,11 +176,6 @@ def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
     return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"))
 
 
-def executed_json(subgoal: SubGoal, stamp_ns: int, success: bool = True) -> str:
-    """The ``hapfi/executed`` JSON for a finished sub-goal."""
-    return subgoal.to_json(success=success, stamp=ns_to_stamp(stamp_ns))
-
-
 def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> str:
     """The instruction text, stripped; empty or oversized instructions are rejected."""
     if len(text.encode("utf-8")) > limit:

@@ -11,7 +11,6 @@ import pytest
 from hapfi_ros.ros_io import (
     MAX_DETECTIONS,
     ExecutedReport,
-    executed_json,
     ns_to_stamp,
     parse_detections,
     parse_episode,
@@ -114,7 +113,8 @@ def test_oversized_detections_are_rejected_before_parsing():
 
 def test_executed_report_round_trip():
     subgoal = SubGoal("PutObject", "Apple", "Fridge")
-    report = parse_executed(executed_json(subgoal, 7_000_000_123, success=False))
+    text = subgoal.to_json(success=False, stamp=ns_to_stamp(7_000_000_123), episode="trial_T1:0", step=2)
+    report = parse_executed(text)
     assert report == ExecutedReport(subgoal, False, 7_000_000_123)
 
 
