@@ -1,0 +1,233 @@
+"""Episode bags: rosbag2 MCAP folders (``metadata.yaml`` + one ``.mcap``) written and read with rosbags.
+
+Layout of an episode bag (DESIGN §3), all ``std_msgs/msg/String`` JSON but the image:
+``alfred/episode`` and ``instruction`` (transient local) just before the first frame,
+``camera/image_raw`` (``sensor_msgs/msg/Image`` rgb8) and ``detections`` at each step's stamp,
+``alfred/expert_subgoal`` at the same stamp, ``hapfi/executed`` (the robot's report of step n-1)
+just before frame n. Compression is zstd per chunk (``CompressionMode.STORAGE``), which
+``mcap_ros2`` readers understand.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, ReaderError, StoragePlugin, Writer
+from rosbags.rosbag2.errors import WriterError
+from rosbags.typesys import Stores, get_typestore
+
+from hapfi_ros.alfred.synth import T0_NS, EpisodeStep, SyntheticEpisode, executed_reports, expert_message
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+
+STRING = "std_msgs/msg/String"
+IMAGE = "sensor_msgs/msg/Image"
+EPISODE_TOPICS = {"alfred/episode", "instruction", "camera/image_raw", "detections",
+                  "alfred/expert_subgoal", "hapfi/executed"}
+LATCHED_TOPICS = {"alfred/episode", "instruction"}
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+
+
+class BagError(InvalidInput):
+    """A bag that is missing, unreadable, truncated or lacks what an episode bag must hold."""
+
+
+def _qos(latched: bool) -> Qos:
+    forever = QosTime(sec=0, nsec=0)
+    return Qos(history=QosHistory.KEEP_LAST, depth=1 if latched else 10, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+               deadline=forever, lifespan=forever, liveliness=QosLiveliness.AUTOMATIC,
+               liveliness_lease_duration=forever, avoid_ros_namespace_conventions=False)
+
+
+class BagWriter:
+    """Writes String and Image messages into a new rosbag2 MCAP folder (zstd chunks)."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        if self.folder.exists():
+            raise BagError(f"{self.folder} already exists; remove it or choose another output folder")
+        self.folder.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = Writer(self.folder, version=9, storage_plugin=StoragePlugin.MCAP)
+        self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self._writer.open()
+        self._connections: dict[str, object] = {}
+        self._closed = False
+
+    def _connection(self, topic: str, msgtype: str) -> object:
+        connection = self._connections.get(topic)
+        if connection is None:
+            connection = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE,
+                                                     offered_qos_profiles=[_qos(topic in LATCHED_TOPICS)])
+            self._connections[topic] = connection
+        return connection
+
+    def _write(self, topic: str, msgtype: str, message: object, stamp_ns: int) -> None:
+        if self._closed:
+            raise BagError(f"bag {self.folder} is closed")
+        self._writer.write(self._connection(topic, msgtype), int(stamp_ns),
+                           TYPESTORE.serialize_cdr(message, msgtype))
+
+    def write_string(self, topic: str, text: str, stamp_ns: int) -> None:
+        self._write(topic, STRING, TYPESTORE.types[STRING](data=text), stamp_ns)
+
+    def write_image(self, topic: str, rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera") -> None:
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise InvalidInput(f"an rgb8 image must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        types = TYPESTORE.types
+        header = types["std_msgs/msg/Header"](
+            stamp=types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
+            frame_id=frame_id)
+        height, width = rgb.shape[:2]
+        message = types[IMAGE](header=header, height=height, width=width, encoding="rgb8", is_bigendian=0,
+                               step=width * 3, data=np.ascontiguousarray(rgb).reshape(-1))
+        self._write(topic, IMAGE, message, stamp_ns)
+
+    def close(self) -> None:
+        """Finish the bag (metadata.yaml and the MCAP summary); safe to call more than once."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.close()
+        except WriterError as error:
+            raise BagError(f"could not finish bag {self.folder}: {error}") from None
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+def write_episode_bag(folder: str | Path, episode: SyntheticEpisode) -> Path:
+    """Write one episode as a bag folder (DESIGN §3 topics) and return the folder."""
+    folder = Path(folder)
+    first = episode.steps[0].stamp_ns if episode.steps else T0_NS
+    reports = executed_reports(episode)
+    with BagWriter(folder) as bag:
+        bag.write_string("alfred/episode", json.dumps(episode.metadata, sort_keys=True), first - 200_000_000)
+        bag.write_string("instruction", episode.instruction, first - 100_000_000)
+        report_at = {report["step"] + 1: (stamp, report) for stamp, report in reports}
+        for step in episode.steps:
+            if step.step in report_at:
+                stamp, report = report_at[step.step]
+                bag.write_string("hapfi/executed", json.dumps(report), stamp)
+            bag.write_image("camera/image_raw", step.image, step.stamp_ns)
+            bag.write_string("detections", json.dumps(step.detections), step.stamp_ns)
+            bag.write_string("alfred/expert_subgoal", json.dumps(expert_message(episode, step)), step.stamp_ns)
+    return folder
+
+
+def _open_reader(folder: Path) -> Reader:
+    if not folder.exists():
+        raise BagError(f"no bag at {folder}")
+    if not (folder / "metadata.yaml").is_file():
+        raise BagError(f"{folder} is not a rosbag2 folder (no metadata.yaml); was the recording finished?")
+    try:
+        reader = Reader(folder)
+        reader.open()
+    except (ReaderError, OSError, ValueError, KeyError) as error:
+        raise BagError(f"cannot open bag {folder}: {error}") from None
+    return reader
+
+
+def iter_bag_messages(folder: str | Path) -> Iterator[tuple[str, int, object]]:
+    """``(topic, stamp_ns, message)`` for every message of a bag, in time order."""
+    folder = Path(folder)
+    reader = _open_reader(folder)
+    try:
+        for connection, stamp, raw in reader.messages():
+            try:
+                message = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+            except Exception as error:  # rosbags raises assorted errors for damaged payloads
+                raise BagError(f"bag {folder}: message on {connection.topic} cannot be decoded ({error})") from None
+            yield connection.topic, stamp, message
+    except ReaderError as error:
+        raise BagError(f"bag {folder} is corrupt or truncated: {error}") from None
+    finally:
+        reader.close()
+
+
+def image_array(message: object) -> np.ndarray:
+    """A sensor_msgs/Image as an (H, W, 3) RGB uint8 array (rgb8, bgr8 or mono8)."""
+    channels = ENCODINGS.get(message.encoding)
+    if channels is None:
+        raise BagError(f"image encoding {message.encoding!r} not supported (use one of {sorted(ENCODINGS)})")
+    data = np.asarray(message.data, dtype=np.uint8)
+    if message.step < message.width * channels or data.size < message.step * message.height:
+        raise BagError(f"image of {message.width}x{message.height} {message.encoding} has too little data")
+    rows = data[:message.step * message.height].reshape(message.height, message.step)
+    pixels = rows[:, :message.width * channels].reshape(message.height, message.width, channels)
+    if channels == 1:
+        return np.repeat(pixels, 3, axis=2)
+    return pixels[..., ::-1].copy() if message.encoding == "bgr8" else pixels.copy()
+
+
+def _json(folder: Path, topic: str, text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise BagError(f"bag {folder}: {topic} message is not valid JSON ({error})") from None
+    if not isinstance(value, dict):
+        raise BagError(f"bag {folder}: {topic} message must be a JSON object")
+    return value
+
+
+def read_episode_bag(folder: str | Path) -> SyntheticEpisode:
+    """Read an episode bag back into the episode that was written."""
+    folder = Path(folder)
+    metadata: dict | None = None
+    instruction: str | None = None
+    images: list[tuple[int, np.ndarray]] = []
+    detections: dict[int, dict] = {}
+    experts: list[dict] = []
+    topics_seen: set[str] = set()
+    for topic, _, message in iter_bag_messages(folder):
+        topics_seen.add(topic)
+        if topic == "alfred/episode":
+            metadata = _json(folder, topic, message.data)
+        elif topic == "instruction":
+            instruction = message.data
+        elif topic == "camera/image_raw":
+            stamp_ns = message.header.stamp.sec * 10**9 + message.header.stamp.nanosec
+            images.append((stamp_ns, image_array(message)))
+        elif topic == "detections":
+            value = _json(folder, topic, message.data)
+            stamp_value = value.get("stamp", {})
+            detections[int(stamp_value.get("sec", 0)) * 10**9 + int(stamp_value.get("nanosec", 0))] = value
+        elif topic == "alfred/expert_subgoal":
+            experts.append(_json(folder, topic, message.data))
+    missing = sorted(EPISODE_TOPICS - topics_seen)
+    if missing and not (missing == ["hapfi/executed"] and len(experts) == 1):
+        raise BagError(f"bag {folder} is not an episode bag: missing topic(s) {', '.join(missing)}")
+    if len(images) != len(experts):
+        raise BagError(f"bag {folder}: {len(images)} images but {len(experts)} expert sub-goals")
+    steps = []
+    for (stamp_ns, image), expert in zip(images, experts, strict=True):
+        if stamp_ns not in detections:
+            raise BagError(f"bag {folder}: no detections with the stamp of the image at {stamp_ns} ns")
+        try:
+            subgoal = SubGoal.from_dict(expert)
+        except InvalidInput as error:
+            raise BagError(f"bag {folder}: bad expert sub-goal ({error})") from None
+        steps.append(EpisodeStep(int(expert.get("step", len(steps))), stamp_ns, image, detections[stamp_ns],
+                                 subgoal, bool(expert.get("recovery", False))))
+    return SyntheticEpisode(metadata or {}, instruction or "", steps)
+
+
+def find_episode_bags(path: str | Path) -> list[Path]:
+    """One bag folder, or the bag folders inside a folder (sorted)."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f"no bag or folder at {path}")
+    if (path / "metadata.yaml").is_file():
+        return [path]
+    bags = sorted(child for child in path.iterdir() if (child / "metadata.yaml").is_file()) if path.is_dir() else []
+    if not bags:
+        raise BagError(f"no rosbag2 folders (with metadata.yaml) in {path}")
+    return bags

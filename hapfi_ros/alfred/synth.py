@@ -1,0 +1,176 @@
+"""Synthetic egocentric episodes for real ALFRED trajectories, with injected failures.
+
+Step n of an episode is "sub-goal n-1 is done; here is what the agent sees": its image is the
+frame rendered from the world state after sub-goal n-1 (``render``), its expert label the
+next sub-goal. Frames are stamped ``T0 + n s``; the robot's report of sub-goal n-1 comes
+``REPORT_LEAD_NS`` before frame n (``executed_reports``).
+
+Failures (``failure_rate`` = P): an episode gets failures with probability P; it then has one,
+or two with probability 1/3, at distinct steps drawn among those that can fail:
+- wrong navigation (a Navigate): the robot reports the Navigate as done (success false) but
+  stands in front of another receptacle of the room; the next frame shows that one and the
+  expert's next sub-goal is the same Navigate again (``recovery``);
+- drop (a PickupObject): the object slips back where it lay; the next frame shows the hand
+  empty and the object on the receptacle, and the expert's next sub-goal picks it up again.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hapfi_ros.alfred.render import detect, place_view, render_view, stable_hash
+from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.vocab import OBJECT_INDEX
+
+T0_NS = 1_000_000_000
+STEP_NS = 1_000_000_000
+REPORT_LEAD_NS = 50_000_000
+FRAME_ID = "camera"
+DEFAULT_SCENE_OBJECTS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "alfred" / "scene_objects.json"
+WRONG_NAVIGATION = "wrong_navigation"
+DROP = "drop"
+
+
+@dataclass
+class EpisodeStep:
+    step: int
+    stamp_ns: int
+    image: np.ndarray
+    detections: dict
+    expert: SubGoal
+    recovery: bool = False
+
+
+@dataclass
+class SyntheticEpisode:
+    metadata: dict
+    instruction: str
+    steps: list[EpisodeStep] = field(default_factory=list)
+
+    @property
+    def episode_id(self) -> str:
+        return str(self.metadata["episode"])
+
+
+def stamp_dict(stamp_ns: int) -> dict[str, int]:
+    return {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}
+
+
+def step_stamp(step: int) -> int:
+    return T0_NS + step * STEP_NS
+
+
+def detections_message(stamp_ns: int, size: tuple[int, int], detections: list[dict]) -> dict:
+    """The DESIGN §3 detections JSON object; ``size`` is (width, height)."""
+    return {"stamp": stamp_dict(stamp_ns), "frame_id": FRAME_ID, "width": size[0], "height": size[1],
+            "detections": detections}
+
+
+def expert_message(episode: SyntheticEpisode, step: EpisodeStep) -> dict[str, Any]:
+    """The ``alfred/expert_subgoal`` JSON of one step."""
+    extra: dict[str, Any] = {"episode": episode.episode_id, "step": step.step}
+    message = step.expert.to_dict(**extra)
+    if step.recovery:
+        message["recovery"] = True
+    return message
+
+
+def executed_reports(episode: SyntheticEpisode) -> list[tuple[int, dict[str, Any]]]:
+    """``(stamp_ns, hapfi/executed JSON)`` for every sub-goal but the final Stop: the report of step
+    n-1 comes just before frame n; it says success false where the next step recovers from it."""
+    reports = []
+    for previous, step in zip(episode.steps, episode.steps[1:], strict=False):
+        stamp = step.stamp_ns - REPORT_LEAD_NS
+        reports.append((stamp, previous.expert.to_dict(
+            success=not step.recovery, stamp=stamp_dict(stamp), episode=episode.episode_id, step=previous.step)))
+    return reports
+
+
+def load_scene_objects(path: str | Path | None = None) -> dict[str, list[str]]:
+    """The object types present in each floor plan (``scene_objects.json`` of the shared data)."""
+    path = Path(path) if path is not None else DEFAULT_SCENE_OBJECTS
+    if not path.is_file():
+        raise FileNotFoundError(f"scene objects not found: {path} (pass the scene_objects.json of the ALFRED data)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise InvalidInput(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
+        raise InvalidInput(f"{path}: expected a JSON object of floor plan -> list of object types")
+    return {str(plan): [str(name) for name in names] for plan, names in data.items()}
+
+
+def _plan_failures(episode: Episode, rng: np.random.Generator, failure_rate: float,
+                   receptacles: list[str]) -> dict[int, str]:
+    """Which plan steps fail and how (at most two per episode)."""
+    if not 0.0 <= failure_rate <= 1.0:
+        raise InvalidInput(f"failure rate must be between 0 and 1, got {failure_rate}")
+    if rng.random() >= failure_rate:
+        return {}
+    candidates = []
+    for index, step in enumerate(episode.steps):
+        action = step.subgoal.action
+        if action == "Navigate" and is_fixed_receptacle(step.subgoal.object) and len(receptacles) > 2:
+            candidates.append((index, WRONG_NAVIGATION))
+        elif action == "PickupObject":
+            candidates.append((index, DROP))
+    if not candidates:
+        return {}
+    count = min(len(candidates), 2 if rng.random() < 1 / 3 else 1)
+    chosen = rng.choice(len(candidates), size=count, replace=False)
+    return dict(candidates[int(i)] for i in sorted(chosen))
+
+
+def _wrong_place(state: WorldState, intended: str, rng: np.random.Generator) -> str:
+    others = [name for name in state.receptacles if name not in (intended, state.place)]
+    return others[int(rng.integers(len(others)))]
+
+
+def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: float = 0.0,
+                   scene_objects: dict[str, list[str]] | None = None) -> SyntheticEpisode:
+    """Render one episode: deterministic for (episode, seed, size, failure_rate)."""
+    if size < 16:
+        raise InvalidInput(f"image size must be at least 16 pixels, got {size}")
+    scene_objects = load_scene_objects() if scene_objects is None else scene_objects
+    scene = scene_objects.get(episode.floor_plan, [])
+    episode_key = stable_hash(seed, episode.episode_id)
+    rng = np.random.default_rng([seed, stable_hash(episode.episode_id)])
+    state, builder = initial_world(episode, scene, rng)
+    receptacles = state.receptacles
+    failures = _plan_failures(episode, rng, failure_rate, receptacles)
+    scene_labels = sorted(name for name in set(scene) if name in OBJECT_INDEX)
+    plan: list[tuple[int, SubGoal, bool, str | None]] = []
+    for index, step in enumerate(episode.steps):
+        plan.append((index, step.subgoal, False, failures.get(index)))
+        if index in failures:
+            plan.append((index, step.subgoal, True, None))
+    views: dict[str, Any] = {}
+    steps: list[EpisodeStep] = []
+    injected = []
+    for number, (index, subgoal, recovery, failure) in enumerate(plan):
+        view = views.get(state.place)
+        if view is None:
+            view = views[state.place] = place_view(episode_key, state.place, receptacles)
+        image, drawn = render_view(state, view, size, rng)
+        stamp = step_stamp(number)
+        detections = detections_message(stamp, (size, size), detect(drawn, size, rng, scene_labels))
+        steps.append(EpisodeStep(number, stamp, image, detections, subgoal, recovery))
+        after = builder.apply(state, index, subgoal)
+        if failure == WRONG_NAVIGATION:
+            shown = _wrong_place(state, subgoal.object, rng)
+            after.location = after.place = shown
+            injected.append({"step": number, "kind": failure, "intended": subgoal.object, "shown": shown})
+        elif failure == DROP:
+            after = state.copy()
+            injected.append({"step": number, "kind": failure, "object": subgoal.object})
+        state = after
+    metadata = {**episode.metadata("synthetic"), "steps": len(steps), "plan_steps": len(episode.steps),
+                "failures": injected, "seed": seed, "size": size, "failure_rate": failure_rate}
+    return SyntheticEpisode(metadata, episode.instruction, steps)

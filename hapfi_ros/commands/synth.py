@@ -1,0 +1,151 @@
+"""``hapfi synth`` (rendered episode bags for real ALFRED trajectories) and ``hapfi convert`` (real frames)."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from hapfi_ros.alfred.bags import write_episode_bag
+from hapfi_ros.alfred.convert import convert_episodes, load_detections
+from hapfi_ros.alfred.render import draw_boxes
+from hapfi_ros.alfred.synth import SyntheticEpisode, load_scene_objects, render_episode
+from hapfi_ros.alfred.trajectories import Episode, load_episodes
+from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
+from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.vocab import TASK_TYPES
+
+GRID_COLUMNS = 4
+
+
+def bag_folder_name(episode_id: str) -> str:
+    """A safe folder name for an episode id (``trial_T2019...:0`` -> ``trial_T2019..._0``)."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", episode_id)
+
+
+def spread_over_task_types(episodes: list[Episode], limit: int | None) -> list[Episode]:
+    """``limit`` episodes taken in turn from each task type (different trajectories first); all if None."""
+    if limit is None:
+        return episodes
+    if limit < 1:
+        raise InvalidInput(f"--limit must be at least 1, got {limit}")
+    by_type: dict[str, list[Episode]] = {}
+    for episode in sorted(episodes, key=lambda e: (e.annotation_index, e.episode_id)):
+        by_type.setdefault(episode.task_type, []).append(episode)
+    order = [t for t in TASK_TYPES if t in by_type] + sorted(set(by_type) - set(TASK_TYPES))
+    picked: list[Episode] = []
+    depth = 0
+    while len(picked) < min(limit, len(episodes)):
+        for task_type in order:
+            if depth < len(by_type[task_type]) and len(picked) < limit:
+                picked.append(by_type[task_type][depth])
+        depth += 1
+    return picked
+
+
+def write_bags(episodes: list[SyntheticEpisode], out: Path, description: str) -> list[Path]:
+    """Write each episode as ``out/<safe episode id>`` with a progress bar."""
+    out.mkdir(parents=True, exist_ok=True)
+    return [write_episode_bag(out / bag_folder_name(episode.episode_id), episode)
+            for episode in tqdm(episodes, desc=description, unit="episode")]
+
+
+def write_grid(path: Path, episodes: list[SyntheticEpisode], per_episode: int = GRID_COLUMNS,
+               rows: int = 3) -> Path:
+    """A PNG of a few steps of the first episodes, detection boxes drawn (one row per episode)."""
+    tiles = []
+    for episode in episodes[:rows]:
+        picks = np.linspace(0, len(episode.steps) - 1, per_episode).round().astype(int)
+        row = []
+        for index in picks:
+            step = episode.steps[int(index)]
+            tile = draw_boxes(step.image, step.detections["detections"])
+            caption = f"{step.step}: {step.expert.words()}" + (" (recovery)" if step.recovery else "")
+            cv2.putText(tile, caption[:40], (3, tile.shape[0] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+            row.append(tile)
+        tiles.append(np.hstack(row))
+    if not tiles:
+        raise InvalidInput("no episodes to draw a grid from")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(np.vstack(tiles), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return path
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and any(out.iterdir()):
+        raise InvalidInput(f"output folder {out} is not empty; remove it or choose another --out")
+
+
+def run_synth(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    _check_out(out)
+    scene_objects = load_scene_objects(args.scene_objects)
+    episodes = spread_over_task_types(load_episodes(args.alfred_dir, args.split, args.navigate_target), args.limit)
+    if not episodes:
+        raise InvalidInput(f"no episodes in split {args.split!r} of {args.alfred_dir}")
+    rendered = [render_episode(e, args.seed, args.size, args.failure_rate, scene_objects)
+                for e in tqdm(episodes, desc="render", unit="episode")]
+    bags = write_bags(rendered, out, "write")
+    result = {"bags": len(bags), "out": str(out), "steps": sum(len(e.steps) for e in rendered),
+              "failures": sum(len(e.metadata["failures"]) for e in rendered),
+              "episodes_with_failures": sum(bool(e.metadata["failures"]) for e in rendered),
+              "task_types": len({e.metadata["task_type"] for e in rendered}),
+              "bytes": sum(f.stat().st_size for bag in bags for f in bag.iterdir())}
+    if args.grid:
+        result["grid"] = str(write_grid(Path(args.grid), rendered))
+    print(f"wrote {len(bags)} episode bags to {out}")
+    if args.json:
+        print_json_last(result)
+    return 0
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    _check_out(out)
+    detections = load_detections(args.detections) if args.detections else None
+    episodes = convert_episodes(args.alfred_dir, args.images_dir, args.split, detections, args.navigate_target,
+                                args.limit)
+    if not episodes:
+        raise InvalidInput(f"no episodes in split {args.split!r} of {args.alfred_dir}")
+    bags = write_bags(episodes, out, "convert")
+    print(f"wrote {len(bags)} episode bags to {out}")
+    if args.json:
+        print_json_last({"bags": len(bags), "out": str(out), "steps": sum(len(e.steps) for e in episodes)})
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    synth = subparsers.add_parser(
+        "synth", help="render synthetic episode bags for real ALFRED trajectories",
+        description="Render egocentric frames and detections for real ALFRED sub-goal sequences, with "
+                    "injected failures, as one rosbag2 MCAP bag folder per episode.")
+    add_alfred_args(synth)
+    synth.add_argument("--out", required=True, help="folder to write the bag folders into (new or empty)")
+    synth.add_argument("--limit", type=int, help="only N episodes, spread over the seven task types")
+    synth.add_argument("--failure-rate", type=float, default=0.0,
+                       help="probability that an episode gets injected failures (default 0)")
+    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--size", type=int, default=300, help="image width and height in pixels (default 300)")
+    synth.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
+    synth.add_argument("--grid", help="also write a PNG grid of a few rendered steps with their boxes")
+    synth.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    add_navigate_arg(synth)
+    synth.set_defaults(func=run_synth)
+
+    convert = subparsers.add_parser(
+        "convert", help="episode bags from ALFRED's real raw frames",
+        description="Write episode bags from ALFRED raw images (RAW/<split>/<task>/<trial>/raw_images/"
+                    "<image>.jpg|.png) for the frames where each sub-goal starts.")
+    add_alfred_args(convert)
+    convert.add_argument("--images-dir", required=True, help="folder holding <split>/<task>/<trial>/raw_images")
+    convert.add_argument("--out", required=True, help="folder to write the bag folders into (new or empty)")
+    convert.add_argument("--detections", help="JSON file of detections per frame (format: hapfi_ros.alfred.convert)")
+    convert.add_argument("--limit", type=int, help="only the first N episodes")
+    convert.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    add_navigate_arg(convert)
+    convert.set_defaults(func=run_convert)
