@@ -40,6 +40,8 @@ setup(
     entry_points={
         "console_scripts": [
             "hapfi = hapfi_ros.cli:main",
+            "planner = hapfi_ros.nodes.planner:main",
+            "alfred_player = hapfi_ros.nodes.alfred_player:main",
         ],
     },
 )

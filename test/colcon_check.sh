@@ -14,12 +14,12 @@ cd "$ws"
 PATH="$venv/bin:$PATH" colcon --log-base "$ws/log" build --base-paths src --event-handlers console_cohesion- \
     > "$ws/colcon.out" 2>&1 || { cat "$ws/colcon.out"; echo "colcon build failed"; exit 1; }
 status=0
-for path in lib/hapfi_ros/hapfi \
+for path in lib/hapfi_ros/hapfi lib/hapfi_ros/planner lib/hapfi_ros/alfred_player \
             share/ament_index/resource_index/packages/hapfi_ros share/hapfi_ros/package.xml \
             share/hapfi_ros/config; do
     if [ -e "install/hapfi_ros/$path" ]; then echo "ok      install/hapfi_ros/$path"; else echo "MISSING install/hapfi_ros/$path"; status=1; fi
 done
 [ "$status" = 0 ] || exit 1
 # shellcheck disable=SC1091
-PATH="$venv/bin:$PATH" bash -c "source install/setup.bash && install/hapfi_ros/lib/hapfi_ros/hapfi --help > /dev/null"
+PATH="$venv/bin:$PATH" bash -c "source install/setup.bash && install/hapfi_ros/lib/hapfi_ros/hapfi --help > /dev/null && install/hapfi_ros/lib/hapfi_ros/alfred_player --help > /dev/null"
 echo "colcon check passed"

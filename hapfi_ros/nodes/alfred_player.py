@@ -1,0 +1,235 @@
+# Copyright 2025 hapfi_ros developers. MIT License.
+"""The ``alfred_player`` node: plays ALFRED episode bags as if it were the robot, records the plans.
+
+For each episode it publishes ``alfred/episode`` and the instruction, then for each step the frame
+(``camera/image_raw``) and its ``detections`` with the bag's stamps, waits for the planner's
+``hapfi/subgoal`` for that step (re-publishing the same frame every 0.5 s), and reports the expert's
+sub-goal on ``hapfi/executed`` (teacher forcing). With ``--record OUT`` it writes a plan bag
+(:mod:`hapfi_ros.recording`), closed cleanly at the end, on Ctrl-C and on SIGTERM. At the end it
+prints the score table.
+
+    ros2 run hapfi_ros alfred_player --episode bags/ --record /tmp/plans
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from hapfi_ros.recording import EPISODE_TOPIC, EXPERT_TOPIC, SUBGOAL_TOPIC, PlanPairer
+from hapfi_ros.ros_io import ns_to_stamp
+from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.training.metrics import format_table
+
+NODE_NAME = "alfred_player"
+REPUBLISH_PERIOD_S = 0.5
+SPIN_PERIOD_S = 0.02
+
+
+class PlayerError(Exception):
+    """The replay cannot go on (no planner, no answer in time); the message says what to do."""
+
+
+class Terminated(Exception):
+    """SIGTERM arrived."""
+
+
+def resolve_episode_bags(spec: str) -> list[Path]:
+    """An episode bag folder, a folder of bags (all, in order), or a name under the installed bags/."""
+    from hapfi_ros.alfred.bags import find_episode_bags
+    from hapfi_ros.paths import find_shipped_path
+
+    path = Path(spec)
+    if not path.exists():
+        path = find_shipped_path("bags", spec)
+    bags = find_episode_bags(path)
+    if not bags:
+        raise InvalidInput(f"no episode bags (folders with metadata.yaml) in {path}")
+    return bags
+
+
+class AlfredPlayer(Node):
+    """Publishes what a robot would and listens for the planner's answers."""
+
+    def __init__(self, record: Path | None) -> None:
+        super().__init__(NODE_NAME)
+        reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        # A reliable publisher serves both best-effort and reliable camera subscriptions.
+        camera = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self.episode_pub = self.create_publisher(String, EPISODE_TOPIC, latched)
+        self.instruction_pub = self.create_publisher(String, "instruction", latched)
+        self.image_pub = self.create_publisher(Image, "camera/image_raw", camera)
+        self.detections_pub = self.create_publisher(String, "detections", reliable)
+        self.executed_pub = self.create_publisher(String, "hapfi/executed", reliable)
+        self.create_subscription(String, SUBGOAL_TOPIC, self.on_subgoal, reliable)
+        self.answers: list[str] = []
+        self.pairer = PlanPairer()
+        self.writer = None
+        if record is not None:
+            from hapfi_ros.alfred.bags import BagWriter
+
+            self.writer = BagWriter(record)
+
+    def on_subgoal(self, msg: String) -> None:
+        self.answers.append(msg.data)
+
+    def record(self, topic: str, text: str) -> None:
+        self.pairer.add(topic, text)
+        if self.writer is not None:
+            self.writer.write_string(topic, text, time.time_ns())
+
+    def close_recording(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+    def spin_for(self, executor: SingleThreadedExecutor, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=min(SPIN_PERIOD_S, max(0.0, end - time.monotonic())))
+
+    def wait_for_planner(self, executor: SingleThreadedExecutor, timeout_s: float) -> None:
+        """Wait until a planner subscribes to the instruction and publishes sub-goals."""
+        end = time.monotonic() + timeout_s
+        while not (self.instruction_pub.get_subscription_count() and self.count_publishers(
+                self.resolve_topic_name(SUBGOAL_TOPIC))):
+            if time.monotonic() > end:
+                raise PlayerError(
+                    f"no planner on {self.resolve_topic_name('instruction')} / "
+                    f"{self.resolve_topic_name(SUBGOAL_TOPIC)} after {timeout_s:g} s: start it with "
+                    "`ros2 run hapfi_ros planner` on the same ROS_DOMAIN_ID (and the same topic remaps)")
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+
+    def publish_frame(self, stamp_ns: int, rgb: np.ndarray, detections: dict[str, Any]) -> None:
+        stamp = ns_to_stamp(stamp_ns)
+        image = Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", step=rgb.shape[1] * 3,
+                      data=np.ascontiguousarray(rgb, dtype=np.uint8).tobytes())
+        image.header.stamp.sec, image.header.stamp.nanosec = stamp["sec"], stamp["nanosec"]
+        image.header.frame_id = detections.get("frame_id", "camera")
+        self.image_pub.publish(image)
+        self.detections_pub.publish(String(data=json.dumps({**detections, "stamp": stamp})))
+
+    def wait_for_answer(self, executor: SingleThreadedExecutor, episode_id: str, step: int, publish,
+                        timeout_s: float) -> str:
+        """Publish the frame (again every 0.5 s) until the planner answers this step; its JSON text."""
+        end = time.monotonic() + timeout_s
+        next_publish = 0.0
+        while True:
+            for text in self.answers:
+                try:
+                    data = json.loads(text)
+                except json.JSONDecodeError:
+                    continue
+                answered = isinstance(data, dict) and data.get("step") == step
+                if answered and data.get("episode", episode_id) == episode_id:
+                    self.answers.clear()
+                    return text
+            self.answers.clear()
+            now = time.monotonic()
+            if now > end:
+                raise PlayerError(f"no answer from the planner for {episode_id} step {step} within {timeout_s:g} s "
+                                  "(is it still running? see its log)")
+            if now >= next_publish:
+                publish()
+                next_publish = now + REPUBLISH_PERIOD_S
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+
+    def play(self, executor: SingleThreadedExecutor, bag: Path, timeout_s: float) -> None:
+        from hapfi_ros.alfred.bags import read_episode_bag
+        from hapfi_ros.alfred.synth import executed_reports, expert_message
+
+        episode = read_episode_bag(bag)
+        reports = executed_reports(episode)
+        episode_id = episode.metadata["episode"]
+        metadata_text = json.dumps(episode.metadata)
+        self.record(EPISODE_TOPIC, metadata_text)
+        self.wait_for_planner(executor, timeout_s)
+        self.answers.clear()
+        self.episode_pub.publish(String(data=metadata_text))
+        self.instruction_pub.publish(String(data=episode.instruction))
+        self.get_logger().info(f"{episode_id}: {len(episode.steps)} steps: {episode.instruction!r:.100}")
+        steps = episode.steps
+        for index, step in enumerate(steps):
+            def publish(step=step) -> None:
+                self.publish_frame(step.stamp_ns, step.image, step.detections)
+
+            answer = self.wait_for_answer(executor, episode_id, step.step, publish, timeout_s)
+            self.record(SUBGOAL_TOPIC, answer)
+            self.record(EXPERT_TOPIC, json.dumps(expert_message(episode, step)))
+            if index < len(reports):
+                # Teacher forcing: report the expert's sub-goal as done, as the episode bag does.
+                self.executed_pub.publish(String(data=json.dumps(reports[index][1])))
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
+def main(args: list[str] | None = None) -> int:
+    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
+    parser = argparse.ArgumentParser(prog=NODE_NAME, description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episode", required=True,
+                        help="an episode bag, a folder of bags (all, in order) or a bag name under bags/")
+    parser.add_argument("--timeout", type=float, default=10.0,
+                        help="seconds to wait for the planner and for each answer (default 10)")
+    parser.add_argument("--record", type=Path, help="write the plans to this new plan bag folder")
+    options = parser.parse_args(argv)
+    try:
+        bags = resolve_episode_bags(options.episode)
+        if options.record is not None and options.record.exists():
+            raise InvalidInput(f"{options.record} exists; --record needs a new folder")
+    except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
+        print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
+        return 2
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    node = None
+    status = 0
+    try:
+        node = AlfredPlayer(options.record)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        for bag in bags:
+            node.play(executor, bag, options.timeout)
+    except (PlayerError, InvalidInput, FileNotFoundError) as error:
+        print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print(f"{NODE_NAME}: interrupted", file=sys.stderr)
+        status = 130
+    except Terminated:
+        print(f"{NODE_NAME}: terminated", file=sys.stderr)
+        status = 143
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # let the recording close
+        if node is not None:
+            node.close_recording()
+            records = node.pairer.records()
+            if records:
+                print(format_table([("hapfi_planner", node.pairer.scorer().summary("replay"))]))
+            if options.record is not None:
+                print(f"recorded {len(records)} steps to {options.record}")
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
