@@ -12,6 +12,7 @@ from hapfi_ros.subgoal import InvalidInput
 #: Modules that each add one or more sub-commands through ``register(subparsers)``.
 COMMAND_MODULES: tuple[str, ...] = (
     "hapfi_ros.commands.data",
+    "hapfi_ros.commands.score",
     "hapfi_ros.commands.synth",
 )
 
