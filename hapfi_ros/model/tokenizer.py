@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterable, Sequence
 
 import torch
-from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers
 
 from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.vocab import ACTIONS, EMPTY, OBJECTS, RECEPTACLES
@@ -15,18 +16,30 @@ SPECIAL_TOKENS: tuple[str, ...] = (PAD, UNK, CLS, SEP)  # ids 0, 1, 2, 3
 KEEP_CHOICES: tuple[str, ...] = ("start", "end")
 
 
-def train_tokenizer(texts: Iterable[str], vocab_size: int = 4000) -> Tokenizer:
+def train_tokenizer(texts: Iterable[str], vocab_size: int = 4000, min_count: int = 2) -> Tokenizer:
     """A lower-casing WordPiece tokenizer trained on ``texts``; [PAD] = 0, [UNK], [CLS], [SEP].
 
+    The vocabulary is the words seen at least ``min_count`` times (most frequent first, up to
+    ``vocab_size``) plus every character seen, alone and as a ``##`` continuation, so rare and
+    misspelt words fall back to pieces. Counting words, rather than the library's merge trainer,
+    whose ties are broken in hash order, makes the same texts give the same tokenizer every run.
     Every action, object and receptacle name is one whole-word token (``PutObject`` -> ``putobject``,
     ``Apple`` -> ``apple``), so the sub-goal history and the instruction share the names' tokens.
     """
-    tokenizer = Tokenizer(models.WordPiece(unk_token=UNK))
-    tokenizer.normalizer = normalizers.BertNormalizer(lowercase=True)
-    tokenizer.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
+    normalizer = normalizers.BertNormalizer(lowercase=True)
+    pre_tokenizer = pre_tokenizers.BertPreTokenizer()
+    counts: Counter[str] = Counter()
+    for text in texts:
+        counts.update(word for word, _ in pre_tokenizer.pre_tokenize_str(normalizer.normalize_str(text)))
+    characters = sorted({character for word in counts for character in word})
+    room = max(0, vocab_size - len(SPECIAL_TOKENS) - 2 * len(characters))
+    words = [word for word, count in sorted(counts.items(), key=lambda item: (-item[1], item[0]))
+             if count >= min_count and len(word) > 1][:room]
+    tokens = [*SPECIAL_TOKENS, *characters, *(f"##{c}" for c in characters), *sorted(words)]
+    tokenizer = Tokenizer(models.WordPiece(vocab={token: i for i, token in enumerate(tokens)}, unk_token=UNK))
+    tokenizer.normalizer = normalizer
+    tokenizer.pre_tokenizer = pre_tokenizer
     tokenizer.decoder = decoders.WordPiece()
-    trainer = trainers.WordPieceTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS))
-    tokenizer.train_from_iterator(texts, trainer=trainer)
     names = sorted({name.lower() for name in ACTIONS + OBJECTS + RECEPTACLES if name != EMPTY})
     tokenizer.add_tokens([AddedToken(name, single_word=True, normalized=True) for name in names])
     return tokenizer

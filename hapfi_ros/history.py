@@ -1,0 +1,176 @@
+"""Streaming HAPFI inference, E.T.-style ``reset()`` / ``step()``, with cached per-frame embeddings.
+
+Each frame used for a step is encoded once, when it is the current frame O_n, and its embedding is
+kept: it is part of O_<n for the next l steps. A step therefore costs one frame's encoding whatever
+l is (E.T. re-encodes its whole history every step). The instruction is encoded once per episode.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tokenizers import Tokenizer
+from torch import Tensor
+
+from hapfi_ros.model.hapfi import HAPFI, HEADS
+from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.tokenizer import encode_texts
+from hapfi_ros.subgoal import InvalidInput, SubGoal, history_string
+from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
+
+_NAMES: dict[str, tuple[str, ...]] = {"action": ACTIONS, "object": OBJECTS, "receptacle": RECEPTACLES}
+
+
+@dataclass
+class Prediction:
+    """The predicted sub-goal (argmax of each head), the softmax probability of each argmax, the logits."""
+
+    subgoal: SubGoal
+    scores: dict[str, float]
+    logits: dict[str, Tensor] = field(default_factory=dict, repr=False)  # (n_classes,) per head
+
+    @classmethod
+    def from_logits(cls, logits: Mapping[str, Tensor], row: int = 0) -> Prediction:
+        """The prediction for batch row ``row`` of the model's logits."""
+        chosen, scores = {}, {}
+        for name in HEADS:
+            probabilities = torch.softmax(logits[name][row].float(), dim=-1)
+            index = int(probabilities.argmax())
+            chosen[name], scores[name] = _NAMES[name][index], float(probabilities[index])
+        return cls(SubGoal(chosen["action"], chosen["object"], chosen["receptacle"]), scores,
+                   {name: logits[name][row].detach().cpu() for name in HEADS})
+
+
+class HistoryBuffer:
+    """The last l frame embeddings with their running sum, and the sub-goal history S_<n."""
+
+    def __init__(self, history_length: int):
+        if history_length < 1:
+            raise InvalidInput(f"history_length must be at least 1, got {history_length}")
+        self.history_length = history_length
+        self._frames: deque[Tensor] = deque()
+        self._sum: Tensor | None = None  # float64, as HAPFI.history_means sums
+        self._subgoals: list[SubGoal] = []
+
+    def clear(self) -> None:
+        self._frames.clear()
+        self._sum = None
+        self._subgoals.clear()
+
+    def add_frame(self, embedding: Tensor) -> None:
+        """Keep one frame's embedding (P, D); the oldest leaves once l are kept."""
+        embedding = embedding.to(torch.float64)
+        self._sum = embedding.clone() if self._sum is None else self._sum + embedding
+        self._frames.append(embedding)
+        if len(self._frames) > self.history_length:
+            self._sum -= self._frames.popleft()
+
+    def frame_mean(self) -> tuple[Tensor | None, int]:
+        """(mean of the kept embeddings (P, D) float64 or None when empty, how many are kept)."""
+        if not self._frames:
+            return None, 0
+        return self._sum / len(self._frames), len(self._frames)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def add_subgoal(self, subgoal: SubGoal) -> None:
+        self._subgoals.append(subgoal)
+
+    @property
+    def subgoals(self) -> tuple[SubGoal, ...]:
+        return tuple(self._subgoals)
+
+
+class StreamingPlanner:
+    """One episode at a time: ``reset(instruction)``, then ``step(frame)`` / ``executed(subgoal)`` in turn."""
+
+    def __init__(self, model: HAPFI, tokenizer: Tokenizer, history_length: int | None = None,
+                 device: str = "cpu", score_threshold: float = 0.0):
+        self.model = model.to(device).eval()
+        self.tokenizer = tokenizer
+        self.device = torch.device(device)
+        self.score_threshold = score_threshold
+        self.buffer = HistoryBuffer(history_length if history_length is not None else model.config.history_length)
+        self._instruction: tuple[Tensor, Tensor] | None = None  # E^I (1, T, Dt), mask (1, T)
+        self._steps = 0
+
+    @property
+    def history_length(self) -> int:
+        return self.buffer.history_length
+
+    @property
+    def steps(self) -> int:
+        """Steps answered since the last reset."""
+        return self._steps
+
+    def reset(self, instruction: str) -> None:
+        """New episode: history emptied, the instruction encoded once and cached."""
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise InvalidInput("the instruction is empty; publish the task's high-level instruction text")
+        ids, mask = encode_texts(self.tokenizer, [instruction], self.model.config.max_instruction_tokens)
+        ids, mask = ids.to(self.device), mask.to(self.device)
+        with torch.inference_mode():
+            self._instruction = (self.model.encode_instruction(ids, mask), mask)
+        self.buffer.clear()
+        self._steps = 0
+
+    def executed(self, subgoal: SubGoal) -> None:
+        """The executor reports sub-goal n-1 done: it joins S_<n."""
+        self.buffer.add_subgoal(subgoal)
+
+    def _frame_inputs(self, rgb: np.ndarray | None, detections: Sequence[Mapping] | None,
+                      width: int | None, height: int | None) -> tuple[Tensor | None, Tensor | None]:
+        """The row's inputs for one frame: rgb (1, 3, S, S), boxes (1, S, S).
+
+        Detections are in pixels of a width x height image, the camera image's size unless given.
+        """
+        config = self.model.config
+        rgb_input = boxes = None
+        if config.uses_rgb:
+            if rgb is None:
+                raise InvalidInput(f"row {config.row!r} needs the camera image at every step")
+            rgb_input = image_tensor(rgb, config.image_size)[None].to(self.device)
+        if config.uses_boxes:
+            if detections is None:
+                raise InvalidInput(f"row {config.row!r} needs the detections at every step")
+            if width is None or height is None:  # every row with boxes also has the image
+                height, width = rgb.shape[:2]
+            boxes = box_mask(detections, width, height, config.image_size, self.score_threshold)
+            boxes = boxes[None].to(self.device)
+        return rgb_input, boxes
+
+    def step(self, rgb: np.ndarray | None = None, detections: Sequence[Mapping] | None = None,
+             width: int | None = None, height: int | None = None) -> Prediction:
+        """Predict sub-goal n from the current frame (O_n, B_n), the cached past and S_<n.
+
+        Only the current frame is encoded (only what the row uses); afterwards its embedding joins
+        the history buffer as part of O_<n+1.
+        """
+        if self._instruction is None:
+            raise InvalidInput("no instruction yet: call reset(instruction) before step()")
+        config = self.model.config
+        instruction, instruction_mask = self._instruction
+        current = subgoal_ids = subgoal_mask = history = history_count = None
+        with torch.inference_mode():
+            if config.uses_vision:
+                current = self.model.encode_frames(*self._frame_inputs(rgb, detections, width, height))
+            if config.uses_subgoals:
+                subgoal_ids, subgoal_mask = encode_texts(self.tokenizer, [history_string(self.buffer.subgoals)],
+                                                         config.max_subgoal_tokens, keep="end")
+                subgoal_ids, subgoal_mask = subgoal_ids.to(self.device), subgoal_mask.to(self.device)
+            if config.uses_visual_history:
+                mean, count = self.buffer.frame_mean()
+                history = (torch.zeros_like(current) if mean is None else mean[None].to(current.dtype))
+                history_count = torch.tensor([count], device=self.device)
+            logits, _ = self.model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
+                                   history_count, instruction_embedding=instruction)
+        prediction = Prediction.from_logits(logits)
+        if config.uses_visual_history:
+            self.buffer.add_frame(current[0])
+        self._steps += 1
+        return prediction

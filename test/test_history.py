@@ -1,0 +1,187 @@
+"""Streaming inference: the history buffer and StreamingPlanner against the batched forward."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hapfi_ros.history import HistoryBuffer, Prediction, StreamingPlanner
+from hapfi_ros.model.config import ROWS, preset_config
+from hapfi_ros.model.hapfi import HAPFI, HEADS
+from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.tokenizer import encode_texts
+from hapfi_ros.subgoal import InvalidInput, SubGoal, history_string
+from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
+
+from .test_model import TEXTS, tiny_model, tiny_tokenizer
+
+torch.set_num_threads(1)
+
+EPISODE = [SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Apple"), SubGoal("Navigate", "Fridge"),
+           SubGoal("OpenObject", "Fridge"), SubGoal("PutObject", "Apple", "Fridge"), SubGoal("Stop")]
+
+
+def episode_frames(count: int, seed: int = 0):
+    """Camera images (H, W, 3) uint8 and DESIGN §3 detections for ``count`` steps."""
+    rng = np.random.default_rng(seed)
+    images = [rng.integers(0, 256, (60, 80, 3), dtype=np.uint8) for _ in range(count)]
+    detections = [[{"label": str(rng.choice(["Apple", "Fridge", "CounterTop", "Mug"])),
+                    "score": float(rng.uniform(0.3, 1.0)),
+                    "bbox": [float(x) for x in sorted(rng.uniform(0, 80, 2))] + [0.0, 0.0]}
+                   for _ in range(3)] for _ in range(count)]
+    for frame in detections:      # y range for each box
+        for detection in frame:
+            y0, y1 = sorted(rng.uniform(0, 60, 2))
+            detection["bbox"] = [detection["bbox"][0], y0, detection["bbox"][1], y1]
+    return images, detections
+
+
+def batched_logits(model: HAPFI, tokenizer, instruction: str, images, detections, history_length: int,
+                   score_threshold: float = 0.0) -> dict[str, torch.Tensor]:
+    """Teacher-forced logits for every step of one episode with one forward (as training does)."""
+    config = model.config
+    steps = len(images)
+    ids, mask = encode_texts(tokenizer, [instruction] * steps, config.max_instruction_tokens)
+    histories = [history_string(EPISODE[:step]) for step in range(steps)]
+    subgoal_ids, subgoal_mask = encode_texts(tokenizer, histories, config.max_subgoal_tokens, keep="end")
+    current = history = counts = None
+    with torch.no_grad():
+        if config.uses_vision:
+            rgb = torch.stack([image_tensor(image, config.image_size) for image in images])
+            boxes = torch.stack([box_mask(frame, 80, 60, config.image_size, score_threshold)
+                                 for frame in detections])
+            current = model.encode_frames(rgb, boxes)
+            history, counts = HAPFI.history_means(current, history_length)
+        logits, _ = model(ids, mask, subgoal_ids, subgoal_mask, current, history, counts)
+    return logits
+
+
+@pytest.mark.parametrize("row", ROWS)
+def test_streaming_steps_match_the_batched_forward(row):
+    tokenizer = tiny_tokenizer()
+    model = tiny_model(row, tokenizer)
+    images, detections = episode_frames(len(EPISODE))
+    expected = batched_logits(model, tokenizer, TEXTS[2], images, detections, history_length=2,
+                              score_threshold=0.5)
+    planner = StreamingPlanner(model, tokenizer, history_length=2, score_threshold=0.5)
+    planner.reset(TEXTS[2])
+    for step, (image, frame) in enumerate(zip(images, detections, strict=True)):
+        prediction = planner.step(image, frame)
+        for name in HEADS:
+            assert torch.allclose(prediction.logits[name], expected[name][step], atol=1e-5), (step, name)
+        assert prediction.subgoal == Prediction.from_logits(expected, step).subgoal
+        planner.executed(EPISODE[step])
+    assert planner.steps == len(EPISODE)
+    assert len(planner.buffer) == (2 if model.config.uses_visual_history else 0)
+
+
+def test_streaming_encodes_one_frame_per_step():
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer)
+    encoded: list[int] = []
+    model.rgb.register_forward_hook(lambda module, args, output: encoded.append(args[0].shape[0]))
+    planner = StreamingPlanner(model, tokenizer, history_length=4)
+    planner.reset(TEXTS[0])
+    for image, frame in zip(*episode_frames(6), strict=True):
+        planner.step(image, frame)
+    assert encoded == [1] * 6
+
+
+def test_reset_starts_a_fresh_episode():
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer)
+    images, detections = episode_frames(3)
+    planner = StreamingPlanner(model, tokenizer)
+    planner.reset(TEXTS[1])
+    first = planner.step(images[0], detections[0])
+    planner.executed(EPISODE[0])
+    second = planner.step(images[1], detections[1])
+    assert not torch.allclose(first.logits["object"], second.logits["object"])
+    planner.reset(TEXTS[1])
+    assert planner.steps == 0 and len(planner.buffer) == 0 and planner.buffer.subgoals == ()
+    again = planner.step(images[0], detections[0])
+    assert all(torch.allclose(first.logits[name], again.logits[name], atol=1e-6) for name in HEADS)
+
+
+def test_prediction_is_the_argmax_with_its_probability():
+    logits = {"action": torch.tensor([[0.0, 3.0] + [0.0] * 7]),
+              "object": torch.zeros(1, len(OBJECTS)).index_fill_(1, torch.tensor([2]), 5.0),
+              "receptacle": torch.zeros(1, len(RECEPTACLES)).index_fill_(1, torch.tensor([16]), 1.0)}
+    prediction = Prediction.from_logits(logits)
+    assert prediction.subgoal == SubGoal(ACTIONS[1], OBJECTS[2], RECEPTACLES[16])
+    assert prediction.scores["action"] == pytest.approx(float(torch.softmax(logits["action"][0], 0)[1]))
+    assert set(prediction.scores) == set(HEADS) and all(0 < p <= 1 for p in prediction.scores.values())
+
+
+def test_history_buffer_keeps_the_last_l_frames():
+    buffer = HistoryBuffer(history_length=3)
+    assert buffer.frame_mean() == (None, 0)
+    frames = [torch.full((2, 2), float(value)) for value in (1, 2, 3, 10, 20)]
+    for count, frame in enumerate(frames, start=1):
+        buffer.add_frame(frame)
+        mean, kept = buffer.frame_mean()
+        assert kept == min(count, 3) and len(buffer) == kept
+        assert torch.allclose(mean, torch.stack(frames[max(0, count - 3):count]).mean(0).double())
+    buffer.add_subgoal(EPISODE[0])
+    assert buffer.subgoals == (EPISODE[0],)
+    buffer.clear()
+    assert buffer.frame_mean() == (None, 0) and buffer.subgoals == ()
+    with pytest.raises(InvalidInput):
+        HistoryBuffer(0)
+
+
+def test_history_length_is_a_runtime_choice():
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("rgb-history", tokenizer, history_length=3)
+    assert StreamingPlanner(model, tokenizer).history_length == 3
+    images, detections = episode_frames(5)
+    results = {}
+    for length in (1, 4):
+        planner = StreamingPlanner(model, tokenizer, history_length=length)
+        planner.reset(TEXTS[3])
+        for step, image in enumerate(images):
+            prediction = planner.step(image)
+            planner.executed(EPISODE[step])
+        results[length] = prediction.logits["object"]
+        expected = batched_logits(model, tokenizer, TEXTS[3], images, detections, history_length=length)
+        assert torch.allclose(results[length], expected["object"][-1], atol=1e-5)
+    assert not torch.allclose(results[1], results[4])
+
+
+def test_planner_errors_are_clear():
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer)
+    planner = StreamingPlanner(model, tokenizer)
+    image, detections = episode_frames(1)
+    with pytest.raises(InvalidInput, match="reset"):
+        planner.step(image[0], detections[0])
+    with pytest.raises(InvalidInput, match="instruction is empty"):
+        planner.reset("  ")
+    planner.reset(TEXTS[0])
+    with pytest.raises(InvalidInput, match="camera image"):
+        planner.step(None, detections[0])
+    with pytest.raises(InvalidInput, match="detections"):
+        planner.step(image[0])
+    # detections in another resolution than the image: width and height say which
+    small = [{"label": "Apple", "score": 1.0, "bbox": [0, 0, 40, 30]}]
+    scaled = planner._frame_inputs(image[0], small, 40, 30)[1]
+    assert bool((scaled == scaled[0, 0, 0]).all()) and int(scaled[0, 0, 0]) > 0
+    # lang row: no frames needed at all
+    lang = StreamingPlanner(tiny_model("lang", tokenizer), tokenizer)
+    lang.reset(TEXTS[0])
+    assert isinstance(lang.step().subgoal, SubGoal)
+
+
+def test_paper_preset_builds_and_runs_a_step():
+    tokenizer = tiny_tokenizer()
+    torch.manual_seed(0)
+    model = HAPFI(preset_config("paper", "full", text_vocab_size=tokenizer.get_vocab_size()))
+    assert model.config.num_patches == 196 and model.rgb.vit.config.hidden_size == 768
+    planner = StreamingPlanner(model, tokenizer)
+    planner.reset(TEXTS[0])
+    image, detections = episode_frames(1)
+    prediction = planner.step(image[0], detections[0])
+    assert {name: tuple(t.shape) for name, t in prediction.logits.items()} == {
+        "action": (9,), "object": (len(OBJECTS),), "receptacle": (38,)}
+    assert len(planner.buffer) == 1
