@@ -192,8 +192,8 @@ def _exact_by_episode(records: Iterable[StepRecord]) -> dict[str, bool]:
     return exact
 
 
-def format_table(rows: Sequence[tuple[str, dict]]) -> str:
-    """A text table, one row per ``(name, summary)``: Actions, Objects, Receptacles, Total, plan exact.
+def format_table(rows: Sequence[tuple[str, dict]], title: str = "Planner") -> str:
+    """A text table, one row per ``(name, summary)``: Actions, Objects, Receptacles, Total, Plan exact.
 
     A ``Recovery Total`` column is added when any summary has recovery steps.
     """
@@ -201,8 +201,8 @@ def format_table(rows: Sequence[tuple[str, dict]]) -> str:
                ("Total", "total"), ("Plan exact", "plan_exact")]
     if any("recovery_total" in summary for _, summary in rows):
         columns.append(("Recovery Total", "recovery_total"))
-    name_width = max([len("Planner")] + [len(name) for name, _ in rows])
-    header = " | ".join([f"{'Planner':<{name_width}}", *(f"{title:>{max(len(title), 6)}}" for title, _ in columns)])
+    name_width = max([len(title)] + [len(name) for name, _ in rows])
+    header = " | ".join([f"{title:<{name_width}}", *(f"{title:>{max(len(title), 6)}}" for title, _ in columns)])
     lines = [header, "-" * len(header)]
     for name, summary in rows:
         cells = []

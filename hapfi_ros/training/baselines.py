@@ -1,0 +1,192 @@
+"""Template planners: FILM's seven sub-goal templates, fed predicted or ground-truth task arguments.
+
+``film`` predicts the task type and arguments from the instruction alone (the shipped
+instruction classifier, trained on ALFRED train by ``hapfi train-baseline``); ``oracle-template``
+feeds the templates ALFRED's own ``pddl_params``, the ceiling of any template planner.
+
+The templates are FILM's as FILM wrote them (``Obj`` = object target, ``+Sliced`` after a sliced
+task's prefix ``Pickup Knife, Slice Obj, Put SinkBasin``; the slice itself names the whole object,
+as FILM and ALFRED do). Where the data disagrees (DeskLamp as often as FloorLamp, ButterKnife
+about as often as Knife, no navigation before the re-pickup in heat/cool/clean, the knife put
+down elsewhere than the sink) the templates are kept, and those steps count as errors.
+
+FILM has no Navigate steps: ``Navigate <target>`` is inserted before each interaction whose
+target (a Put's receptacle, else its object) is not where the last navigation went. That is
+the ``object`` navigation convention; under ``location`` a template planner cannot know where
+things lie, so its Navigate steps mostly miss. A template planner ignores the history: its
+prediction for step n is the n-th sub-goal of its plan, Stop past the end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, OBJECT_INDEX, TASK_TYPES
+
+#: FILM's names for the receptacle part of sinks and bathtubs.
+BASIN = {"Sink": "SinkBasin", "Bathtub": "BathtubBasin"}
+#: Receptacles that FILM opens before a Put and closes after it.
+OPEN_TO_PUT = ("Fridge", "Cabinet", "Microwave", "Drawer", "Safe")
+PLANNERS = ("film", "oracle-template")
+SHIPPED_CLASSIFIER = "film-classifier"
+
+
+@dataclass(frozen=True)
+class TaskArguments:
+    """What a template needs: the task type and its arguments (``empty`` where none)."""
+
+    task_type: str
+    object_target: str
+    parent_target: str = EMPTY
+    mrecep_target: str = EMPTY
+    sliced: bool = False
+
+    def __post_init__(self) -> None:
+        if self.task_type not in TASK_TYPES:
+            raise InvalidInput(f"unknown task type {self.task_type!r}; expected one of {TASK_TYPES}")
+
+    @classmethod
+    def from_pddl_params(cls, task_type: str, params: dict[str, Any]) -> TaskArguments:
+        """ALFRED's ground truth (``traj_data.json`` ``pddl_params``) as template arguments."""
+
+        def name(key: str) -> str:
+            value = str(params.get(key) or "")
+            return CANONICAL_NAME.get(value.lower(), value) if value else EMPTY
+
+        return cls(task_type, name("object_target"), name("parent_target"), name("mrecep_target"),
+                   bool(params.get("object_sliced", False)))
+
+
+def add_target(receptacle: str, held: str) -> list[SubGoal]:
+    """FILM's ``add_target``: Open, Put, Close for an openable receptacle, else just Put."""
+    receptacle = BASIN.get(receptacle, receptacle)
+    put = SubGoal("PutObject", held, receptacle)
+    if receptacle in OPEN_TO_PUT:
+        return [SubGoal("OpenObject", receptacle), put, SubGoal("CloseObject", receptacle)]
+    return [put]
+
+
+def film_interactions(arguments: TaskArguments) -> list[SubGoal]:
+    """The interaction sub-goals of FILM's template for ``arguments`` (no Navigate, no Stop)."""
+    target = arguments.object_target
+    steps: list[SubGoal] = []
+    if arguments.sliced:
+        steps += [SubGoal("PickupObject", "Knife"), SubGoal("SliceObject", target),
+                  SubGoal("PutObject", "Knife", "SinkBasin")]
+        target = f"{target}Sliced"
+    pickup = SubGoal("PickupObject", target)
+    task = arguments.task_type
+    if task == "pick_and_place_simple":
+        steps += [pickup, *add_target(arguments.parent_target, target)]
+    elif task == "pick_two_obj_and_place":
+        steps += [pickup, *add_target(arguments.parent_target, target)] * 2
+    elif task == "pick_and_place_with_movable_recep":
+        mrecep = arguments.mrecep_target
+        steps += [pickup, *add_target(mrecep, target), SubGoal("PickupObject", mrecep),
+                  *add_target(arguments.parent_target, mrecep)]
+    elif task == "pick_clean_then_place_in_recep":
+        steps += [pickup, SubGoal("PutObject", target, "SinkBasin"), SubGoal("ToggleObjectOn", "Faucet"),
+                  SubGoal("ToggleObjectOff", "Faucet"), pickup, *add_target(arguments.parent_target, target)]
+    elif task == "pick_heat_then_place_in_recep":
+        steps += [pickup, SubGoal("OpenObject", "Microwave"), SubGoal("PutObject", target, "Microwave"),
+                  SubGoal("CloseObject", "Microwave"), SubGoal("ToggleObjectOn", "Microwave"),
+                  SubGoal("ToggleObjectOff", "Microwave"), SubGoal("OpenObject", "Microwave"), pickup,
+                  SubGoal("CloseObject", "Microwave"), *add_target(arguments.parent_target, target)]
+    elif task == "pick_cool_then_place_in_recep":
+        steps += [pickup, SubGoal("OpenObject", "Fridge"), SubGoal("PutObject", target, "Fridge"),
+                  SubGoal("CloseObject", "Fridge"), SubGoal("OpenObject", "Fridge"), pickup,
+                  SubGoal("CloseObject", "Fridge"), *add_target(arguments.parent_target, target)]
+    else:  # look_at_obj_in_light
+        steps += [pickup, SubGoal("ToggleObjectOn", "FloorLamp")]
+    return steps
+
+
+def interaction_target(subgoal: SubGoal) -> str:
+    """Where an interaction happens: a Put's receptacle, else its object."""
+    return subgoal.receptacle if subgoal.action == "PutObject" else subgoal.object
+
+
+def insert_navigation(interactions: list[SubGoal]) -> list[SubGoal]:
+    """Put ``Navigate <target>`` before each interaction whose target is not the last destination."""
+    plan: list[SubGoal] = []
+    destination = None
+    for subgoal in interactions:
+        target = interaction_target(subgoal)
+        if target != destination:
+            plan.append(SubGoal("Navigate", target))
+            destination = target
+        plan.append(subgoal)
+    return plan
+
+
+def template_plan(arguments: TaskArguments) -> list[SubGoal]:
+    """The whole plan of a template planner: navigation inserted, ending with Stop."""
+    return [*insert_navigation(film_interactions(arguments)), SubGoal("Stop")]
+
+
+def align_by_index(plan: list[SubGoal], steps: int) -> list[SubGoal]:
+    """One prediction per step: the n-th sub-goal of the plan, Stop past its end."""
+    return [plan[index] if index < len(plan) else SubGoal("Stop") for index in range(steps)]
+
+
+class OracleTemplatePlanner:
+    """FILM's templates fed ALFRED's ground-truth task type and arguments."""
+
+    name = "oracle-template"
+
+    def arguments(self, episode: Episode) -> TaskArguments:
+        return TaskArguments.from_pddl_params(episode.task_type, episode.pddl_params)
+
+    def predict_episode(self, episode: Episode) -> list[SubGoal]:
+        return align_by_index(template_plan(self.arguments(episode)), len(episode.steps))
+
+
+class FilmPlanner(OracleTemplatePlanner):
+    """FILM-style: the instruction classifier predicts task type and arguments, the templates plan."""
+
+    name = "film"
+
+    def __init__(self, classifier_folder: str | Path | None = None) -> None:
+        from hapfi_ros.paths import find_shipped_model
+        from hapfi_ros.training.instruction_classifier import InstructionClassifier
+
+        folder = Path(classifier_folder) if classifier_folder else find_shipped_model(SHIPPED_CLASSIFIER)
+        self.classifier_folder = folder
+        self.classifier = InstructionClassifier.load(self.classifier_folder)
+
+    def arguments(self, episode: Episode) -> TaskArguments:
+        return decode_arguments(self.classifier.predict([episode.instruction])[0])
+
+
+def decode_arguments(probabilities: dict[str, dict[str, float]]) -> TaskArguments:
+    """Task arguments from the classifier's per-field label probabilities.
+
+    The task type is the most likely one; the arguments it needs are the most likely
+    non-empty labels (a parent for all but look_at_obj_in_light, a movable receptacle for
+    pick_and_place_with_movable_recep), the others ``empty``. Sliced only where the object
+    has sliced pieces.
+    """
+
+    def best(field: str, allow_empty: bool = False) -> str:
+        choices = {label: p for label, p in probabilities[field].items() if allow_empty or label != EMPTY}
+        return max(choices, key=choices.__getitem__) if choices else EMPTY
+
+    task_type = best("task_type")
+    object_target = best("object_target")
+    parent = best("parent_target") if task_type != "look_at_obj_in_light" else EMPTY
+    mrecep = best("mrecep_target") if task_type == "pick_and_place_with_movable_recep" else EMPTY
+    sliced = probabilities["object_sliced"].get("true", 0.0) > 0.5 and f"{object_target}Sliced" in OBJECT_INDEX
+    return TaskArguments(task_type, object_target, parent, mrecep, sliced)
+
+
+def make_template_planner(name: str, classifier_folder: str | Path | None = None) -> OracleTemplatePlanner:
+    """The planner called ``name`` (one of PLANNERS)."""
+    if name == "film":
+        return FilmPlanner(classifier_folder)
+    if name == "oracle-template":
+        return OracleTemplatePlanner()
+    raise InvalidInput(f"unknown planner {name!r}; expected one of {PLANNERS}")
