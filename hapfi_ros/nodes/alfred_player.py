@@ -45,8 +45,12 @@ class PlayerError(Exception):
     """The replay cannot go on (no planner, no answer in time); the message says what to do."""
 
 
-class Terminated(Exception):
-    """SIGTERM arrived."""
+class Stopped(Exception):
+    """SIGINT or SIGTERM arrived; raised at the next safe point (never in the middle of a bag write)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
 def resolve_episode_bags(spec: str) -> list[Path]:
@@ -66,7 +70,7 @@ def resolve_episode_bags(spec: str) -> list[Path]:
 class AlfredPlayer(Node):
     """Publishes what a robot would and listens for the planner's answers."""
 
-    def __init__(self, record: Path | None) -> None:
+    def __init__(self, record: Path | None, stop_signals: list[int]) -> None:
         super().__init__(NODE_NAME)
         reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -80,6 +84,8 @@ class AlfredPlayer(Node):
         self.executed_pub = self.create_publisher(String, "hapfi/executed", reliable)
         self.create_subscription(String, SUBGOAL_TOPIC, self.on_subgoal, reliable)
         self.answers: list[str] = []
+        #: Signals received (appended by the handlers main installs); checked at every spin.
+        self.stop_signals = stop_signals
         self.pairer = PlanPairer()
         self.writer = None
         if record is not None:
@@ -100,10 +106,10 @@ class AlfredPlayer(Node):
             self.writer.close()
             self.writer = None
 
-    def spin_for(self, executor: SingleThreadedExecutor, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=min(SPIN_PERIOD_S, max(0.0, end - time.monotonic())))
+    def spin_once(self, executor: SingleThreadedExecutor) -> None:
+        if self.stop_signals:
+            raise Stopped(self.stop_signals[0])
+        executor.spin_once(timeout_sec=SPIN_PERIOD_S)
 
     def wait_for_planner(self, executor: SingleThreadedExecutor, timeout_s: float) -> None:
         """Wait until a planner subscribes to the instruction and publishes sub-goals."""
@@ -115,7 +121,7 @@ class AlfredPlayer(Node):
                     f"no planner on {self.resolve_topic_name('instruction')} / "
                     f"{self.resolve_topic_name(SUBGOAL_TOPIC)} after {timeout_s:g} s: start it with "
                     "`ros2 run hapfi_ros planner` on the same ROS_DOMAIN_ID (and the same topic remaps)")
-            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+            self.spin_once(executor)
 
     def publish_frame(self, stamp_ns: int, rgb: np.ndarray, detections: dict[str, Any]) -> None:
         stamp = ns_to_stamp(stamp_ns)
@@ -149,7 +155,7 @@ class AlfredPlayer(Node):
             if now >= next_publish:
                 publish()
                 next_publish = now + REPUBLISH_PERIOD_S
-            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+            self.spin_once(executor)
 
     def play(self, executor: SingleThreadedExecutor, bag: Path, timeout_s: float) -> None:
         from hapfi_ros.alfred.bags import read_episode_bag
@@ -173,13 +179,13 @@ class AlfredPlayer(Node):
             answer = self.wait_for_answer(executor, episode_id, step.step, publish, timeout_s)
             self.record(SUBGOAL_TOPIC, answer)
             self.record(EXPERT_TOPIC, json.dumps(expert_message(episode, step)))
+            planned = json.loads(answer)
+            self.get_logger().info(
+                f"step {step.step}: planned {planned.get('action')} {planned.get('object')} "
+                f"{planned.get('receptacle')}; expert {step.expert.words()}{' (recovery)' if step.recovery else ''}")
             if index < len(reports):
                 # Teacher forcing: report the expert's sub-goal as done, as the episode bag does.
                 self.executed_pub.publish(String(data=json.dumps(reports[index][1])))
-
-
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated
 
 
 def main(args: list[str] | None = None) -> int:
@@ -198,12 +204,14 @@ def main(args: list[str] | None = None) -> int:
     except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
         return 2
+    stop_signals: list[int] = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda received, frame: stop_signals.append(received))
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGTERM, _raise_terminated)
     node = None
     status = 0
     try:
-        node = AlfredPlayer(options.record)
+        node = AlfredPlayer(options.record, stop_signals)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         for bag in bags:
@@ -214,11 +222,10 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         print(f"{NODE_NAME}: interrupted", file=sys.stderr)
         status = 130
-    except Terminated:
-        print(f"{NODE_NAME}: terminated", file=sys.stderr)
-        status = 143
+    except Stopped as stop:
+        print(f"{NODE_NAME}: stopped by {stop}", file=sys.stderr)
+        status = 128 + stop.signum
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # let the recording close
         if node is not None:
             node.close_recording()
             records = node.pairer.records()

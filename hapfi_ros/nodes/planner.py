@@ -110,6 +110,7 @@ class PlannerNode(Node):
         self.inputs_rejected = 0
         self.reports_failed = 0
         self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.last_warning: dict[str, float] = {}
 
         reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -178,9 +179,12 @@ class PlannerNode(Node):
 
     # -- subscriptions (cheap: parse, pair, hand ready steps to the worker) ------------------------
     def _reject(self, topic: str, error: Exception) -> None:
+        """Count a bad message; warn at most once per WARN_THROTTLE_S for each topic."""
         self.inputs_rejected += 1
-        self.get_logger().warning(f"rejected a message on {topic}: {error}",
-                                  throttle_duration_sec=WARN_THROTTLE_S)
+        now = time.monotonic()
+        if now - self.last_warning.get(topic, -WARN_THROTTLE_S) >= WARN_THROTTLE_S:
+            self.last_warning[topic] = now
+            self.get_logger().warning(f"rejected a message on {self.resolve_topic_name(topic)}: {error}")
 
     def _submit(self, ready: list[StepReady]) -> None:
         now = time.monotonic_ns()
