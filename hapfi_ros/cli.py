@@ -16,6 +16,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hapfi_ros.commands.evaluate",
     "hapfi_ros.commands.baseline",
     "hapfi_ros.commands.synth",
+    "hapfi_ros.demo",
 )
 
 
