@@ -142,13 +142,9 @@ def iter_bag_messages(folder: str | Path) -> Iterator[tuple[str, int, object]]:
     reader = _open_reader(folder)
     try:
         for connection, stamp, raw in reader.messages():
-            try:
-                message = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
-            except Exception as error:  # rosbags raises assorted errors for damaged payloads
-                raise BagError(f"bag {folder}: message on {connection.topic} cannot be decoded ({error})") from None
-            yield connection.topic, stamp, message
-    except ReaderError as error:
-        raise BagError(f"bag {folder} is corrupt or truncated: {error}") from None
+            yield connection.topic, stamp, TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+    except Exception as error:  # damaged chunks raise reader, zstd and cdr errors alike
+        raise BagError(f"bag {folder} is corrupt or truncated: {type(error).__name__}: {error}") from None
     finally:
         reader.close()
 

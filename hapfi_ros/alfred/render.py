@@ -9,9 +9,10 @@ What a frame shows (and nothing else):
 - a room behind: 0 to 3 other receptacles of the room at a distance with what lies on them,
   drawn small (probabilities 0.30, 0.35, 0.25, 0.10), chosen uniformly among the room's other
   receptacles, fixed per place for an episode (the same camera sees the same room each time it
-  comes back). The next Navigate destination is thus in view only by chance: over valid_seen
-  at seed 0 about 20% of Navigate steps have their destination in the frame before, and about
-  half of those are too small for the detector to see reliably at 112 px (see ``detect``);
+  comes back). The next Navigate destination is thus in view only by chance: measured over
+  every other valid_seen episode at seed 0, the detector reports the destination in the frame
+  of a Navigate step in 20% of them at 112 px and 24% at 300 px (false positives and the agent
+  already standing there included); small distant boxes are mostly missed (see ``detect``);
 - the layout (box positions, wall and floor colours, where each object lies) drawn per place
   and episode; lighting gain, tint, a low-frequency shading field and a small camera shift
   drawn per frame, so that no fixed pixel carries the answer.

@@ -56,10 +56,15 @@ def write_bags(episodes: list[SyntheticEpisode], out: Path, description: str) ->
 
 def write_grid(path: Path, episodes: list[SyntheticEpisode], per_episode: int = GRID_COLUMNS,
                rows: int = 3) -> Path:
-    """A PNG of a few steps of the first episodes, detection boxes drawn (one row per episode)."""
+    """A PNG of a few steps of some episodes, detection boxes drawn (one row per episode); the first
+    episode with an injected failure comes first, showing the failure and its recovery."""
     tiles = []
-    for episode in episodes[:rows]:
-        picks = np.linspace(0, len(episode.steps) - 1, per_episode).round().astype(int)
+    ordered = sorted(episodes, key=lambda e: not e.metadata.get("failures"))
+    for episode in ordered[:rows]:
+        picks = list(np.linspace(0, len(episode.steps) - 1, per_episode).round().astype(int))
+        if episode.metadata.get("failures"):
+            failed = episode.metadata["failures"][0]["step"]
+            picks = sorted({max(failed - 1, 0), failed, failed + 1, len(episode.steps) - 1})
         row = []
         for index in picks:
             step = episode.steps[int(index)]
@@ -77,8 +82,10 @@ def write_grid(path: Path, episodes: list[SyntheticEpisode], per_episode: int = 
 
 
 def _check_out(out: Path) -> None:
-    if out.exists() and any(out.iterdir()):
-        raise InvalidInput(f"output folder {out} is not empty; remove it or choose another --out")
+    if out.is_dir() and any((child / "metadata.yaml").is_file() for child in out.iterdir()):
+        raise InvalidInput(f"output folder {out} already holds bags; remove them or choose another --out")
+    if out.exists() and not out.is_dir():
+        raise InvalidInput(f"--out {out} is a file, not a folder")
 
 
 def run_synth(args: argparse.Namespace) -> int:

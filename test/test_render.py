@@ -1,0 +1,137 @@
+"""Rendered synthetic episodes: determinism, honest frames, detections, injected failures."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hapfi_ros.alfred.render import Drawn, class_look, detect, place_view, render_view
+from hapfi_ros.alfred.synth import (
+    REPORT_LEAD_NS,
+    executed_reports,
+    load_scene_objects,
+    render_episode,
+    step_stamp,
+)
+from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.alfred.world import WorldState
+from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
+
+
+@pytest.fixture(scope="module")
+def episodes(valid_seen_tar):
+    return load_episodes(valid_seen_tar, "valid_seen")
+
+
+@pytest.fixture(scope="module")
+def scenes(valid_seen_tar):
+    return load_scene_objects(valid_seen_tar.parent / "scene_objects.json")
+
+
+def labels(drawn):
+    return [thing.label for thing in drawn]
+
+
+def test_deterministic_for_a_seed_and_different_across_seeds(episodes, scenes):
+    episode = episodes[100]
+    first = render_episode(episode, 3, 64, 0.5, scenes)
+    again = render_episode(episode, 3, 64, 0.5, scenes)
+    other = render_episode(episode, 4, 64, 0.5, scenes)
+    assert first.metadata == again.metadata
+    assert all(np.array_equal(a.image, b.image) and a.detections == b.detections
+               for a, b in zip(first.steps, again.steps, strict=True))
+    assert not all(np.array_equal(a.image, b.image) for a, b in zip(first.steps, other.steps, strict=False))
+
+
+def test_steps_images_and_detections_follow_the_contract(episodes, scenes):
+    for task_type in TASK_TYPES:
+        episode = next(e for e in episodes if e.task_type == task_type)
+        rendered = render_episode(episode, 0, 96, 0.0, scenes)
+        assert [s.expert for s in rendered.steps] == episode.subgoals
+        assert rendered.steps[-1].expert.action == "Stop"
+        assert rendered.metadata["source"] == "synthetic" and rendered.metadata["episode"] == episode.episode_id
+        for step in rendered.steps:
+            assert step.image.shape == (96, 96, 3) and step.image.dtype == np.uint8
+            assert step.stamp_ns == step_stamp(step.step)
+            message = json.loads(json.dumps(step.detections))
+            assert message["stamp"] == {"sec": step.stamp_ns // 10**9, "nanosec": step.stamp_ns % 10**9}
+            assert (message["width"], message["height"], message["frame_id"]) == (96, 96, "camera")
+            for detection in message["detections"]:
+                x0, y0, x1, y1 = detection["bbox"]
+                assert 0 <= x0 < x1 <= 96 and 0 <= y0 < y1 <= 96
+                assert detection["label"] in OBJECT_INDEX and 0 < detection["score"] < 1
+
+
+def test_failures_at_the_rate_and_labelled_recovery(episodes, scenes):
+    sample = episodes[::8]
+    none = [render_episode(e, 0, 32, 0.0, scenes) for e in sample]
+    assert not any(r.metadata["failures"] or any(s.recovery for s in r.steps) for r in none)
+    always = [render_episode(e, 0, 32, 1.0, scenes) for e in sample]
+    assert all(1 <= len(r.metadata["failures"]) <= 2 for r in always)
+    half = [render_episode(e, 1, 32, 0.5, scenes) for e in sample]
+    rate = sum(bool(r.metadata["failures"]) for r in half) / len(half)
+    assert 0.35 < rate < 0.65
+    kinds = set()
+    for rendered, episode in zip(always, sample, strict=True):
+        failures = rendered.metadata["failures"]
+        assert len(rendered.steps) == len(episode.steps) + len(failures)
+        for failure in failures:
+            failed, recovery = rendered.steps[failure["step"]], rendered.steps[failure["step"] + 1]
+            kinds.add(failure["kind"])
+            assert recovery.recovery and recovery.expert == failed.expert
+            if failure["kind"] == "wrong_navigation":
+                assert failed.expert.action == "Navigate" and failure["shown"] != failure["intended"]
+            else:
+                assert failed.expert.action == "PickupObject"
+        reports = executed_reports(rendered)
+        assert len(reports) == len(rendered.steps) - 1
+        for (stamp, report), step in zip(reports, rendered.steps[1:], strict=True):
+            assert stamp == step.stamp_ns - REPORT_LEAD_NS and report["step"] == step.step - 1
+            assert report["success"] is (not step.recovery)
+    assert kinds == {"wrong_navigation", "drop"}
+
+
+def test_frame_shows_what_is_in_view_only():
+    view = place_view(1, "Fridge", ["CounterTop", "Fridge"])
+    closed = WorldState("Fridge", "Fridge", contents={"Fridge": ["Apple"], "CounterTop": []})
+    _, drawn = render_view(closed, view, 128, np.random.default_rng(0))
+    assert "Apple" not in labels(drawn) and "Fridge" in labels(drawn)
+    opened = closed.copy()
+    opened.opened.add("Fridge")
+    _, drawn = render_view(opened, view, 128, np.random.default_rng(0))
+    assert "Apple" in labels(drawn)
+    holding = closed.copy()
+    holding.held = "Mug"
+    _, drawn = render_view(holding, view, 128, np.random.default_rng(0))
+    assert [t.role for t in drawn if t.label == "Mug"] == ["held"]
+
+
+def test_switched_on_and_open_states_change_the_pixels():
+    view = place_view(2, "Microwave", ["Microwave"])
+    off = WorldState("Microwave", "Microwave", contents={"Microwave": []})
+    on = off.copy()
+    on.toggled_on.add("Microwave")
+    opened = off.copy()
+    opened.opened.add("Microwave")
+    images = [render_view(s, view, 96, np.random.default_rng(5))[0] for s in (off, on, opened)]
+    assert np.abs(images[0].astype(int) - images[1]).mean() > 1
+    assert np.abs(images[0].astype(int) - images[2]).mean() > 1
+
+
+def test_a_class_looks_the_same_everywhere():
+    assert class_look("Apple") == class_look("Apple")
+    assert class_look("AppleSliced").color == class_look("Apple").color
+    assert len({class_look(name) for name in ("Apple", "Mug", "Knife", "Fridge", "Bowl")}) == 5
+
+
+def test_detector_misses_small_boxes_more_than_large_ones():
+    rng = np.random.default_rng(0)
+    small = [Drawn("Apple", (10, 10, 14, 14), "background")] * 400
+    large = [Drawn("Apple", (10, 10, 60, 60), "content")] * 400
+    found_small = [d for d in detect(small, 100, rng, []) if d["label"] == "Apple"]
+    found_large = [d for d in detect(large, 100, rng, []) if d["label"] == "Apple"]
+    assert len(found_small) < 0.2 * 400 < 0.9 * 400 < len(found_large)
+    assert any(d["bbox"] != [10, 10, 60, 60] for d in found_large)
+    false_positives = detect([], 100, np.random.default_rng(1), ["Mug"] * 3) + detect(
+        [], 100, np.random.default_rng(2), ["Mug"]) + detect([], 100, np.random.default_rng(3), ["Mug"])
+    assert all(d["score"] < 0.7 for d in false_positives)
