@@ -4,6 +4,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -125,7 +126,9 @@ def test_hapfi_synth_writes_readable_deterministic_bags(tmp_path, capsys):
     assert cli.main([*args, "--out", str(tmp_path / "a")]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["bags"] == 2 and summary["failures"] >= 2
-    assert cli.main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert cli.main([*args, "--out", str(tmp_path / "b"), "--grid", str(tmp_path / "grid.png")]) == 0
+    grid = cv2.imread(str(tmp_path / "grid.png"))
+    assert grid.shape == (2 * 40, 4 * 40, 3)
     first, second = find_episode_bags(tmp_path / "a"), find_episode_bags(tmp_path / "b")
     assert [p.name for p in first] == [p.name for p in second] and ":" not in first[0].name
     for a, b in zip(first, second, strict=True):

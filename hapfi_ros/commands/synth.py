@@ -61,10 +61,12 @@ def write_grid(path: Path, episodes: list[SyntheticEpisode], per_episode: int = 
     tiles = []
     ordered = sorted(episodes, key=lambda e: not e.metadata.get("failures"))
     for episode in ordered[:rows]:
-        picks = list(np.linspace(0, len(episode.steps) - 1, per_episode).round().astype(int))
+        last = len(episode.steps) - 1
+        wanted = [int(i) for i in np.linspace(0, last, per_episode).round()]
         if episode.metadata.get("failures"):
             failed = episode.metadata["failures"][0]["step"]
-            picks = sorted({max(failed - 1, 0), failed, failed + 1, len(episode.steps) - 1})
+            wanted = [failed, failed + 1, failed - 1, last, failed + 2, *wanted]
+        picks = sorted(list(dict.fromkeys(i for i in [*wanted, *range(last + 1)] if 0 <= i <= last))[:per_episode])
         row = []
         for index in picks:
             step = episode.steps[int(index)]
@@ -73,6 +75,7 @@ def write_grid(path: Path, episodes: list[SyntheticEpisode], per_episode: int = 
             cv2.putText(tile, caption[:40], (3, tile.shape[0] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
                         (255, 255, 255), 1, cv2.LINE_AA)
             row.append(tile)
+        row += [np.zeros_like(row[0])] * (per_episode - len(row))
         tiles.append(np.hstack(row))
     if not tiles:
         raise InvalidInput("no episodes to draw a grid from")
