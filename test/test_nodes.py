@@ -216,3 +216,30 @@ def test_missing_or_corrupt_inputs_fail_with_a_clear_message(tmp_path):
                              capture_output=True, text=True, timeout=60)
     assert planner.returncode == 2 and "cannot load the checkpoint" in planner.stderr
     assert "Traceback" not in planner.stderr
+
+
+def test_plan_pairer_pairs_by_episode_and_step_not_by_order():
+    from hapfi_ros.recording import PlanPairer
+    from hapfi_ros.subgoal import InvalidInput, SubGoal
+
+    pairer = PlanPairer()
+    pairer.add("alfred/episode", json.dumps({"episode": "e:0", "task_type": "pick_and_place_simple"}))
+    apple = SubGoal("PickupObject", "Apple")
+    pairer.add("hapfi/subgoal", apple.to_json(episode="e:0", step=1))
+    pairer.add("hapfi/subgoal", SubGoal("Stop").to_json(episode="e:0", step=1))  # a second answer: ignored
+    pairer.add("hapfi/subgoal", SubGoal("Stop").to_json(episode="e:0", step=0))
+    pairer.add("alfred/expert_subgoal", SubGoal("Navigate", "CounterTop").to_json(episode="e:0", step=0))
+    pairer.add("alfred/expert_subgoal", apple.to_json(episode="e:0", step=1, recovery=True))
+    pairer.add("alfred/expert_subgoal", SubGoal("Stop").to_json(episode="e:0", step=2))
+    pairer.add("instruction", "not JSON, not a plan topic")
+    records = pairer.records()
+    assert [(record.step, record.predicted == record.expert, record.recovery) for record in records] == [
+        (0, False, False), (1, True, True)]
+    assert records[0].task_type == "pick_and_place_simple"
+    assert (pairer.duplicate_plans, pairer.unanswered_steps, pairer.unpaired_plans) == (1, 1, 0)
+    summary = pairer.scorer().summary("recorded")
+    assert (summary["steps"], summary["total"], summary["recovery_total"]) == (2, 50.0, 100.0)
+    for topic, text in (("hapfi/subgoal", "{oops"), ("hapfi/subgoal", '{"action": "Stop"}'),
+                        ("alfred/episode", "[]")):
+        with pytest.raises(InvalidInput):
+            pairer.add(topic, text)
