@@ -408,3 +408,27 @@ def test_pretrained_vit_comes_from_a_local_folder(tmp_path):
         tiny_model("rgb-history", tokenizer, pretrained_vit=str(tmp_path / "vit"), rgb_mlp=128)
     with pytest.raises(InvalidInput, match="not a local ViT folder"):
         tiny_model("rgb-history", tokenizer, pretrained_vit=str(tmp_path / "nothing"))
+
+
+def test_full_row_learns_to_read_the_box_image():
+    """Two samples that differ only in their detections: the model must fit both labels."""
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer, dropout=0.0).train()
+    config = model.config
+    rgb = torch.rand(1, 3, config.image_size, config.image_size).expand(2, -1, -1, -1)
+    boxes = torch.zeros(2, config.image_size, config.image_size, dtype=torch.int64)
+    boxes[0, :14, :14] = OBJECT_INDEX["Apple"]
+    boxes[1, 14:, 14:] = OBJECT_INDEX["Mug"]
+    inputs = text_inputs(tokenizer, config, [TEXTS[2]] * 2, [""] * 2)
+    targets = (torch.tensor([1, 1]), torch.tensor([OBJECT_INDEX["Apple"], OBJECT_INDEX["Mug"]]),
+               torch.tensor([0, 0]))
+    optimizer = model.configure_optimizer(lr=1e-3, weight_decay=0.0)
+    for _ in range(80):
+        logits, loss = model(**inputs, current=model.encode_frames(rgb, boxes),
+                             history=torch.zeros(2, 196, 32), history_count=torch.tensor([0, 0]),
+                             targets=targets)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert logits["object"].argmax(-1).tolist() == targets[1].tolist()
+    assert float(loss.detach()) < 0.3

@@ -46,6 +46,8 @@ def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:
 
 
 class HAPFI(nn.Module):
+    """The planner: frames, instruction and sub-goal history -> logits of the next sub-goal's three parts."""
+
     def __init__(self, config: HAPFIConfig, load_pretrained: bool = True):
         """``load_pretrained=False`` builds the RGB ViT from ``config`` alone (weights come from a checkpoint)."""
         super().__init__()
@@ -69,8 +71,7 @@ class HAPFI(nn.Module):
         classes = {"action": config.n_actions, "object": config.n_objects, "receptacle": config.n_receptacles}
         self.heads = nn.ModuleDict({name: MLPHead(feature_width, config.head_hidden, classes[name],
                                                   config.dropout) for name in HEADS})
-        for module in (self.text_stage2, self.heads):
-            module.apply(self._init_weights)
+        self.text_stage2.apply(self._init_weights)  # BERT's init; heads keep PyTorch's default
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -114,6 +115,8 @@ class HAPFI(nn.Module):
         0 = no past (a learned empty-history embedding stands in). Inputs the row does not use are ignored.
         """
         config = self.config
+        if instruction_ids is None and instruction_embedding is None:
+            raise InvalidInput("give the instruction as instruction_ids or as its instruction_embedding")
         text = (instruction_embedding if instruction_embedding is not None
                 else self.encode_instruction(instruction_ids, instruction_mask))   # (B, Ti, Dt)
         text_mask = instruction_mask
