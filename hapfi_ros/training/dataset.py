@@ -1,0 +1,134 @@
+"""Teacher-forced step samples, batched by episode.
+
+A batch is a list of whole episodes: every frame of an episode is encoded once and each step's
+history term is the windowed mean of the frames before it (``HAPFI.history_means``), as DESIGN §4
+asks; the instruction is encoded once per episode. The sub-goal history of step n is the expert's
+sub-goals before n (teacher forcing: what the executor reports it did).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.model.config import HAPFIConfig
+from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.tokenizer import encode_texts
+from hapfi_ros.subgoal import SubGoal, history_string
+
+
+@dataclass
+class StepSequence:
+    """One episode as the model sees it: instruction, expert sub-goals and (for visual rows) frames."""
+
+    episode_id: str
+    task_type: str
+    instruction: str
+    subgoals: list[SubGoal]
+    recovery: list[bool] = field(default_factory=list)
+    images: list[np.ndarray] | None = None
+    detections: list[dict] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.recovery:
+            self.recovery = [False] * len(self.subgoals)
+
+
+def from_episode(episode: Episode) -> StepSequence:
+    """A json_2.1.0 episode (no frames) as a step sequence."""
+    return StepSequence(episode.episode_id, episode.task_type, episode.instruction, episode.subgoals)
+
+
+def from_synthetic(episode) -> StepSequence:
+    """A rendered or bag-read ``SyntheticEpisode`` as a step sequence with its frames."""
+    return StepSequence(
+        episode.metadata["episode"], episode.metadata.get("task_type", ""), episode.instruction,
+        [step.expert for step in episode.steps], [step.recovery for step in episode.steps],
+        [step.image for step in episode.steps], [step.detections for step in episode.steps])
+
+
+def history_strings(subgoals: Sequence[SubGoal]) -> list[str]:
+    """S_<n for every step n of one episode."""
+    return [history_string(subgoals[:n]) for n in range(len(subgoals))]
+
+
+def in_holdout(episode_id: str, fraction: float) -> bool:
+    """Whether an episode's trajectory belongs to the train hold-out (stable across runs and machines)."""
+    trial = episode_id.rsplit(":", 1)[0]
+    return zlib.crc32(trial.encode()) % 10_000 < fraction * 10_000
+
+
+@dataclass
+class Batch:
+    """Tensors for a list of episodes; steps of all episodes are stacked in order."""
+
+    instruction_ids: torch.Tensor      # (E, Ti) one row per episode
+    instruction_mask: torch.Tensor     # (E, Ti)
+    episode_of_step: torch.Tensor      # (N,) index of each step's episode
+    steps_per_episode: list[int]
+    subgoal_ids: torch.Tensor | None   # (N, Ts)
+    subgoal_mask: torch.Tensor | None
+    rgb: torch.Tensor | None           # (N, 3, S, S)
+    boxes: torch.Tensor | None         # (N, S, S)
+    targets: torch.Tensor              # (N, 3) action, object, receptacle
+    recovery: torch.Tensor             # (N,) bool
+
+    @property
+    def steps(self) -> int:
+        return int(self.targets.shape[0])
+
+    def to(self, device: torch.device | str) -> Batch:
+        moved = {name: value.to(device) if isinstance(value, torch.Tensor) else value
+                 for name, value in self.__dict__.items()}
+        return Batch(**moved)
+
+
+def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer) -> Batch:
+    """Tokenize and (where the row uses them) convert frames and boxes for a list of episodes."""
+    instruction_ids, instruction_mask = encode_texts(
+        tokenizer, [sequence.instruction for sequence in sequences], config.max_instruction_tokens)
+    lengths = [len(sequence.subgoals) for sequence in sequences]
+    episode_of_step = torch.repeat_interleave(torch.arange(len(sequences)), torch.tensor(lengths))
+    subgoal_ids = subgoal_mask = rgb = boxes = None
+    if config.uses_subgoals:
+        texts = [text for sequence in sequences for text in history_strings(sequence.subgoals)]
+        subgoal_ids, subgoal_mask = encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end")
+    if config.uses_vision:
+        missing = [sequence.episode_id for sequence in sequences if sequence.images is None]
+        if missing:
+            raise ValueError(f"row {config.row!r} needs frames, episode {missing[0]} has none "
+                             "(train visual rows on synthetic episodes or bags)")
+        frames = [image for sequence in sequences for image in sequence.images]
+        if config.uses_rgb:
+            rgb = torch.stack([image_tensor(image, config.image_size) for image in frames])
+        if config.uses_boxes:
+            detections = [d for sequence in sequences for d in sequence.detections]
+            boxes = torch.stack([
+                box_mask(d.get("detections", []), d.get("width", image.shape[1]), d.get("height", image.shape[0]),
+                         config.image_size)
+                for d, image in zip(detections, frames, strict=True)])
+    targets = torch.tensor([subgoal.indices for sequence in sequences for subgoal in sequence.subgoals])
+    recovery = torch.tensor([flag for sequence in sequences for flag in sequence.recovery], dtype=torch.bool)
+    return Batch(instruction_ids, instruction_mask, episode_of_step, lengths, subgoal_ids, subgoal_mask,
+                 rgb, boxes, targets, recovery)
+
+
+def episode_batches(count: int, steps: Sequence[int], steps_per_batch: int, rng: np.random.Generator | None,
+                    ) -> Iterator[list[int]]:
+    """Group episode indices into batches of about ``steps_per_batch`` steps (shuffled when ``rng`` is given)."""
+    order = rng.permutation(count) if rng is not None else np.arange(count)
+    batch: list[int] = []
+    total = 0
+    for index in order:
+        batch.append(int(index))
+        total += steps[index]
+        if total >= steps_per_batch:
+            yield batch
+            batch, total = [], 0
+    if batch:
+        yield batch

@@ -1,0 +1,66 @@
+"""Teacher-forced predictions for whole episodes: the batched forward that training and evaluation share."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.subgoal import SubGoal
+from hapfi_ros.training.dataset import Batch, StepSequence, make_batch
+from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
+
+
+def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None) -> dict[str, torch.Tensor]:
+    """Logits for every step of a batch of episodes; each frame encoded once, the instruction once per episode."""
+    config = model.config
+    length = history_length or config.history_length
+    steps = batch.episode_of_step
+    instruction = model.encode_instruction(batch.instruction_ids, batch.instruction_mask)  # (E, Ti, Dt)
+    current = history = counts = None
+    if config.uses_vision:
+        current = model.encode_frames(batch.rgb, batch.boxes)                                # (N, P, Dv)
+        if config.uses_visual_history:
+            pairs = [HAPFI.history_means(chunk, length) for chunk in current.split(batch.steps_per_episode)]
+            history = torch.cat([means for means, _ in pairs])
+            counts = torch.cat([count for _, count in pairs])
+    logits, _ = model(
+        instruction_ids=batch.instruction_ids[steps], instruction_mask=batch.instruction_mask[steps],
+        subgoal_ids=batch.subgoal_ids, subgoal_mask=batch.subgoal_mask,
+        current=current, history=history, history_count=counts, instruction_embedding=instruction[steps])
+    return logits
+
+
+class StepModel(torch.nn.Module):
+    """``batch_logits`` as one module call, so DistributedDataParallel sees the whole forward."""
+
+    def __init__(self, model: HAPFI):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: Batch) -> dict[str, torch.Tensor]:
+        return batch_logits(self.model, batch)
+
+
+def decode(logits: dict[str, torch.Tensor]) -> list[SubGoal]:
+    """Argmax of each head as sub-goals."""
+    actions, objects, receptacles = (logits[name].argmax(-1).tolist() for name in ("action", "object", "receptacle"))
+    return [SubGoal(ACTIONS[a], OBJECTS[o], RECEPTACLES[r])
+            for a, o, r in zip(actions, objects, receptacles, strict=True)]
+
+
+@torch.no_grad()
+def predict_sequences(model: HAPFI, tokenizer, sequences: Sequence[StepSequence], device: str = "cpu",
+                      history_length: int | None = None) -> list[list[SubGoal]]:
+    """Teacher-forced predictions for each step of each sequence."""
+    was_training = model.training
+    model.eval()
+    batch = make_batch(sequences, model.config, tokenizer).to(device)
+    predicted = decode(batch_logits(model, batch, history_length))
+    model.train(was_training)
+    out, start = [], 0
+    for count in batch.steps_per_episode:
+        out.append(predicted[start:start + count])
+        start += count
+    return out

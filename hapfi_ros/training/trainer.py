@@ -1,0 +1,296 @@
+"""Training HAPFI on ALFRED: teacher-forced steps, validation on a train hold-out, best checkpoint kept.
+
+Single process or ``torchrun`` (DDP; gloo on CPU, nccl on GPUs). Every rank builds the same shuffled
+list of global batches from the seed and takes its share of each; the loss is normalised by the
+global number of steps, so N processes compute the same update as one process with the same global
+batch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from hapfi_ros.alfred.trajectories import Episode, load_episodes
+from hapfi_ros.model.checkpoint import save_checkpoint
+from hapfi_ros.model.config import ROWS, preset_config
+from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.tokenizer import train_tokenizer
+from hapfi_ros.training.dataset import (
+    Batch,
+    StepSequence,
+    episode_batches,
+    from_episode,
+    in_holdout,
+    make_batch,
+)
+from hapfi_ros.training.metrics import Scorer
+from hapfi_ros.training.prediction import StepModel, predict_sequences
+from hapfi_ros.vocab import OBJECTS
+
+
+def state_folder(out: Path) -> Path:
+    """Where an unfinished run keeps what ``--resume`` needs (beside the checkpoint, removed when done)."""
+    return out.with_name(out.name + ".resume")
+
+
+@dataclass
+class TrainOptions:
+    """Everything ``hapfi train`` takes."""
+
+    alfred_dir: str
+    out: str
+    row: str = "lang"
+    preset: str = "small"
+    navigate_target: str = "location"
+    epochs: int = 3
+    batch_steps: int = 256          # steps per global batch (whole episodes are kept together)
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    seed: int = 0
+    resume: bool = False
+    holdout_fraction: float = 0.05
+    limit: int = 0                  # use only the first N training episodes (0 = all)
+    failure_rate: float = 0.3       # synthetic episodes of the visual rows
+    device: str = "cpu"
+    overrides: str = ""             # JSON object of config overrides, e.g. '{"dropout": 0.0}'
+    progress: bool = True
+
+
+def is_main() -> bool:
+    return not dist.is_initialized() or dist.get_rank() == 0
+
+
+def split_episodes(episodes: Sequence[Episode], fraction: float) -> tuple[list[Episode], list[Episode]]:
+    """(training, hold-out) by trajectory, so no trajectory is on both sides."""
+    train = [episode for episode in episodes if not in_holdout(episode.episode_id, fraction)]
+    holdout = [episode for episode in episodes if in_holdout(episode.episode_id, fraction)]
+    return train, holdout
+
+
+class SequenceSource:
+    """Step sequences for the episodes of a split: plain for the language row, rendered for visual rows."""
+
+    def __init__(self, episodes: Sequence[Episode], uses_vision: bool, image_size: int, failure_rate: float):
+        self.episodes = list(episodes)
+        self.uses_vision = uses_vision
+        self.image_size = image_size
+        self.failure_rate = failure_rate
+        self.steps = [self._step_count(episode) for episode in self.episodes]
+
+    def _step_count(self, episode: Episode) -> int:
+        return len(episode.steps) + (2 if self.uses_vision else 0)  # rough: failures add a step or two
+
+    def sequences(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
+        if not self.uses_vision:
+            return [from_episode(self.episodes[index]) for index in indices]
+        from hapfi_ros.alfred.synth import render_episode
+        from hapfi_ros.training.dataset import from_synthetic
+        return [from_synthetic(render_episode(self.episodes[index], seed=seed * 1_000_003 + index,
+                                              size=self.image_size, failure_rate=self.failure_rate))
+                for index in indices]
+
+
+class BatchDataset(torch.utils.data.Dataset):
+    """Item i is this rank's share of global batch i, ready as tensors (built in a loader worker)."""
+
+    def __init__(self, source: SequenceSource, batches: list[list[int]], seed: int, config, tokenizer,
+                 rank: int, world: int):
+        self.source, self.batches, self.seed = source, batches, seed
+        self.config, self.tokenizer, self.rank, self.world = config, tokenizer, rank, world
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, index: int) -> tuple[Batch, int]:
+        sequences = self.source.sequences(self.batches[index], self.seed)
+        total = sum(len(sequence.subgoals) for sequence in sequences)
+        local = sequences[self.rank::self.world]
+        return make_batch(local, self.config, self.tokenizer), total
+
+
+def step_loss(logits: dict[str, torch.Tensor], targets: torch.Tensor, normaliser: float) -> torch.Tensor:
+    """Sum over steps of the mean of the three cross-entropies, divided by ``normaliser``."""
+    losses = [F.cross_entropy(logits[name], targets[:, column], reduction="sum")
+              for column, name in enumerate(("action", "object", "receptacle"))]
+    return sum(losses) / (3.0 * normaliser)
+
+
+def validate(model: HAPFI, tokenizer, source: SequenceSource, seed: int, device: str) -> dict:
+    scorer = Scorer()
+    indices = list(range(len(source.episodes)))
+    for start in range(0, len(indices), 32):
+        sequences = source.sequences(indices[start:start + 32], seed)
+        for sequence, predicted in zip(sequences, predict_sequences(model, tokenizer, sequences, device), strict=True):
+            scorer.add_episode(sequence.episode_id, sequence.task_type, predicted, sequence.subgoals,
+                               sequence.recovery)
+    return scorer.summary("train-holdout")
+
+
+def save_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer, epoch: int, best: float) -> None:
+    """Resume state (no pickle): parameters and AdamW moments as safetensors, counters as JSON."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model.{name}": value.detach().contiguous() for name, value in model.state_dict().items()}
+    names = {id(parameter): name for name, parameter in model.named_parameters()}
+    steps = {}
+    for group in optimizer.param_groups:
+        for parameter in group["params"]:
+            state = optimizer.state.get(parameter)
+            if state:
+                name = names[id(parameter)]
+                tensors[f"exp_avg.{name}"] = state["exp_avg"].contiguous()
+                tensors[f"exp_avg_sq.{name}"] = state["exp_avg_sq"].contiguous()
+                steps[name] = float(state["step"])
+    save_file(tensors, str(folder / "state.safetensors"))
+    (folder / "state.json").write_text(json.dumps({"epoch": epoch, "best": best, "steps": steps}))
+
+
+def load_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer) -> tuple[int, float]:
+    tensors = load_file(str(folder / "state.safetensors"))
+    meta = json.loads((folder / "state.json").read_text())
+    model.load_state_dict({name[6:]: value for name, value in tensors.items() if name.startswith("model.")})
+    parameters = dict(model.named_parameters())
+    for name, step in meta["steps"].items():
+        optimizer.state[parameters[name]] = {
+            "step": torch.tensor(step), "exp_avg": tensors[f"exp_avg.{name}"],
+            "exp_avg_sq": tensors[f"exp_avg_sq.{name}"]}
+    return int(meta["epoch"]), float(meta["best"])
+
+
+def plot_log(log_path: Path, out: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    epochs = [row["epoch"] for row in rows]
+    figure, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
+    left.plot(epochs, [row["train_loss"] for row in rows], marker="o")
+    left.set(xlabel="epoch", ylabel="train loss", title="loss")
+    for key in ("actions", "objects", "receptacles", "total"):
+        right.plot(epochs, [row["holdout"][key] for row in rows], marker="o", label=key)
+    right.set(xlabel="epoch", ylabel="% (train hold-out)", title="hold-out accuracy")
+    right.legend()
+    figure.tight_layout()
+    figure.savefig(out, dpi=100)
+    plt.close(figure)
+
+
+def setup_distributed(device: str) -> tuple[int, int, str]:
+    """Join the torchrun process group when there is one; returns (rank, world size, device)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, device
+    backend = "nccl" if device.startswith("cuda") else "gloo"
+    dist.init_process_group(backend)
+    rank = dist.get_rank()
+    if device.startswith("cuda"):
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+        torch.cuda.set_device(device)
+    return rank, world, device
+
+
+def train(options: TrainOptions) -> dict:
+    """Train one row; writes the best checkpoint, train_log.jsonl and training.png into ``options.out``."""
+    if options.row not in ROWS:
+        raise ValueError(f"row must be one of {ROWS}")
+    rank, world, device = setup_distributed(options.device)
+    out = Path(options.out)
+    torch.manual_seed(options.seed)
+    episodes = load_episodes(options.alfred_dir, "train", options.navigate_target)
+    if options.limit:
+        episodes = episodes[:options.limit]
+    train_episodes, holdout_episodes = split_episodes(episodes, options.holdout_fraction)
+    overrides = json.loads(options.overrides) if options.overrides else {}
+    config = preset_config(options.preset, options.row, navigate_target=options.navigate_target, **overrides)
+    tokenizer = train_tokenizer(sorted({episode.instruction for episode in train_episodes}))
+    config.text_vocab_size = tokenizer.get_vocab_size()
+    model = HAPFI(config).to(device)
+    optimizer = model.configure_optimizer(options.lr, options.weight_decay)
+    start_epoch, best = 0, -1.0
+    if options.resume and (state_folder(out) / "state.json").exists():
+        start_epoch, best = load_state(state_folder(out), model, optimizer)
+    trainable = StepModel(model)
+    if world > 1:
+        trainable = torch.nn.parallel.DistributedDataParallel(trainable)
+    train_source = SequenceSource(train_episodes, config.uses_vision, config.image_size, options.failure_rate)
+    holdout_source = SequenceSource(holdout_episodes, config.uses_vision, config.image_size, options.failure_rate)
+    batches_per_epoch = sum(1 for _ in episode_batches(len(train_episodes), train_source.steps,
+                                                       options.batch_steps, None))
+    total_updates = max(1, batches_per_epoch * options.epochs)
+    done = start_epoch * batches_per_epoch
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda update: warmup_cosine(done + update, total_updates))
+    if is_main():
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"training row {config.row} ({config.preset}) on {len(train_episodes)} episodes "
+              f"({sum(len(e.steps) for e in train_episodes)} steps), hold-out {len(holdout_episodes)} episodes, "
+              f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters, {world} process(es)")
+    log_path = out / "train_log.jsonl"
+    if start_epoch == 0 and is_main() and log_path.exists():
+        log_path.unlink()
+    for epoch in range(start_epoch, options.epochs):
+        rng = np.random.default_rng(options.seed * 7919 + epoch)
+        batches = list(episode_batches(len(train_episodes), train_source.steps, options.batch_steps, rng))
+        dataset = BatchDataset(train_source, batches, options.seed * 104_729 + epoch, config, tokenizer, rank, world)
+        loader = torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
+                                             num_workers=1 if config.uses_vision else 0)
+        model.train()
+        started, seen, loss_sum = time.time(), 0, 0.0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", disable=not (options.progress and is_main()),
+                   unit="batch")
+        for batch, global_steps in bar:
+            batch = batch.to(device)
+            logits = trainable(batch)
+            loss = step_loss(logits, batch.targets, global_steps / world)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            schedule.step()
+            seen += global_steps
+            loss_sum += loss.item() * global_steps / world
+            bar.set_postfix(loss=f"{loss_sum / max(seen / world, 1):.3f}")
+        elapsed = time.time() - started
+        if is_main():
+            holdout = validate(model, tokenizer, holdout_source, seed=12345, device=device)
+            record = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen / world, 1),
+                      "samples_per_s": seen / elapsed, "epoch_s": elapsed, "holdout": holdout}
+            with log_path.open("a") as log:
+                log.write(json.dumps(record) + "\n")
+            print(f"epoch {epoch + 1}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.0f} steps/s, "
+                  f"hold-out total {holdout['total']:.2f} % (actions {holdout['actions']:.2f}, "
+                  f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f})")
+            if holdout["total"] > best:
+                best = holdout["total"]
+                save_checkpoint(out, model, tokenizer, metadata={
+                    "training": {**asdict(options), "epoch": epoch + 1, "holdout": holdout,
+                                 "world_size": world, "object_classes": len(OBJECTS)}})
+            save_state(state_folder(out), model, optimizer, epoch + 1, best)
+            plot_log(log_path, out / "training.png")
+        if world > 1:
+            dist.barrier()
+    if is_main():
+        shutil.rmtree(state_folder(out), ignore_errors=True)
+    if world > 1:
+        dist.destroy_process_group()
+    return {"best_holdout_total": best, "out": str(out)}
+
+
+def warmup_cosine(update: int, total: int, warmup_fraction: float = 0.05) -> float:
+    warmup = max(1, int(total * warmup_fraction))
+    if update < warmup:
+        return (update + 1) / warmup
+    progress = min(1.0, (update - warmup) / max(1, total - warmup))
+    return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress))

@@ -1,0 +1,108 @@
+"""Training: checkpoint, log and plot written; deterministic; resume; torchrun DDP equals one process."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from hapfi_ros.cli import main
+from hapfi_ros.training.dataset import episode_batches, history_strings, in_holdout
+from hapfi_ros.training.trainer import TrainOptions, train
+
+from .conftest import FIXTURE_ALFRED
+
+TINY = json.dumps({"text_width": 32, "text_layers": 1, "text_heads": 2, "text_mlp": 64, "head_hidden": 32,
+                   "max_instruction_tokens": 16, "max_subgoal_tokens": 32, "dropout": 0.0})
+
+
+def options(out, **changes) -> TrainOptions:
+    base = dict(alfred_dir=str(FIXTURE_ALFRED), out=str(out), row="lang", epochs=1, batch_steps=24,
+                holdout_fraction=0.3, overrides=TINY, progress=False, seed=3)
+    return TrainOptions(**{**base, **changes})
+
+
+def weights(folder) -> dict[str, torch.Tensor]:
+    return load_file(str(folder / "model.safetensors"))
+
+
+def assert_same_weights(a, b, **tolerance) -> None:
+    first, second = weights(a), weights(b)
+    assert first.keys() == second.keys()
+    for name in first:
+        assert torch.allclose(first[name], second[name], **tolerance), name
+
+
+def test_history_strings_hold_only_the_past() -> None:
+    from hapfi_ros.subgoal import SubGoal
+    subgoals = [SubGoal("Navigate", "Fridge"), SubGoal("OpenObject", "Fridge"), SubGoal("Stop")]
+    assert history_strings(subgoals) == ["", "Navigate Fridge", "Navigate Fridge OpenObject Fridge"]
+
+
+def test_holdout_is_by_trajectory_and_stable() -> None:
+    assert in_holdout("trial_T0000_000001:0", 0.3) == in_holdout("trial_T0000_000001:1", 0.3)
+    assert not in_holdout("trial_T0000_000002:0", 0.3)
+
+
+def test_episode_batches_cover_every_episode_once() -> None:
+    import numpy as np
+    steps = [5, 9, 3, 12, 7, 4]
+    batches = list(episode_batches(len(steps), steps, 10, np.random.default_rng(0)))
+    assert sorted(i for batch in batches for i in batch) == list(range(len(steps)))
+    assert all(sum(steps[i] for i in batch[:-1]) < 10 for batch in batches)
+
+
+def test_train_writes_checkpoint_log_and_plot_and_is_deterministic(tmp_path) -> None:
+    result = train(options(tmp_path / "a", epochs=2))
+    for name in ("model.safetensors", "config.json", "tokenizer.json", "vocab.json", "train_log.jsonl",
+                 "training.png"):
+        assert (tmp_path / "a" / name).exists(), name
+    assert not (tmp_path / "a.resume").exists()
+    log = [json.loads(line) for line in (tmp_path / "a" / "train_log.jsonl").read_text().splitlines()]
+    assert [row["epoch"] for row in log] == [1, 2]
+    assert log[0]["holdout"]["steps"] > 0 and 0 <= result["best_holdout_total"] <= 100
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert config["row"] == "lang" and config["navigate_target"] == "location"
+    train(options(tmp_path / "b", epochs=2))
+    assert_same_weights(tmp_path / "a", tmp_path / "b", atol=0, rtol=0)
+
+
+def test_resume_after_an_interruption_gives_the_uninterrupted_result(tmp_path, monkeypatch) -> None:
+    from hapfi_ros.training import trainer
+    train(options(tmp_path / "straight", epochs=2))
+
+    def interrupt(*_args) -> None:
+        raise KeyboardInterrupt
+    monkeypatch.setattr(trainer, "plot_log", interrupt)  # called after the epoch's state is saved
+    with pytest.raises(KeyboardInterrupt):
+        train(options(tmp_path / "resumed", epochs=2))
+    assert (tmp_path / "resumed.resume" / "state.json").exists()
+    monkeypatch.undo()
+    train(options(tmp_path / "resumed", epochs=2, resume=True))
+    assert not (tmp_path / "resumed.resume").exists()
+    log = [json.loads(line) for line in (tmp_path / "resumed" / "train_log.jsonl").read_text().splitlines()]
+    assert [row["epoch"] for row in log] == [1, 2]
+    assert_same_weights(tmp_path / "straight", tmp_path / "resumed", atol=1e-6, rtol=1e-5)
+
+
+def test_train_cli_reports_bad_row_cleanly(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["train", "--alfred-dir", str(FIXTURE_ALFRED), "--out", "x", "--row", "nothing"])
+
+
+def test_torchrun_two_processes_equal_one_process_with_the_same_global_batch(tmp_path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    common = ["--alfred-dir", str(FIXTURE_ALFRED), "--row", "lang", "--epochs", "1", "--batch-size", "24",
+              "--holdout", "0.3", "--overrides", TINY, "--seed", "3", "--no-progress"]
+    one = subprocess.run([sys.executable, "-m", "hapfi_ros.cli", "train", "--out", str(tmp_path / "one"), *common],
+                         env=env, capture_output=True, text=True, timeout=240)
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+                          "--master-port", "29533", "-m", "hapfi_ros.cli", "train", "--out", str(tmp_path / "two"),
+                          *common], env=env, capture_output=True, text=True, timeout=240)
+    assert two.returncode == 0, two.stderr[-3000:]
+    assert "2 process(es)" in two.stdout
+    assert_same_weights(tmp_path / "one", tmp_path / "two", atol=1e-5, rtol=1e-4)
