@@ -221,7 +221,7 @@ class PlannerNode(Node):
             self.episode_id = self._matching_episode_id()
             self.tasks.put(("reset", instruction, 0))
             self._submit(self.assembler.reset(time.monotonic_ns()))
-        self.get_logger().info(f"new instruction (episode {self.episode_id or 'unknown'}): {instruction!r:.120}")
+        self.get_logger().info(f"new instruction: {instruction!r:.120}")
 
     def on_episode(self, msg: String) -> None:
         try:
@@ -310,8 +310,9 @@ class PlannerNode(Node):
             reply["stale_frame"] = True
             self.get_logger().warning(f"step {ready.step}: no suitable frame in time, planned from the newest")
         self.subgoal_pub.publish(String(data=json.dumps(reply)))
-        self.steps_planned += 1
-        self.latencies_ms.append(latency_ms)
+        with self.lock:
+            self.steps_planned += 1
+            self.latencies_ms.append(latency_ms)
         if self.trigger == "frame":
             self.planner.executed(prediction.subgoal)
             with self.lock:
@@ -327,7 +328,7 @@ class PlannerNode(Node):
                 "inputs_rejected": self.inputs_rejected, "failed_reports": self.reports_failed,
                 "episode": self.episode_id or "", "step": assembler.step, "waiting_for_frame": assembler.waiting,
             }
-        latencies = np.array(self.latencies_ms) if self.latencies_ms else None
+            latencies = np.array(self.latencies_ms) if self.latencies_ms else None
         values["latency_p50_ms"] = round(float(np.percentile(latencies, 50)), 2) if latencies is not None else ""
         values["latency_p99_ms"] = round(float(np.percentile(latencies, 99)), 2) if latencies is not None else ""
         status = DiagnosticStatus(
