@@ -88,16 +88,22 @@ class Batch:
         return Batch(**moved)
 
 
+def trim_padding(ids: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop the padding columns no row of the batch needs (padding does not change the model's output)."""
+    length = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
+    return ids[:, :length], mask[:, :length]
+
+
 def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer) -> Batch:
     """Tokenize and (where the row uses them) convert frames and boxes for a list of episodes."""
-    instruction_ids, instruction_mask = encode_texts(
-        tokenizer, [sequence.instruction for sequence in sequences], config.max_instruction_tokens)
+    instruction_ids, instruction_mask = trim_padding(*encode_texts(
+        tokenizer, [sequence.instruction for sequence in sequences], config.max_instruction_tokens))
     lengths = [len(sequence.subgoals) for sequence in sequences]
     episode_of_step = torch.repeat_interleave(torch.arange(len(sequences)), torch.tensor(lengths))
     subgoal_ids = subgoal_mask = rgb = boxes = None
     if config.uses_subgoals:
         texts = [text for sequence in sequences for text in history_strings(sequence.subgoals)]
-        subgoal_ids, subgoal_mask = encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end")
+        subgoal_ids, subgoal_mask = trim_padding(*encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end"))
     if config.uses_vision:
         missing = [sequence.episode_id for sequence in sequences if sequence.images is None]
         if missing:
