@@ -13,7 +13,7 @@ import random
 import re
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -139,7 +139,7 @@ def accuracy(model: InstructionClassifier, episodes: Sequence[Episode]) -> dict[
 
 def train_classifier(episodes: Sequence[Episode], epochs: int = 20, seed: int = 0, holdout_fraction: float = 0.1,
                      min_count: int = 2, batch_size: int = 64, learning_rate: float = 3e-3,
-                     log=print) -> tuple[InstructionClassifier, dict]:
+                     log: Callable[[str], None] = print) -> tuple[InstructionClassifier, dict]:
     """Train on ``episodes`` (ALFRED train), keeping the epoch best on a held-out slice of them.
 
     Returns the model and a record of the training (sizes, seed, per-epoch held-out accuracy).
