@@ -13,6 +13,7 @@ from hapfi_ros.subgoal import InvalidInput
 COMMAND_MODULES: tuple[str, ...] = (
     "hapfi_ros.commands.data",
     "hapfi_ros.commands.score",
+    "hapfi_ros.commands.train",
     "hapfi_ros.commands.evaluate",
     "hapfi_ros.commands.baseline",
     "hapfi_ros.commands.synth",

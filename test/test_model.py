@@ -205,7 +205,7 @@ def test_output_shapes_of_the_small_preset(row):
         history, counts = torch.zeros(2, 196, config.vision_width), torch.tensor([0, 1])
     if frames is not None:
         with torch.no_grad():
-            assert model.encode_frames(*frames).shape == (2, 196, 192)
+            assert model.encode_frames(*frames).shape == (2, 196, model.config.vision_width)
     logits = run(model, tokenizer, TEXTS[:2], HISTORIES, frames, history, counts)
     assert {name: tuple(value.shape) for name, value in logits.items()} == {
         "action": (2, 9), "object": (2, len(OBJECTS)), "receptacle": (2, 38)}

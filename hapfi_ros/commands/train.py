@@ -26,7 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (default 5e-4)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--resume", action="store_true", help="continue from the last finished epoch in --out")
-    parser.add_argument("--limit", type=int, default=0, help="use only the first N train episodes (default all)")
+    parser.add_argument("--limit", type=int, default=0,
+                        help="use N train episodes drawn at random with the seed (default all)")
+    parser.add_argument("--synthetic", action="store_true",
+                        help="language row: train on rendered episodes with failures, as the visual rows do")
     parser.add_argument("--holdout", type=float, default=0.05, help="fraction of train trajectories held out")
     parser.add_argument("--failure-rate", type=float, default=0.3,
                         help="injected failures per synthetic episode, visual rows (default 0.3)")
@@ -43,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         alfred_dir=args.alfred_dir, out=args.out, row=args.row, preset=args.preset,
         navigate_target=args.navigate_target, epochs=args.epochs, batch_steps=args.batch_size, lr=args.lr,
         seed=args.seed, resume=args.resume, holdout_fraction=args.holdout, limit=args.limit,
-        failure_rate=args.failure_rate, device=args.device, overrides=args.overrides,
+        failure_rate=args.failure_rate, synthetic=args.synthetic, device=args.device, overrides=args.overrides,
         progress=not args.no_progress))
     print(f"best hold-out total {result['best_holdout_total']:.2f} %, checkpoint in {result['out']}")
     return 0

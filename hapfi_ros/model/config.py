@@ -32,24 +32,26 @@ class HAPFIConfig:
     # vision: RGB ViT (O_k -> E^O), box ViT (B_k -> E^B), stage-2 ViT on the fused 14x14 grid
     image_size: int = 112            # small: 112 with patch 8 -> 14x14 grid; paper: 224 with patch 16
     patch_size: int = 8
-    vision_width: int = 192          # E^O and E^B width (they are summed, so one width)
-    rgb_layers: int = 4
-    rgb_heads: int = 3
-    rgb_mlp: int = 768
-    box_layers: int = 2
-    box_heads: int = 3
-    box_mlp: int = 768
+    # The small sizes train at about 50 steps/s (full row) on 2 CPU cores: the budget of this project's
+    # shipped models. The paper preset below is ViT-B/16 and BERT-base.
+    vision_width: int = 128          # E^O and E^B width (they are summed, so one width)
+    rgb_layers: int = 2
+    rgb_heads: int = 4
+    rgb_mlp: int = 256
+    box_layers: int = 1
+    box_heads: int = 4
+    box_mlp: int = 256
     box_class_dim: int = 16          # class ids are embedded into this many channels before the box ViT
-    stage2_layers: int = 2
-    stage2_heads: int = 3
-    stage2_mlp: int = 768
+    stage2_layers: int = 1
+    stage2_heads: int = 4
+    stage2_mlp: int = 256
     # language: BERT for E^I and E^S, one BERT layer in stage 2
-    text_width: int = 192
+    text_width: int = 128
     text_layers: int = 2
     text_heads: int = 4
-    text_mlp: int = 768
+    text_mlp: int = 512
     # mutually attentive fusion (GLIP bidirectional attention)
-    fusion_width: int = 192
+    fusion_width: int = 128
     fusion_heads: int = 4
     fusion_layer_scale: float = 1e-4  # initial residual gamma, as GLIP
     head_hidden: int = 256           # hidden width of the three 3-layer MLP heads

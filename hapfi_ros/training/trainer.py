@@ -63,7 +63,8 @@ class TrainOptions:
     seed: int = 0
     resume: bool = False
     holdout_fraction: float = 0.05
-    limit: int = 0                  # use only the first N training episodes (0 = all)
+    limit: int = 0                  # use N training episodes drawn at random with the seed (0 = all)
+    synthetic: bool = False         # language row on rendered episodes (with failures), as the visual rows
     failure_rate: float = 0.3       # synthetic episodes of the visual rows
     device: str = "cpu"
     overrides: str = ""             # JSON object of config overrides, e.g. '{"dropout": 0.0}'
@@ -84,18 +85,18 @@ def split_episodes(episodes: Sequence[Episode], fraction: float) -> tuple[list[E
 class SequenceSource:
     """Step sequences for the episodes of a split: plain for the language row, rendered for visual rows."""
 
-    def __init__(self, episodes: Sequence[Episode], uses_vision: bool, image_size: int, failure_rate: float):
+    def __init__(self, episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float):
         self.episodes = list(episodes)
-        self.uses_vision = uses_vision
+        self.rendered = rendered
         self.image_size = image_size
         self.failure_rate = failure_rate
         self.steps = [self._step_count(episode) for episode in self.episodes]
 
     def _step_count(self, episode: Episode) -> int:
-        return len(episode.steps) + (2 if self.uses_vision else 0)  # rough: failures add a step or two
+        return len(episode.steps) + (2 if self.rendered else 0)  # rough: failures add a step or two
 
     def sequences(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
-        if not self.uses_vision:
+        if not self.rendered:
             return [from_episode(self.episodes[index]) for index in indices]
         from hapfi_ros.alfred.synth import render_episode
         from hapfi_ros.training.dataset import from_synthetic
@@ -210,8 +211,9 @@ def train(options: TrainOptions) -> dict:
     out = Path(options.out)
     torch.manual_seed(options.seed)
     episodes = load_episodes(options.alfred_dir, "train", options.navigate_target)
-    if options.limit:
-        episodes = episodes[:options.limit]
+    if options.limit and options.limit < len(episodes):
+        chosen = np.random.default_rng(options.seed).choice(len(episodes), options.limit, replace=False)
+        episodes = [episodes[index] for index in sorted(chosen)]
     train_episodes, holdout_episodes = split_episodes(episodes, options.holdout_fraction)
     overrides = json.loads(options.overrides) if options.overrides else {}
     config = preset_config(options.preset, options.row, navigate_target=options.navigate_target, **overrides)
@@ -225,8 +227,9 @@ def train(options: TrainOptions) -> dict:
     trainable = StepModel(model)
     if world > 1:
         trainable = torch.nn.parallel.DistributedDataParallel(trainable)
-    train_source = SequenceSource(train_episodes, config.uses_vision, config.image_size, options.failure_rate)
-    holdout_source = SequenceSource(holdout_episodes, config.uses_vision, config.image_size, options.failure_rate)
+    rendered = config.uses_vision or options.synthetic
+    train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate)
+    holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.failure_rate)
     batches_per_epoch = sum(1 for _ in episode_batches(len(train_episodes), train_source.steps,
                                                        options.batch_steps, None))
     total_updates = max(1, batches_per_epoch * options.epochs)
@@ -245,7 +248,7 @@ def train(options: TrainOptions) -> dict:
         batches = list(episode_batches(len(train_episodes), train_source.steps, options.batch_steps, rng))
         dataset = BatchDataset(train_source, batches, options.seed * 104_729 + epoch, config, tokenizer, rank, world)
         loader = torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
-                                             num_workers=1 if config.uses_vision else 0)
+                                             num_workers=1 if rendered else 0)
         model.train()
         started, seen, loss_sum = time.time(), 0, 0.0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", disable=not (options.progress and is_main()),
