@@ -106,3 +106,35 @@ def test_torchrun_two_processes_equal_one_process_with_the_same_global_batch(tmp
     assert two.returncode == 0, two.stderr[-3000:]
     assert "2 process(es)" in two.stdout
     assert_same_weights(tmp_path / "one", tmp_path / "two", atol=1e-5, rtol=1e-4)
+
+
+VISUAL_TINY = json.dumps({"image_size": 28, "patch_size": 2, "vision_width": 16, "rgb_layers": 1, "rgb_heads": 2,
+                          "rgb_mlp": 32, "box_layers": 1, "box_heads": 2, "box_mlp": 32, "stage2_layers": 1,
+                          "stage2_heads": 2, "stage2_mlp": 32, "fusion_width": 16, "fusion_heads": 2,
+                          **json.loads(TINY)})
+
+
+def last_json(capsys) -> dict:
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_evaluate_scores_a_checkpoint_on_json_and_on_bags(tmp_path, capsys) -> None:
+    train(options(tmp_path / "lang"))
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "lang"), "--alfred-dir", str(FIXTURE_ALFRED),
+                 "--split", "valid_seen", "--json"]) == 0
+    result = last_json(capsys)
+    assert (result["steps"], result["episodes"], result["row"]) == (10, 2, "lang")
+    assert {"actions", "objects", "receptacles", "total", "plan_exact", "split"} <= set(result)
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "lang"), "--bags", "bags", "--limit", "3", "--json"]) == 0
+    assert last_json(capsys)["episodes"] == 3
+
+
+def test_visual_rows_train_on_rendered_episodes_and_need_frames_to_evaluate(tmp_path, capsys) -> None:
+    train(options(tmp_path / "full", row="full", overrides=VISUAL_TINY, failure_rate=1.0))
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "full"), "--alfred-dir", str(FIXTURE_ALFRED)]) == 2
+    assert "needs camera frames" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "full"), "--bags", "bags", "--json"]) == 0
+    result = last_json(capsys)
+    assert result["episodes"] == 10 and result["recovery_steps"] > 0 and "recovery_total" in result

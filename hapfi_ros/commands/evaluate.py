@@ -4,26 +4,40 @@ from __future__ import annotations
 
 import argparse
 
-from hapfi_ros.alfred.trajectories import load_episodes
-from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
+from tqdm import tqdm
+
+from hapfi_ros.alfred.trajectories import NAVIGATE_TARGETS, load_episodes
+from hapfi_ros.commands.common import add_navigate_arg, print_json_last
 from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.training.baselines import PLANNERS, make_template_planner
-from hapfi_ros.training.metrics import STEP_KINDS, EpisodePlanner, evaluate_planner, format_table
+from hapfi_ros.training.metrics import STEP_KINDS, EpisodePlanner, Scorer, evaluate_planner, format_table
 
 TEMPLATE_NOTE = ("note: template planners navigate to the next interaction's target (the 'object' convention); "
                  "under 'location' they cannot know where things lie, so their Navigate steps mostly miss.")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    evaluate = subparsers.add_parser("evaluate", help="score a planner on an ALFRED split (Table 1 metric)")
-    evaluate.add_argument("--planner", choices=PLANNERS, required=True,
-                          help="film: FILM's templates fed the instruction classifier's predictions; "
-                               "oracle-template: the templates fed ALFRED's ground-truth arguments")
-    add_alfred_args(evaluate)
-    add_navigate_arg(evaluate)
+    evaluate = subparsers.add_parser(
+        "evaluate", help="score a planner on an ALFRED split or on episode bags (Table 1 metric)",
+        description="Per-step teacher-forced accuracy of action, object, receptacle and all three (Total), "
+                    "whole-plan exact match, per task type and per step kind. A HAPFI checkpoint is scored on "
+                    "ALFRED json (language row) or on episode bags (any row; visual rows need frames).")
+    which = evaluate.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", help="HAPFI checkpoint folder (e.g. models/hapfi-lang)")
+    which.add_argument("--planner", choices=PLANNERS,
+                       help="film: FILM's templates fed the instruction classifier's predictions; "
+                            "oracle-template: the templates fed ALFRED's ground-truth arguments")
+    source = evaluate.add_mutually_exclusive_group(required=True)
+    source.add_argument("--alfred-dir",
+                        help="a json_2.1.0 folder (holding the split folders) or an ALFRED .tar.xz file")
+    source.add_argument("--bags", metavar="FOLDER", help="episode bags (hapfi synth / convert) to score on")
+    evaluate.add_argument("--split", default="valid_seen", help="split to read (default valid_seen)")
+    add_navigate_arg(evaluate, default=None)
+    evaluate.add_argument("--history-length", type=int, help="l for a HAPFI checkpoint (default: its own)")
+    evaluate.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
     evaluate.add_argument("--classifier", help="instruction classifier folder for --planner film "
                                                "(default: the shipped models/film-classifier)")
-    evaluate.add_argument("--limit", type=int, help="score only the first N episodes")
+    evaluate.add_argument("--limit", type=int, help="score only the first N episodes (or bags)")
     evaluate.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
     evaluate.add_argument("--plot", metavar="OUT.png",
                           help="write a PNG of the action confusion matrix and the errors per step kind")
@@ -34,11 +48,44 @@ def make_planner(args: argparse.Namespace) -> tuple[EpisodePlanner, dict]:
     """The planner the arguments ask for, and what identifies it in the results."""
     if args.classifier and args.planner != "film":
         raise InvalidInput("--classifier applies to --planner film only")
+    if args.checkpoint:
+        from hapfi_ros.training.prediction import CheckpointPlanner
+
+        planner = CheckpointPlanner(args.checkpoint, args.device, args.history_length)
+        convention = planner.config.navigate_target
+        if args.navigate_target not in (None, convention):
+            raise InvalidInput(f"{args.checkpoint} learned the {convention!r} Navigate convention; "
+                               f"drop --navigate-target or pass {convention!r}")
+        args.navigate_target = convention
+        if args.alfred_dir and planner.config.uses_vision:
+            raise InvalidInput(f"row {planner.config.row!r} needs camera frames, which ALFRED json lacks: "
+                               "score it on episode bags (--bags FOLDER, made by hapfi synth or hapfi convert)")
+        return planner, {"checkpoint": args.checkpoint, "row": planner.config.row}
+    if args.bags:
+        raise InvalidInput("template planners need ALFRED json (--alfred-dir); episode bags take --checkpoint")
+    args.navigate_target = args.navigate_target or NAVIGATE_TARGETS[0]
     planner = make_template_planner(args.planner, args.classifier)
     identity: dict = {"planner": args.planner}
     if args.planner == "film":
         identity["classifier"] = str(planner.classifier_folder)
     return planner, identity
+
+
+def evaluate_bags(planner, folder: str, limit: int | None) -> tuple[Scorer, str]:
+    """Score a checkpoint on episode bags (recovery steps included); returns the scorer and the bags' convention."""
+    from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
+    from hapfi_ros.training.dataset import from_synthetic
+
+    scorer, conventions = Scorer(), set()
+    for path in tqdm(find_episode_bags(folder)[:limit], desc="evaluate", unit="episode"):
+        episode = read_episode_bag(path)
+        conventions.add(episode.metadata.get("navigate_target", NAVIGATE_TARGETS[0]))
+        sequence = from_synthetic(episode)
+        scorer.add_episode(sequence.episode_id, sequence.task_type, planner.predict_sequence(sequence),
+                           sequence.subgoals, sequence.recovery)
+    if len(conventions) > 1:
+        raise InvalidInput(f"{folder} mixes Navigate conventions {sorted(conventions)}")
+    return scorer, conventions.pop() if conventions else NAVIGATE_TARGETS[0]
 
 
 def step_kind_table(summary: dict) -> str:
@@ -54,17 +101,24 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
     planner, identity = make_planner(args)
-    episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
-    if not episodes:
-        raise InvalidInput(f"no episodes with a plan in split {args.split!r} of {args.alfred_dir}")
-    episodes = episodes[:args.limit]
-    scorer = evaluate_planner(planner, episodes)
-    summary = scorer.summary(args.split)
-    name = identity["planner"]
-    print(f"{name} on {args.split} ({summary['episodes']} episodes, {summary['steps']} steps), "
+    if args.bags:
+        scorer, convention = evaluate_bags(planner, args.bags, args.limit)
+        if convention != args.navigate_target:
+            raise InvalidInput(f"the bags use the {convention!r} Navigate convention, the checkpoint "
+                               f"{args.navigate_target!r}")
+        split = f"bags:{args.bags}"
+    else:
+        episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
+        if not episodes:
+            raise InvalidInput(f"no episodes with a plan in split {args.split!r} of {args.alfred_dir}")
+        scorer = evaluate_planner(planner, episodes[:args.limit])
+        split = args.split
+    summary = scorer.summary(split)
+    name = identity.get("planner") or identity["checkpoint"]
+    print(f"{name} on {split} ({summary['episodes']} episodes, {summary['steps']} steps), "
           f"navigate target: {args.navigate_target}")
     print(format_table([(name, summary)]))
-    if args.planner in PLANNERS:
+    if args.planner:
         print(TEMPLATE_NOTE)
     print("\nper task type:")
     print(format_table(sorted(summary["per_task_type"].items()), title="task type"))

@@ -64,3 +64,26 @@ def predict_sequences(model: HAPFI, tokenizer, sequences: Sequence[StepSequence]
         out.append(predicted[start:start + count])
         start += count
     return out
+
+
+class CheckpointPlanner:
+    """A HAPFI checkpoint as an episode planner for the evaluator (teacher forcing, one episode a forward)."""
+
+    def __init__(self, folder: str, device: str = "cpu", history_length: int | None = None):
+        from hapfi_ros.model.checkpoint import load_checkpoint
+
+        self.model, self.tokenizer, self.metadata = load_checkpoint(folder, device)
+        self.device = device
+        self.history_length = history_length
+
+    @property
+    def config(self):
+        return self.model.config
+
+    def predict_sequence(self, sequence: StepSequence) -> list[SubGoal]:
+        return predict_sequences(self.model, self.tokenizer, [sequence], self.device, self.history_length)[0]
+
+    def predict_episode(self, episode) -> list[SubGoal]:
+        from hapfi_ros.training.dataset import from_episode
+
+        return self.predict_sequence(from_episode(episode))
