@@ -14,7 +14,11 @@ assembler keeps a few recent frames and at most one open request:
 
 Each request is answered exactly once (a :class:`StepReady`). Duplicated frames (a driver
 re-publishing while it waits) and lost frames are harmless; frames arriving while no request is open
-only refresh the bounded buffer. Times are passed in (``now_ns``, a monotonic clock) so the object is
+only refresh the bounded buffer. An image stamped older than the newest image received since the
+instruction is out of order: counted (``out_of_order``), never used (late detections only pair with
+images still waiting for them). An executed report stamped at or before the previous report of the
+episode is a duplicate (or out of order) and is rejected, so one report never advances the episode
+twice. Times are passed in (``now_ns``, a monotonic clock) so the object is
 deterministic; it is not thread-safe (the node holds a lock around it).
 """
 
@@ -81,6 +85,9 @@ class StepAssembler:
         self.duplicates = 0
         self.stale_steps = 0
         self.superseded = 0
+        self.out_of_order = 0
+        self._newest_image_ns: int | None = None
+        self._last_report_ns: int | None = None
 
     @property
     def waiting(self) -> bool:
@@ -95,6 +102,7 @@ class StepAssembler:
         self.episode += 1
         self.step = 0
         self._last_used_ns = None
+        self._newest_image_ns = self._last_report_ns = None
         self._request = _Request(0, None, None, now_ns)
         return self._answer_from_buffer()
 
@@ -106,6 +114,11 @@ class StepAssembler:
         """
         if self.episode < 0:
             raise InvalidInput("executed report before any instruction; publish the instruction first")
+        if at_or_after_ns is not None:
+            if self._last_report_ns is not None and at_or_after_ns <= self._last_report_ns:
+                raise InvalidInput(f"executed report stamped {at_or_after_ns} ns is not newer than the previous "
+                                   f"report ({self._last_report_ns} ns): a duplicate or out of order, ignored")
+            self._last_report_ns = at_or_after_ns
         answered: list[StepReady] = []
         if self._request is not None:
             fallback = self._newest()
@@ -125,6 +138,10 @@ class StepAssembler:
                 stamp == stamp_ns for stamp, _ in self._images):
             self.duplicates += 1
             return []
+        if self._newest_image_ns is not None and stamp_ns < self._newest_image_ns:
+            self.out_of_order += 1
+            return []
+        self._newest_image_ns = stamp_ns
         if not self.needs_detections:
             return self._add_frame(Frame(stamp_ns, rgb))
         detections = self._take_close(self._detections, stamp_ns, lambda item: item.stamp_ns)

@@ -23,7 +23,7 @@ def image_tensor(rgb: np.ndarray, size: int) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
 
 
-def _class_id(label: object) -> int | None:
+def class_id_of_label(label: object) -> int | None:
     """OBJECT_INDEX of a detector label (canonical or lower-case spelling); None if unknown or 'empty'."""
     if not isinstance(label, str):
         return None
@@ -49,7 +49,7 @@ def box_mask(detections: Sequence[Mapping], width: int, height: int, size: int,
         except (AttributeError, KeyError, TypeError, ValueError):
             raise InvalidInput(f"detection {number} must be an object with a numeric 'score' and 'bbox': "
                                f"[x_min, y_min, x_max, y_max] in pixels, got {detection!r:.120}") from None
-        class_id = _class_id(detection.get("label"))
+        class_id = class_id_of_label(detection.get("label"))
         if class_id is None or score < score_threshold or not all(map(math.isfinite, (x0, y0, x1, y1))):
             continue
         left, right = max(0, math.floor(x0 * scale_x)), min(size, math.ceil(x1 * scale_x))

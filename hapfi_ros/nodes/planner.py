@@ -33,6 +33,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
+from hapfi_ros.model.inputs import class_id_of_label
 from hapfi_ros.ros_io import (
     ns_to_stamp,
     parse_detections,
@@ -67,6 +68,9 @@ POLL_PERIOD_S = 0.05
 DIAGNOSTICS_PERIOD_S = 1.0
 WARN_THROTTLE_S = 5.0
 LATENCY_WINDOW = 500
+#: Most tasks (resets, reports, steps) waiting for the inference worker; instructions and reports
+#: arriving beyond this are rejected (counted), so a flood cannot grow the queue without bound.
+MAX_PENDING_TASKS = 64
 
 
 class StartupError(Exception):
@@ -109,6 +113,7 @@ class PlannerNode(Node):
         self.steps_planned = 0
         self.inputs_rejected = 0
         self.reports_failed = 0
+        self.unknown_labels = 0
         self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.last_warning: dict[str, float] = {}
 
@@ -186,6 +191,15 @@ class PlannerNode(Node):
             self.last_warning[topic] = now
             self.get_logger().warning(f"rejected a message on {self.resolve_topic_name(topic)}: {error}")
 
+    def _overloaded(self, topic: str) -> bool:
+        """Reject (and count) a message that would queue more work while MAX_PENDING_TASKS wait."""
+        pending = self.tasks.qsize()
+        if pending < MAX_PENDING_TASKS:
+            return False
+        self._reject(topic, InvalidInput(f"{pending} tasks already wait for inference: messages arrive faster "
+                                         "than the planner plans"))
+        return True
+
     def _submit(self, ready: list[StepReady]) -> None:
         now = time.monotonic_ns()
         for item in ready:
@@ -207,7 +221,9 @@ class PlannerNode(Node):
         except InvalidInput as error:
             self._reject("detections", error)
             return
+        unknown = sum(class_id_of_label(box["label"]) is None for box in detections.boxes)
         with self.lock:
+            self.unknown_labels += unknown
             self._submit(self.assembler.add_detections(detections))
 
     def on_instruction(self, msg: String) -> None:
@@ -215,6 +231,8 @@ class PlannerNode(Node):
             instruction = parse_instruction(msg.data)
         except InvalidInput as error:
             self._reject("instruction", error)
+            return
+        if self._overloaded("instruction"):
             return
         with self.lock:
             self.instruction = instruction
@@ -251,14 +269,15 @@ class PlannerNode(Node):
             self.get_logger().warning("ignoring hapfi/executed: trigger is 'frame'",
                                       throttle_duration_sec=WARN_THROTTLE_S)
             return
-        if not report.success:
-            self.reports_failed += 1
+        if self._overloaded("hapfi/executed"):
+            return
         with self.lock:
             try:
                 ready = self.assembler.request_next(report.stamp_ns, time.monotonic_ns())
             except InvalidInput as error:
                 self._reject("hapfi/executed", error)
                 return
+            self.reports_failed += not report.success
             self.tasks.put(("executed", report.subgoal, 0))
             self._submit(ready)
 
@@ -324,6 +343,7 @@ class PlannerNode(Node):
             values = {
                 "steps_planned": self.steps_planned, "frames_received": assembler.frames_received,
                 "frames_dropped": assembler.frames_dropped, "duplicate_frames": assembler.duplicates,
+                "out_of_order_frames": assembler.out_of_order, "unknown_labels": self.unknown_labels,
                 "stale_frame_steps": assembler.stale_steps, "superseded_requests": assembler.superseded,
                 "inputs_rejected": self.inputs_rejected, "failed_reports": self.reports_failed,
                 "episode": self.episode_id or "", "step": assembler.step, "waiting_for_frame": assembler.waiting,
