@@ -1,0 +1,194 @@
+"""Issue 6 item 3: ROS overhead, publish of a frame to the sub-goal's arrival minus the model's own time.
+
+The planner runs as its own process (the ``planner`` entry point, a random-weight ``small`` full-row
+checkpoint) over real Fast DDS on a private domain. This process plays the robot: for every step it
+publishes the ``hapfi/executed`` report of the previous step, then the bundled bags' 300x300 rgb8 frame
+and its detections, and times from just before the frame's publish to the sub-goal's arrival.
+
+The model's own time is the same planner (same checkpoint, same frames, same order) run in this process
+beforehand with ``StreamingPlanner``: overhead = round trip - model alone, step by step. The planner also
+reports ``latency_ms`` (its queue to its publish); round trip minus that is the transport alone.
+Step 0 of each episode (which follows the instruction's reset) is left out.
+
+    .venv/bin/python benchmarks/ros_overhead.py [--quick]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from common import (
+    bundled_episodes,
+    describe_machine,
+    machine,
+    percentiles_ms,
+    planner_process,
+    random_checkpoint,
+    results_path,
+    ros_environment,
+    save_result,
+    standard_arguments,
+)
+
+from hapfi_ros.alfred.synth import SyntheticEpisode, executed_reports
+from hapfi_ros.history import StreamingPlanner
+from hapfi_ros.model.checkpoint import load_checkpoint
+
+HISTORY_LENGTH = 4
+SCORE_THRESHOLD = 0.3  # the planner's default
+REPUBLISH_S = 0.5
+ANSWER_TIMEOUT_S = 30.0
+
+
+def model_alone_ms(checkpoint: Path, episodes: list[SyntheticEpisode]) -> list[list[float]]:
+    """Per-step time (ms) of StreamingPlanner on the same steps, episode by episode, in this process."""
+    model, tokenizer, _ = load_checkpoint(checkpoint)
+    planner = StreamingPlanner(model, tokenizer, HISTORY_LENGTH, score_threshold=SCORE_THRESHOLD)
+    times = []
+    for episode in episodes:
+        planner.reset(episode.instruction)
+        episode_times = []
+        for step in episode.steps:
+            started = time.perf_counter()
+            planner.step(step.image, step.detections["detections"], step.detections["width"],
+                         step.detections["height"])
+            episode_times.append((time.perf_counter() - started) * 1e3)
+            planner.executed(step.expert)
+        times.append(episode_times)
+    return times
+
+
+class Robot:
+    """An rclpy node publishing what a robot would (the player's QoS) and timing each answer."""
+
+    def __init__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Image
+        from std_msgs.msg import String
+
+        self.Image, self.String = Image, String
+        self.node = rclpy.create_node("hapfi_benchmark_robot")
+        reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        camera = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self.instruction_pub = self.node.create_publisher(String, "instruction", latched)
+        self.image_pub = self.node.create_publisher(Image, "camera/image_raw", camera)
+        self.detections_pub = self.node.create_publisher(String, "detections", reliable)
+        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", reliable)
+        self.answers: list[tuple[int, str]] = []
+        self.node.create_subscription(String, "hapfi/subgoal",
+                                      lambda msg: self.answers.append((time.perf_counter_ns(), msg.data)), reliable)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+
+    def wait_for_planner(self, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not (self.instruction_pub.get_subscription_count() and self.image_pub.get_subscription_count()
+                   and self.node.count_publishers("/hapfi/subgoal")):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the planner was not discovered")
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def publish_frame(self, step) -> None:
+        rgb = step.image
+        image = self.Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", step=rgb.shape[1] * 3,
+                           data=np.ascontiguousarray(rgb).tobytes())
+        image.header.stamp.sec, image.header.stamp.nanosec = divmod(step.stamp_ns, 1_000_000_000)
+        image.header.frame_id = step.detections.get("frame_id", "camera")
+        self.image_pub.publish(image)
+        self.detections_pub.publish(self.String(data=json.dumps(step.detections)))
+
+    def answer(self, step, number: int) -> tuple[float, dict, bool]:
+        """Publish the frame and wait for the sub-goal of step ``number``: (ms, the reply, republished)."""
+        self.answers.clear()
+        started = time.perf_counter_ns()
+        self.publish_frame(step)
+        next_publish, republished = time.monotonic() + REPUBLISH_S, False
+        deadline = time.monotonic() + ANSWER_TIMEOUT_S
+        while True:
+            for arrived, text in self.answers:
+                reply = json.loads(text)
+                if reply.get("step") == number:
+                    return (arrived - started) / 1e6, reply, republished
+            self.answers.clear()
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no answer for step {number} in {ANSWER_TIMEOUT_S} s")
+            if time.monotonic() > next_publish:  # the frame was lost or came before the reset: send it again
+                self.publish_frame(step)
+                next_publish, republished = time.monotonic() + REPUBLISH_S, True
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def play(self, episode: SyntheticEpisode) -> list[tuple[float, dict, bool]]:
+        reports = executed_reports(episode)
+        self.instruction_pub.publish(self.String(data=episode.instruction))
+        timings = []
+        for index, step in enumerate(episode.steps):
+            if index:
+                self.executed_pub.publish(self.String(data=json.dumps(reports[index - 1][1])))
+            timings.append(self.answer(step, step.step))
+        return timings
+
+    def close(self) -> None:
+        self.node.destroy_node()
+
+
+def run(quick: bool = False, out: Path | None = None) -> dict:
+    out = results_path(quick, out)
+    info = machine()
+    print(f"ros overhead (frame publish -> sub-goal, minus model time), {describe_machine(info)}", flush=True)
+    episodes = bundled_episodes()
+    episodes = episodes[:2] if quick else episodes + episodes  # about 220 steps in a full run
+    with tempfile.TemporaryDirectory(prefix="hapfi-bench-ros-") as folder:
+        folder = Path(folder)
+        checkpoint = random_checkpoint(folder / "checkpoint", "small", "full")
+        alone = model_alone_ms(checkpoint, episodes)
+        env = ros_environment(folder / "ros_log")
+        os.environ.update({key: env[key] for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")})
+        import rclpy
+
+        with planner_process(checkpoint, env, folder / "planner.log", "-p", f"history_length:={HISTORY_LENGTH}",
+                             "-p", "image_reliability:=reliable"):
+            rclpy.init()
+            robot = Robot()
+            try:
+                robot.wait_for_planner()
+                played = [robot.play(episode) for episode in episodes]
+            finally:
+                robot.close()
+                rclpy.try_shutdown()
+    round_trip, overhead, transport, model, republished = [], [], [], [], 0
+    for episode_timings, episode_alone in zip(played, alone, strict=True):
+        for (total_ms, reply, again), alone_ms in list(zip(episode_timings, episode_alone, strict=True))[1:]:
+            if again:
+                republished += 1
+                continue
+            round_trip.append(total_ms / 1e3)
+            model.append(alone_ms / 1e3)
+            overhead.append((total_ms - alone_ms) / 1e3)
+            transport.append((total_ms - reply["latency_ms"]) / 1e3)
+    result = {"machine": info, "quick": quick, "checkpoint": "random small full row", "history_length": HISTORY_LENGTH,
+              "image": "300x300 rgb8 + detections JSON, after an executed report", "steps": len(round_trip),
+              "steps_left_out_republished": republished,
+              "round_trip": percentiles_ms(round_trip), "model_alone": percentiles_ms(model),
+              "overhead": percentiles_ms(overhead), "transport_only": percentiles_ms(transport)}
+    result["goal_p50_le_3ms"] = result["overhead"]["p50_ms"] <= 3.0
+    result["goal_p99_le_10ms"] = result["overhead"]["p99_ms"] <= 10.0
+    for key in ("round_trip", "model_alone", "overhead", "transport_only"):
+        print(f"  {key:14s}: p50 {result[key]['p50_ms']:8.2f} ms, p99 {result[key]['p99_ms']:8.2f} ms "
+              f"({result[key]['n']} steps)")
+    print(f"  goals: overhead p50 <= 3 ms {result['goal_p50_le_3ms']}, p99 <= 10 ms {result['goal_p99_le_10ms']}")
+    save_result("ros_overhead", result, out)
+    return result
+
+
+if __name__ == "__main__":
+    arguments = standard_arguments(__doc__.split("\n\n")[0]).parse_args()
+    run(arguments.quick, arguments.out)

@@ -1,0 +1,145 @@
+"""Issue 6 item 5: training samples (steps) per second and peak memory for each preset and Table 1 row.
+
+Each (preset, row) runs in its own process, so its peak resident memory (``ru_maxrss``) is its own. A
+process builds the model, tokenizer and optimizer as ``hapfi train`` does, draws batches of whole
+episodes (``episode_batches``; the language row from real ALFRED episodes, the visual rows rendered with
+failures as the trainer renders them) and times teacher-forced updates: ``batch_logits`` forward, loss,
+backward, gradient clipping, AdamW step. Batch construction (tokenising, rendering) is timed apart: the
+trainer builds language batches in the training process and rendered ones in a loader worker.
+
+The language row's epoch over ALFRED train (224,881 steps) is projected from its measured rate.
+
+    .venv/bin/python benchmarks/training.py [--quick]
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from common import (
+    TRAIN_TAR,
+    VALID_SEEN_TAR,
+    current_rss_mib,
+    describe_machine,
+    machine,
+    peak_rss_mib,
+    results_path,
+    save_result,
+    standard_arguments,
+)
+
+from hapfi_ros.model.config import ROWS
+
+#: (steps per batch, untimed batches, timed batches) per preset; quick runs use the second table.
+SIZES = {"small": {"lang": (256, 1, 8), "visual": (64, 1, 3)}, "paper": {"lang": (16, 1, 1), "visual": (4, 0, 1)}}
+QUICK_SIZES = {"small": {"lang": (64, 1, 1), "visual": (16, 1, 1)}, "paper": {"lang": (8, 0, 1), "visual": (2, 0, 1)}}
+TRAIN_STEPS = 224_881  # steps of ALFRED json_2.1.0 train (counted again when the data is there)
+
+
+def measure_one(preset: str, row: str, quick: bool) -> dict:
+    """Samples/s and memory of one (preset, row), in this process."""
+    from hapfi_ros.alfred.trajectories import load_episodes
+    from hapfi_ros.model.config import preset_config
+    from hapfi_ros.model.hapfi import HAPFI
+    from hapfi_ros.model.tokenizer import train_tokenizer
+    from hapfi_ros.training.dataset import StepSequence, episode_batches, make_batch
+    from hapfi_ros.training.prediction import StepModel
+    from hapfi_ros.training.trainer import SequenceSource, step_loss
+
+    episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
+    config = preset_config(preset, row)
+    batch_steps, warmup, timed = (QUICK_SIZES if quick else SIZES)[preset]["lang" if row == "lang" else "visual"]
+    tokenizer = train_tokenizer(sorted({episode.instruction for episode in episodes}))
+    config.text_vocab_size = tokenizer.get_vocab_size()
+    source = SequenceSource(episodes, config.uses_vision, config.image_size, failure_rate=0.3)
+    rng = np.random.default_rng(0)
+    groups = list(episode_batches(len(episodes), source.steps, batch_steps, rng))[:warmup + timed]
+    batches, build_s, steps = [], 0.0, []
+    for group in groups:
+        started = time.perf_counter()
+        sequences = source.sequences(group, seed=0)
+        if sum(len(sequence.subgoals) for sequence in sequences) > batch_steps:  # paper visual: a few steps only
+            sequence = sequences[0]
+            sequences = [StepSequence(sequence.episode_id, sequence.task_type, sequence.instruction,
+                                      sequence.subgoals[:batch_steps], sequence.recovery[:batch_steps],
+                                      sequence.images and sequence.images[:batch_steps],
+                                      sequence.detections and sequence.detections[:batch_steps])]
+        batches.append(make_batch(sequences, config, tokenizer))
+        build_s += time.perf_counter() - started
+        steps.append(batches[-1].steps)
+    rss_before_model = current_rss_mib()
+    torch.manual_seed(0)
+    model = HAPFI(config).train()
+    optimizer = model.configure_optimizer(5e-4, 0.01)
+    trainable = StepModel(model)
+    update_s = []
+    for batch in batches:
+        started = time.perf_counter()
+        loss = step_loss(trainable(batch), batch.targets, batch.steps)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+        update_s.append(time.perf_counter() - started)
+    timed_steps, timed_s = sum(steps[warmup:]), sum(update_s[warmup:])
+    return {"preset": preset, "row": row, "parameters_m": round(sum(p.numel() for p in model.parameters()) / 1e6, 2),
+            "batch_steps": steps[warmup:], "timed_updates": timed, "update_s": [round(s, 3) for s in update_s[warmup:]],
+            "samples_per_s": round(timed_steps / timed_s, 2),
+            "batch_build_s_per_step": round(build_s / sum(steps), 5),
+            "samples_per_s_with_batch_build": round(timed_steps / (timed_s + build_s / sum(steps) * timed_steps), 2),
+            "rss_before_model_mib": round(rss_before_model, 1), "peak_rss_mib": round(peak_rss_mib(), 1),
+            "peak_training_mib": round(peak_rss_mib() - rss_before_model, 1)}
+
+
+def train_steps() -> int:
+    if not TRAIN_TAR.exists():
+        return TRAIN_STEPS
+    from hapfi_ros.alfred.trajectories import load_episodes
+
+    return sum(len(episode.steps) for episode in load_episodes(TRAIN_TAR, "train"))
+
+
+def run(quick: bool = False, out: Path | None = None) -> dict:
+    out = results_path(quick, out)
+    info = machine()
+    print(f"training (samples/s, peak memory per preset and row), {describe_machine(info)}", flush=True)
+    if not VALID_SEEN_TAR.exists():
+        raise FileNotFoundError(f"the training benchmark needs the ALFRED data at {VALID_SEEN_TAR}")
+    rows = []
+    for preset in ("small", "paper"):
+        for row in ROWS:
+            command = [sys.executable, __file__, "--one", preset, row] + (["--quick"] if quick else [])
+            done = subprocess.run(command, capture_output=True, text=True, timeout=900)
+            if done.returncode != 0:
+                raise RuntimeError(f"training benchmark {preset} {row} failed:\n{done.stderr[-2000:]}")
+            measured = json.loads(done.stdout.strip().splitlines()[-1])
+            rows.append(measured)
+            print(f"  {preset:5s} {row:11s} ({measured['parameters_m']:7.2f} M): {measured['samples_per_s']:9.2f} "
+                  f"samples/s ({measured['samples_per_s_with_batch_build']:9.2f} with batch build), peak "
+                  f"{measured['peak_rss_mib']:7.0f} MiB RSS ({measured['peak_training_mib']:7.0f} MiB for training)",
+                  flush=True)
+    steps = TRAIN_STEPS if quick else train_steps()
+    lang = next(r for r in rows if r["preset"] == "small" and r["row"] == "lang")
+    epoch_s = steps / lang["samples_per_s_with_batch_build"]
+    result = {"machine": info, "quick": quick, "rows": rows, "alfred_train_steps": steps,
+              "small_lang_epoch_projected_s": round(epoch_s, 1), "goal_lang_epoch_within_600s": epoch_s <= 600}
+    print(f"  one epoch of the small language row over ALFRED train ({steps} steps): {epoch_s:.0f} s projected "
+          "(goal <= 600 s)")
+    save_result("training", result, out)
+    return result
+
+
+if __name__ == "__main__":
+    parser = standard_arguments(__doc__.split("\n\n")[0])
+    parser.add_argument("--one", nargs=2, metavar=("PRESET", "ROW"), help="measure one (preset, row), print JSON")
+    arguments = parser.parse_args()
+    if arguments.one:
+        print(json.dumps(measure_one(*arguments.one, arguments.quick)))
+    else:
+        run(arguments.quick, arguments.out)
