@@ -7,12 +7,10 @@ logs under tmp. Recorded bags are read back with rosbags' AnyReader.
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,45 +21,12 @@ from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.model.checkpoint import save_checkpoint
 
+from .ros_helpers import DOMAINS, HAPFI, PLANNER, PLAYER, REMAPS, read_bag, ros_env, run_player, wait_for_text
 from .test_model import tiny_model, tiny_tokenizer
 
-BIN = Path(sys.executable).parent
-PLANNER, PLAYER, HAPFI = BIN / "planner", BIN / "alfred_player", BIN / "hapfi"
-REMAPS = ["-r", "instruction:=task/instruction", "-r", "camera/image_raw:=rgb/image",
-          "-r", "detections:=rgb/detections"]
-DOMAINS = itertools.count(30 + os.getpid() % 30 * 2)
 pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
                                 reason="entry points missing: run .venv/bin/pip install --no-deps "
                                        "--no-build-isolation -e .")
-
-
-def ros_env(tmp_path: Path, domain: int) -> dict[str, str]:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_LOG_DIR=str(tmp_path / "ros_log"), RCUTILS_LOGGING_BUFFERED_STREAM="0", PYTHONUNBUFFERED="1")
-    return env
-
-
-def read_bag(folder: Path) -> list[tuple[str, int, str]]:
-    """(topic, time, JSON text) of every message, read by rosbags' AnyReader."""
-    from rosbags.highlevel import AnyReader
-
-    with AnyReader([folder]) as reader:
-        return [(connection.topic, stamp, reader.deserialize(raw, connection.msgtype).data)
-                for connection, stamp, raw in reader.messages()]
-
-
-def run_player(env: dict[str, str], *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([str(PLAYER), *args], env=env, capture_output=True, text=True, timeout=timeout)
-
-
-def wait_for_text(path: Path, text: str, timeout: float, process: subprocess.Popen | None = None) -> None:
-    end = time.monotonic() + timeout
-    while text not in path.read_text():
-        if process is not None and process.poll() is not None:
-            raise AssertionError(f"process exited with {process.returncode}:\n{path.read_text()}")
-        if time.monotonic() > end:
-            raise AssertionError(f"{text!r} not seen within {timeout} s:\n{path.read_text()}")
-        time.sleep(0.01)
 
 
 @pytest.fixture(scope="module")
