@@ -88,7 +88,16 @@ def time_calls(call: Callable[[], Any], repeats: int, warmup: int = 1) -> list[f
 
 
 def peak_rss_mib() -> float:
-    """This process's peak resident set size so far (ru_maxrss, KiB on Linux)."""
+    """This process's peak resident set size so far (VmHWM; ru_maxrss where /proc is missing).
+
+    VmHWM belongs to the process's own memory map; ru_maxrss keeps the parent's peak across fork + exec.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 

@@ -41,6 +41,7 @@ from hapfi_ros.training.dataset import trim_padding
 
 HISTORY_LENGTH = 4
 PRIOR_SUBGOALS = 6
+AGREEMENT_STEPS = 4
 MODULES = ("rgb", "boxes", "text", "fusion1", "grid", "text_stage2", "fusion2", "heads")
 
 
@@ -93,6 +94,23 @@ def planner_input(planner: StreamingPlanner, rgb, detections, width, height):
     return image_tensor(rgb, size), box_mask(detections, width, height, size, planner.score_threshold)
 
 
+def trimmed_agreement(model, tokenizer, episode) -> float:
+    """Largest logit difference, padded vs trimmed text, over an episode's first steps fed to two planners."""
+    padded = StreamingPlanner(model, tokenizer, HISTORY_LENGTH)
+    other = StreamingPlanner(model, tokenizer, HISTORY_LENGTH)
+    padded.reset(episode.instruction)
+    other.reset(episode.instruction)
+    trimmed = TrimmedTextPlanner(other, episode.instruction)
+    worst = 0.0
+    for step in episode.steps[:AGREEMENT_STEPS]:
+        inputs = (step.image, step.detections["detections"], step.detections["width"], step.detections["height"])
+        first, second = padded.step(*inputs).logits, trimmed.step(*inputs).logits
+        worst = max(worst, *(float((first[head] - second[head]).abs().max()) for head in first))
+        padded.executed(step.expert)
+        other.executed(step.expert)
+    return worst
+
+
 def counted(step, inputs) -> tuple[int, dict[str, int]]:
     """(total FLOPs of one call, FLOPs per top-level HAPFI module)."""
     with FlopCounterMode(display=False) as counter:
@@ -116,9 +134,7 @@ def measure_preset(preset: str, quick: bool, peak_gflops: float, frames: Frames,
     for _ in range(HISTORY_LENGTH):
         planner.step(*frames.next())
     trimmed = TrimmedTextPlanner(planner, episode.instruction)
-    inputs = frames.next()
-    same = planner.step(*inputs).logits, trimmed.step(*inputs).logits
-    difference = max(float((same[0][head] - same[1][head]).abs().max()) for head in same[0])
+    difference = trimmed_agreement(model, tokenizer, episode)
     repeats = (3 if quick else 40) if preset == "small" else (1 if quick else 6)
     result = {"history_length": HISTORY_LENGTH, "prior_subgoals": PRIOR_SUBGOALS,
               "max_logit_difference_trimmed": difference}
@@ -134,6 +150,7 @@ def measure_preset(preset: str, quick: bool, peak_gflops: float, frames: Frames,
         print(f"  {preset:5s} {name:7s}: {flops / 1e9:8.3f} GFLOP/step, p50 {timing['p50_ms']:9.2f} ms, ideal "
               f"{ideal_ms:8.2f} ms, measured/ideal {result[name]['measured_over_ideal']:.2f} "
               f"({result[name]['achieved_gflops']:.1f} GFLOP/s)", flush=True)
+    print(f"  {preset:5s} padded and trimmed logits agree within {difference:.2e}")
     if preset == "paper":
         result["goal_within_2x_of_ideal"] = result["padded"]["measured_over_ideal"] <= 2.0
     return result

@@ -19,7 +19,8 @@ import replay
 import ros_overhead
 import scaling
 import training
-from common import describe_machine, machine, results_path, save_result, standard_arguments
+from common import RESULTS, describe_machine, load_results, machine, results_path, save_result, standard_arguments
+from report import markdown, update_readme
 
 BENCHMARKS = {"latency": latency, "flops": flops, "ros_overhead": ros_overhead, "replay": replay,
               "training": training, "scaling": scaling}
@@ -46,6 +47,13 @@ def main() -> int:
     save_result("run", {"machine": info, "quick": arguments.quick, "finished_utc": datetime.now(UTC).isoformat(),
                         "seconds": seconds, "total_s": total}, out)
     print(f"all done in {total:.1f} s: {json.dumps(seconds)}; results in {out}")
+    if out.resolve() == RESULTS.resolve():
+        update_readme(load_results(out))
+        print("figures written into benchmarks/README.md")
+    else:
+        figures = out.parent / "figures.md"
+        figures.write_text(markdown(load_results(out)))
+        print(f"figures (Markdown) in {figures}")
     return 0
 
 

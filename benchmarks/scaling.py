@@ -2,7 +2,8 @@
 
 - Episode length: one 200-step episode through ``StreamingPlanner`` (``small`` full row, l = 4), each step
   followed by its executed report, so the sub-goal history grows; time and resident memory per step.
-- History length: cached per-step time for l = 1 .. 200 (window full), and the history buffer's size.
+- History length: cached per-step time for l = 1 .. 200 (window full, the same six sub-goals executed), and
+  the history buffer's size.
 - Long run: 10,000 steps (episodes of 50 steps, reset between them) with resident memory sampled every
   500 steps, and one 2,000-step episode; both with a narrow random model (the planner's bookkeeping is
   what is measured; the model's cost does not change with the step count).
@@ -28,7 +29,7 @@ from common import (
     standard_arguments,
     time_calls,
 )
-from latency import Frames
+from latency import Frames, prepared_planners
 
 from hapfi_ros.history import StreamingPlanner
 
@@ -86,8 +87,7 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     history_rows = []
     config = model.config
     for length in ((1, 16, 200) if quick else (1, 2, 4, 8, 16, 32, 64, 128, 200)):
-        planner = StreamingPlanner(model, tokenizer, length)
-        run_episode(planner, frames, experts, length + 1, instruction)  # fills the window
+        planner, _ = prepared_planners(model, tokenizer, episodes[0], length, frames)  # window full
         timing = percentiles_ms(time_calls(lambda planner=planner: planner.step(*frames.next()), 3 if quick else 20))
         buffer_mib = (length + 1) * config.num_patches * config.vision_width * 8 / 2**20  # float64 frames + sum
         history_rows.append({"history_length": length, "cached": timing, "buffer_mib": round(buffer_mib, 2)})
