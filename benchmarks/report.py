@@ -100,7 +100,8 @@ def markdown(results: dict) -> str:
         lines += ["### 3. ROS overhead (frame publish -> sub-goal, planner process, Fast DDS)", ""]
         lines += _table(["", "p50 ms", "p99 ms", "steps"],
                         [[key.replace("_", " "), ros[key]["p50_ms"], ros[key]["p99_ms"], ros[key]["n"]]
-                         for key in ("round_trip", "model_alone", "overhead", "transport_only")])
+                         for key in ("round_trip", "model_alone", "planner_reported_latency", "overhead",
+                                     "transport_only")])
     replay = results.get("replay")
     if replay:
         lines += ["### 4. Replay throughput (bundled bags)", "",

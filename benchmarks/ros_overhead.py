@@ -8,7 +8,8 @@ and its detections, and times from just before the frame's publish to the sub-go
 The model's own time is the same planner (same checkpoint, same frames, same order) run in this process
 beforehand with ``StreamingPlanner``: overhead = round trip - model alone, step by step. The planner also
 reports ``latency_ms`` (its queue to its publish); round trip minus that is the transport alone.
-Step 0 of each episode (which follows the instruction's reset) is left out.
+Step 0 of each episode (which follows the instruction's reset) and the whole first episode (warm-up) are
+left out.
 
     .venv/bin/python benchmarks/ros_overhead.py [--quick]
 """
@@ -145,7 +146,7 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     info = machine()
     print(f"ros overhead (frame publish -> sub-goal, minus model time), {describe_machine(info)}", flush=True)
     episodes = bundled_episodes()
-    episodes = episodes[:2] if quick else episodes + episodes  # about 220 steps in a full run
+    episodes = episodes[:3] if quick else episodes + episodes  # about 210 timed steps in a full run
     with tempfile.TemporaryDirectory(prefix="hapfi-bench-ros-") as folder:
         folder = Path(folder)
         checkpoint = random_checkpoint(folder / "checkpoint", "small", "full")
@@ -164,25 +165,27 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
             finally:
                 robot.close()
                 rclpy.try_shutdown()
-    round_trip, overhead, transport, model, republished = [], [], [], [], 0
-    for episode_timings, episode_alone in zip(played, alone, strict=True):
+    round_trip, overhead, transport, model, reported, republished = [], [], [], [], [], 0
+    for episode_timings, episode_alone in list(zip(played, alone, strict=True))[1:]:  # the first is a warm-up
         for (total_ms, reply, again), alone_ms in list(zip(episode_timings, episode_alone, strict=True))[1:]:
             if again:
                 republished += 1
                 continue
             round_trip.append(total_ms / 1e3)
             model.append(alone_ms / 1e3)
+            reported.append(reply["latency_ms"] / 1e3)
             overhead.append((total_ms - alone_ms) / 1e3)
             transport.append((total_ms - reply["latency_ms"]) / 1e3)
     result = {"machine": info, "quick": quick, "checkpoint": "random small full row", "history_length": HISTORY_LENGTH,
               "image": "300x300 rgb8 + detections JSON, after an executed report", "steps": len(round_trip),
               "steps_left_out_republished": republished,
               "round_trip": percentiles_ms(round_trip), "model_alone": percentiles_ms(model),
-              "overhead": percentiles_ms(overhead), "transport_only": percentiles_ms(transport)}
+              "planner_reported_latency": percentiles_ms(reported), "overhead": percentiles_ms(overhead),
+              "transport_only": percentiles_ms(transport)}
     result["goal_p50_le_3ms"] = result["overhead"]["p50_ms"] <= 3.0
     result["goal_p99_le_10ms"] = result["overhead"]["p99_ms"] <= 10.0
-    for key in ("round_trip", "model_alone", "overhead", "transport_only"):
-        print(f"  {key:14s}: p50 {result[key]['p50_ms']:8.2f} ms, p99 {result[key]['p99_ms']:8.2f} ms "
+    for key in ("round_trip", "model_alone", "planner_reported_latency", "overhead", "transport_only"):
+        print(f"  {key:24s}: p50 {result[key]['p50_ms']:8.2f} ms, p99 {result[key]['p99_ms']:8.2f} ms "
               f"({result[key]['n']} steps)")
     print(f"  goals: overhead p50 <= 3 ms {result['goal_p50_le_3ms']}, p99 <= 10 ms {result['goal_p99_le_10ms']}")
     save_result("ros_overhead", result, out)
