@@ -171,7 +171,7 @@ def measure_preset(preset: str, quick: bool, episodes: list[SyntheticEpisode]) -
     return result
 
 
-def plot(results: dict[str, dict], path: Path) -> None:
+def plot(results: dict[str, dict], path: Path, caption: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -181,17 +181,18 @@ def plot(results: dict[str, dict], path: Path) -> None:
     colours = {"small": "tab:blue", "paper": "tab:red"}
     for preset, result in results.items():
         lengths = [row["history_length"] for row in result["rows"]]
-        for path, style in (("cached", "-o"), ("naive", "--s")):
-            p50 = [row[path]["p50_ms"] for row in result["rows"]]
-            p99 = [row[path]["p99_ms"] for row in result["rows"]]
-            axis.plot(lengths, p50, style, color=colours[preset], label=f"{preset} {path} (p50)")
+        for method, style in (("cached", "-o"), ("naive", "--s")):
+            p50 = [row[method]["p50_ms"] for row in result["rows"]]
+            p99 = [row[method]["p99_ms"] for row in result["rows"]]
+            axis.plot(lengths, p50, style, color=colours[preset], label=f"{preset} {method} (p50)")
             axis.fill_between(lengths, p50, p99, color=colours[preset], alpha=0.12)
     axis.set(xscale="log", yscale="log", xlabel="history length l (past frames averaged)",
              ylabel="per-step latency (ms)", title="HAPFI per-step latency, full row (shaded: p50..p99)")
     axis.set_xticks([1, 4, 16, 64], labels=["1", "4", "16", "64"])
     axis.grid(True, which="both", alpha=0.3)
     axis.legend(fontsize=8)
-    figure.tight_layout()
+    figure.text(0.01, 0.005, caption, fontsize=6, color="grey")
+    figure.tight_layout(rect=(0, 0.03, 1, 1))
     figure.savefig(path, dpi=110)
     plt.close(figure)
 
@@ -203,7 +204,7 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     print(f"latency (cached vs naive), {describe_machine(info)}", flush=True)
     episodes = bundled_episodes()
     presets = {preset: measure_preset(preset, quick, episodes) for preset in HISTORY_LENGTHS}
-    plot(presets, plot_path)
+    plot(presets, plot_path, describe_machine(info) + (" (--quick)" if quick else ""))
     result = {"machine": info, "quick": quick, "row": "full", "prior_subgoals": PRIOR_SUBGOALS,
               "presets": presets, "plot": str(plot_path)}
     small = presets["small"]
