@@ -18,7 +18,7 @@ from torch import Tensor
 
 from hapfi_ros.model.hapfi import HAPFI, HEADS
 from hapfi_ros.model.inputs import box_mask, image_tensor
-from hapfi_ros.model.tokenizer import encode_texts
+from hapfi_ros.model.tokenizer import encode_texts, trim_padding
 from hapfi_ros.subgoal import InvalidInput, SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
@@ -112,7 +112,7 @@ class StreamingPlanner:
         """New episode: history emptied, the instruction encoded once and cached."""
         if not isinstance(instruction, str) or not instruction.strip():
             raise InvalidInput("the instruction is empty; publish the task's high-level instruction text")
-        ids, mask = encode_texts(self.tokenizer, [instruction], self.model.config.max_instruction_tokens)
+        ids, mask = trim_padding(*encode_texts(self.tokenizer, [instruction], self.model.config.max_instruction_tokens))
         ids, mask = ids.to(self.device), mask.to(self.device)
         with torch.inference_mode():
             self._instruction = (self.model.encode_instruction(ids, mask), mask)
@@ -160,8 +160,11 @@ class StreamingPlanner:
             if config.uses_vision:
                 current = self.model.encode_frames(*self._frame_inputs(rgb, detections, width, height))
             if config.uses_subgoals:
-                subgoal_ids, subgoal_mask = encode_texts(self.tokenizer, [history_string(self.buffer.subgoals)],
-                                                         config.max_subgoal_tokens, keep="end")
+                # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
+                # token encode_texts keeps: a step costs the same however long the episode has run.
+                recent = self.buffer.subgoals[-(config.max_subgoal_tokens - 2):]
+                subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
+                    self.tokenizer, [history_string(recent)], config.max_subgoal_tokens, keep="end"))
                 subgoal_ids, subgoal_mask = subgoal_ids.to(self.device), subgoal_mask.to(self.device)
             if config.uses_visual_history:
                 mean, count = self.buffer.frame_mean()

@@ -26,6 +26,7 @@ import numpy as np
 from hapfi_ros.alfred.render import detect, place_view, render_view, stable_hash
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
+from hapfi_ros.ros_io import ns_to_stamp
 from hapfi_ros.subgoal import InvalidInput, SubGoal
 from hapfi_ros.vocab import OBJECT_INDEX
 
@@ -59,17 +60,13 @@ class SyntheticEpisode:
         return str(self.metadata["episode"])
 
 
-def stamp_dict(stamp_ns: int) -> dict[str, int]:
-    return {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}
-
-
 def step_stamp(step: int) -> int:
     return T0_NS + step * STEP_NS
 
 
 def detections_message(stamp_ns: int, size: tuple[int, int], detections: list[dict]) -> dict:
     """The DESIGN §3 detections JSON object; ``size`` is (width, height)."""
-    return {"stamp": stamp_dict(stamp_ns), "frame_id": FRAME_ID, "width": size[0], "height": size[1],
+    return {"stamp": ns_to_stamp(stamp_ns), "frame_id": FRAME_ID, "width": size[0], "height": size[1],
             "detections": detections}
 
 
@@ -89,7 +86,7 @@ def executed_reports(episode: SyntheticEpisode) -> list[tuple[int, dict[str, Any
     for previous, step in zip(episode.steps, episode.steps[1:], strict=False):
         stamp = step.stamp_ns - REPORT_LEAD_NS
         reports.append((stamp, previous.expert.to_dict(
-            success=not step.recovery, stamp=stamp_dict(stamp), episode=episode.episode_id, step=previous.step)))
+            success=not step.recovery, stamp=ns_to_stamp(stamp), episode=episode.episode_id, step=previous.step)))
     return reports
 
 

@@ -66,3 +66,9 @@ def encode_texts(tokenizer: Tokenizer, texts: Sequence[str], max_tokens: int,
         tokens = [cls_id, *body, sep_id]
         ids[row, :len(tokens)] = torch.tensor(tokens, dtype=torch.int64)
     return ids, ids != 0
+
+
+def trim_padding(ids: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop the padding columns no row of the batch needs (padding does not change the model's output)."""
+    length = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
+    return ids[:, :length], mask[:, :length]

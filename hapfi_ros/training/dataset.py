@@ -18,7 +18,7 @@ import torch
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.inputs import box_mask, image_tensor
-from hapfi_ros.model.tokenizer import encode_texts
+from hapfi_ros.model.tokenizer import encode_texts, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string
 
 
@@ -86,12 +86,6 @@ class Batch:
         moved = {name: value.to(device) if isinstance(value, torch.Tensor) else value
                  for name, value in self.__dict__.items()}
         return Batch(**moved)
-
-
-def trim_padding(ids: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Drop the padding columns no row of the batch needs (padding does not change the model's output)."""
-    length = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
-    return ids[:, :length], mask[:, :length]
 
 
 def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer) -> Batch:
