@@ -138,3 +138,31 @@ def test_visual_rows_train_on_rendered_episodes_and_need_frames_to_evaluate(tmp_
     assert main(["evaluate", "--checkpoint", str(tmp_path / "full"), "--bags", "bags", "--json"]) == 0
     result = last_json(capsys)
     assert result["episodes"] == 10 and result["recovery_steps"] > 0 and "recovery_total" in result
+
+
+def test_a_visual_row_started_from_the_language_row_predicts_what_it_predicts(tmp_path) -> None:
+    from hapfi_ros.model.checkpoint import load_checkpoint
+    from hapfi_ros.model.config import HAPFIConfig
+    from hapfi_ros.model.hapfi import HAPFI
+    from hapfi_ros.training.trainer import warm_start
+
+    train(options(tmp_path / "lang", epochs=1))
+    source, tokenizer, _ = load_checkpoint(tmp_path / "lang")
+    config = dict(source.config.to_dict(), **json.loads(VISUAL_TINY), row="full", fusion_layer_scale=0.0)
+    model = HAPFI(HAPFIConfig.from_dict(config)).eval()
+    copied = warm_start(model, source)
+    assert any(name.startswith("text.") for name in copied) and "heads.action.net.0.weight" in copied
+    ids, mask = torch.tensor([[2, 5, 6, 3]]), torch.tensor([[True] * 4])
+    frames = torch.randn(1, model.config.num_patches, model.config.vision_width)
+    with torch.no_grad():
+        lang = source(ids, mask, ids, mask)[0]
+        full = model(ids, mask, ids, mask, current=frames, history=frames, history_count=torch.tensor([1]))[0]
+    # With the fusion residuals at zero the visual row starts out as the language row.
+    for name in lang:
+        assert torch.allclose(lang[name], full[name], atol=1e-5), name
+
+
+def test_init_from_keeps_the_source_tokenizer(tmp_path) -> None:
+    train(options(tmp_path / "lang", epochs=1))
+    train(options(tmp_path / "full", row="full", overrides=VISUAL_TINY, init_from=str(tmp_path / "lang")))
+    assert (tmp_path / "lang" / "tokenizer.json").read_text() == (tmp_path / "full" / "tokenizer.json").read_text()

@@ -33,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--holdout", type=float, default=0.05, help="fraction of train trajectories held out")
     parser.add_argument("--failure-rate", type=float, default=0.3,
                         help="injected failures per synthetic episode, visual rows (default 0.3)")
+    parser.add_argument("--init-from", default="", metavar="CHECKPOINT",
+                        help="start from this checkpoint's tokenizer and language side (e.g. a visual row "
+                             "from models/hapfi-lang); matching tensors are copied")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         alfred_dir=args.alfred_dir, out=args.out, row=args.row, preset=args.preset,
         navigate_target=args.navigate_target, epochs=args.epochs, batch_steps=args.batch_size, lr=args.lr,
         seed=args.seed, resume=args.resume, holdout_fraction=args.holdout, limit=args.limit,
-        failure_rate=args.failure_rate, synthetic=args.synthetic, device=args.device, overrides=args.overrides,
+        failure_rate=args.failure_rate, synthetic=args.synthetic, init_from=args.init_from, device=args.device,
+        overrides=args.overrides,
         progress=not args.no_progress))
     print(f"best hold-out total {result['best_holdout_total']:.2f} %, checkpoint in {result['out']}")
     return 0

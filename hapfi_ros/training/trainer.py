@@ -25,10 +25,11 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
-from hapfi_ros.model.checkpoint import save_checkpoint
+from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.model.config import ROWS, preset_config
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.tokenizer import train_tokenizer
+from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.training.dataset import (
     Batch,
     StepSequence,
@@ -68,6 +69,7 @@ class TrainOptions:
     failure_rate: float = 0.3       # synthetic episodes of the visual rows
     device: str = "cpu"
     overrides: str = ""             # JSON object of config overrides, e.g. '{"dropout": 0.0}'
+    init_from: str = ""             # checkpoint whose tokenizer and language side start this model
     progress: bool = True
 
 
@@ -139,6 +141,31 @@ def validate(model: HAPFI, tokenizer, source: SequenceSource, seed: int, device:
             scorer.add_episode(sequence.episode_id, sequence.task_type, predicted, sequence.subgoals,
                                sequence.recovery)
     return scorer.summary("train-holdout")
+
+
+def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
+    """Copy a trained checkpoint's matching tensors (the language side, the heads) into a new model.
+
+    Tensors of the same name and shape are copied. A head's first layer that reads F = [vision, text]
+    where the source read F = [text] gets the source's weights for the text columns and zeros for the
+    vision columns, so the new model starts out as the source and learns what vision adds.
+    Returns the names copied.
+    """
+    target, copied = model.state_dict(), []
+    with torch.no_grad():
+        for name, value in source.state_dict().items():
+            if name not in target:
+                continue
+            if target[name].shape == value.shape:
+                target[name].copy_(value)
+            elif name.startswith("heads.") and target[name].dim() == 2 and \
+                    target[name].shape[1] == value.shape[1] + model.config.vision_width:
+                target[name].zero_()
+                target[name][:, model.config.vision_width:].copy_(value)
+            else:
+                continue
+            copied.append(name)
+    return copied
 
 
 def save_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer, epoch: int, best: float) -> None:
@@ -217,9 +244,20 @@ def train(options: TrainOptions) -> dict:
     train_episodes, holdout_episodes = split_episodes(episodes, options.holdout_fraction)
     overrides = json.loads(options.overrides) if options.overrides else {}
     config = preset_config(options.preset, options.row, navigate_target=options.navigate_target, **overrides)
-    tokenizer = train_tokenizer(sorted({episode.instruction for episode in train_episodes}))
+    source = None
+    if options.init_from:
+        source, tokenizer, _ = load_checkpoint(options.init_from)
+        if source.config.navigate_target != options.navigate_target:
+            raise InvalidInput(f"{options.init_from} learned the {source.config.navigate_target!r} Navigate "
+                               f"convention, this run trains {options.navigate_target!r}")
+    else:
+        tokenizer = train_tokenizer(sorted({episode.instruction for episode in train_episodes}))
     config.text_vocab_size = tokenizer.get_vocab_size()
     model = HAPFI(config).to(device)
+    if source is not None:
+        copied = warm_start(model, source.to(device))
+        if is_main():
+            print(f"started from {options.init_from}: {len(copied)} tensors copied (its tokenizer kept)")
     optimizer = model.configure_optimizer(options.lr, options.weight_decay)
     start_epoch, best = 0, -1.0
     if options.resume and (state_folder(out) / "state.json").exists():
