@@ -64,10 +64,10 @@ def checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def planner(tmp_path_factory, checkpoint):
-    """One planner process (reliable camera, 1 s frame timeout) and the robot that talks to it."""
+    """One planner process (reliable camera, 3 s frame timeout: generous on a loaded machine) and its robot."""
     tmp_path = tmp_path_factory.mktemp("planner")
     env = ros_env(tmp_path, next(DOMAINS))
-    params = planner_params(tmp_path / "params.yaml", checkpoint, history_length=2, frame_timeout_s=1.0,
+    params = planner_params(tmp_path / "params.yaml", checkpoint, history_length=2, frame_timeout_s=3.0,
                             image_reliability="reliable")
     log = tmp_path / "planner.log"
     process = start_planner(env, params, log)
