@@ -7,6 +7,6 @@ hapfi_planner:
     trigger: "executed"          # executed: plan after each hapfi/executed report; frame: on every new frame
     sync_slop_s: 0.02            # image and detections pair when their stamps differ by at most this
     frame_timeout_s: 2.0         # wait this long for a suitable frame, then plan from the newest (stale_frame)
-    score_threshold: 0.3         # detections scored below this are ignored
+    score_threshold: 0.0         # detections scored below this are ignored (the shipped models saw every box)
     image_reliability: "best_effort"       # best_effort or reliable (must be compatible with the camera)
     instruction_durability: "transient_local"  # transient_local or volatile (volatile to hear plain publishers)

@@ -8,7 +8,7 @@ ws="$(mktemp -d)"
 trap 'rm -rf "$ws"' EXIT
 mkdir -p "$ws/src/hapfi_ros"
 # Only this package: colcon would otherwise also find the ROS packages inside .venv/share.
-tar -C "$here" --exclude=./.venv --exclude=./.git --exclude=./build --exclude=./install --exclude=./log \
+tar -C "$here" --exclude=./.venv --exclude=./.git --exclude=./.cache --exclude=./runs --exclude=./.hypothesis --exclude=./build --exclude=./install --exclude=./log \
     --exclude='*.egg-info' --exclude=__pycache__ -cf - . | tar -C "$ws/src/hapfi_ros" -xf -
 cd "$ws"
 PATH="$venv/bin:$PATH" colcon --log-base "$ws/log" build --base-paths src --event-handlers console_cohesion- \

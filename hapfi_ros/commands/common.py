@@ -17,10 +17,12 @@ def add_alfred_args(parser: argparse.ArgumentParser, split: str | None = "valid_
         parser.add_argument("--split", default=split, help=f"split to read (default {split})")
 
 
-def add_navigate_arg(parser: argparse.ArgumentParser, default: str | None = "location") -> None:
+def add_navigate_arg(parser: argparse.ArgumentParser, default: str | None = "location",
+                     default_help: str | None = None) -> None:
+    """``--navigate-target``; ``default_help`` says what the default is where it is not a fixed value."""
     parser.add_argument("--navigate-target", choices=NAVIGATE_TARGETS, default=default,
                         help="Navigate destination: ALFRED's location (e.g. CounterTop) or the next "
-                             "interaction's object (e.g. Apple)" + (f"; default {default}" if default else ""))
+                             f"interaction's object (e.g. Apple); default {default_help or default}")
 
 
 def print_json_last(result: dict[str, Any]) -> None:

@@ -31,8 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     source.add_argument("--alfred-dir",
                         help="a json_2.1.0 folder (holding the split folders) or an ALFRED .tar.xz file")
     source.add_argument("--bags", metavar="FOLDER", help="episode bags (hapfi synth / convert) to score on")
-    evaluate.add_argument("--split", default="valid_seen", help="split to read (default valid_seen)")
-    add_navigate_arg(evaluate, default=None)
+    evaluate.add_argument("--split", default="valid_seen", help="split to read with --alfred-dir (default valid_seen)")
+    add_navigate_arg(evaluate, default=None,
+                     default_help="a checkpoint's own convention; location for the template planners")
     evaluate.add_argument("--history-length", type=int, help="l for a HAPFI checkpoint (default: its own)")
     evaluate.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
     evaluate.add_argument("--classifier", help="instruction classifier folder for --planner film "

@@ -32,7 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="language row: train on rendered episodes with failures, as the visual rows do")
     parser.add_argument("--holdout", type=float, default=0.05, help="fraction of train trajectories held out")
     parser.add_argument("--failure-rate", type=float, default=0.3,
-                        help="injected failures per synthetic episode, visual rows (default 0.3)")
+                        help="probability that a rendered episode gets injected failures (visual rows and "
+                             "--synthetic; default 0.3)")
     parser.add_argument("--init-from", default="", metavar="CHECKPOINT",
                         help="start from this checkpoint's tokenizer and language side (e.g. a visual row "
                              "from models/hapfi-lang); matching tensors are copied")

@@ -134,7 +134,8 @@ class AlfredPlayer(Node):
 
     def wait_for_answer(self, executor: SingleThreadedExecutor, episode_id: str, step: int, publish,
                         timeout_s: float) -> str:
-        """Publish the frame (again every 0.5 s) until the planner answers this step; its JSON text."""
+        """Publish the frame (again every 0.5 s) until the planner answers this step; its JSON text (with the
+        episode id)."""
         end = time.monotonic() + timeout_s
         next_publish = 0.0
         while True:
@@ -146,7 +147,8 @@ class AlfredPlayer(Node):
                 answered = isinstance(data, dict) and data.get("step") == step
                 if answered and data.get("episode", episode_id) == episode_id:
                     self.answers.clear()
-                    return text
+                    # A planner that has not heard alfred/episode answers without the id: pair it by ours.
+                    return json.dumps({"episode": episode_id, **data})
             self.answers.clear()
             now = time.monotonic()
             if now > end:

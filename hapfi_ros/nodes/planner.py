@@ -59,7 +59,7 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("trigger", "executed", "executed: plan after each hapfi/executed report; frame: on every new frame"),
     ("sync_slop_s", 0.02, "image and detections pair when their stamps differ by at most this (s)"),
     ("frame_timeout_s", 2.0, "wait this long for a suitable frame, then plan from the newest (stale_frame)"),
-    ("score_threshold", 0.3, "detections scored below this are ignored"),
+    ("score_threshold", 0.0, "detections scored below this are ignored (0: every box, as in training)"),
     ("image_reliability", "best_effort", "camera QoS reliability: best_effort or reliable"),
     ("instruction_durability", "transient_local",
      "instruction QoS durability: transient_local or volatile (volatile hears plain publishers)"),
@@ -103,7 +103,8 @@ class PlannerNode(Node):
         self.planner, config = self._load_planner(value)
         self.assembler = StepAssembler(
             int(value["sync_slop_s"] * 1e9), int(value["frame_timeout_s"] * 1e9),
-            needs_image=config.uses_vision, needs_detections=config.uses_boxes,
+            # Planning on frames needs frames, also for a row that does not look at them.
+            needs_image=config.uses_vision or self.trigger == "frame", needs_detections=config.uses_boxes,
             pick_newest=self.trigger == "frame")
         self.lock = threading.Lock()
         self.tasks: queue.Queue = queue.Queue()
@@ -201,9 +202,10 @@ class PlannerNode(Node):
         return True
 
     def _submit(self, ready: list[StepReady]) -> None:
+        """Queue ready steps for the worker with the episode id they were asked for (called under the lock)."""
         now = time.monotonic_ns()
         for item in ready:
-            self.tasks.put(("step", item, now))
+            self.tasks.put(("step", (item, self.episode_id), now))
 
     def on_image(self, msg: Image) -> None:
         try:
@@ -297,12 +299,12 @@ class PlannerNode(Node):
                 elif kind == "executed":
                     self.planner.executed(item)
                 else:
-                    self._plan(item, queued_ns)
+                    self._plan(*item, queued_ns)
             except Exception as error:  # noqa: BLE001 - a bad step must not kill the worker
                 self.inputs_rejected += 1
                 self.get_logger().error(f"{kind} failed: {error}", throttle_duration_sec=WARN_THROTTLE_S)
 
-    def _plan(self, ready: StepReady, queued_ns: int) -> None:
+    def _plan(self, ready: StepReady, episode_id: str | None, queued_ns: int) -> None:
         frame = ready.frame
         rgb = detections = width = height = None
         if frame is not None:
@@ -315,10 +317,7 @@ class PlannerNode(Node):
                 detections = []
         prediction = self.planner.step(rgb=rgb, detections=detections, width=width, height=height)
         latency_ms = (time.monotonic_ns() - queued_ns) / 1e6
-        extra: dict[str, Any] = {}
-        with self.lock:
-            if self.episode_id is not None:
-                extra["episode"] = self.episode_id
+        extra: dict[str, Any] = {} if episode_id is None else {"episode": episode_id}
         extra["step"] = ready.step
         reply = prediction.subgoal.to_dict(**extra)
         reply["scores"] = {key: round(float(score), 4) for key, score in prediction.scores.items()}
@@ -335,7 +334,8 @@ class PlannerNode(Node):
         if self.trigger == "frame":
             self.planner.executed(prediction.subgoal)
             with self.lock:
-                self._submit(self.assembler.request_next(None, time.monotonic_ns()))
+                if ready.episode == self.assembler.episode:  # not when a new instruction came meanwhile
+                    self._submit(self.assembler.request_next(None, time.monotonic_ns()))
 
     def publish_diagnostics(self) -> None:
         with self.lock:
