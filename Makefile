@@ -24,9 +24,9 @@ $(STAMP): requirements.txt setup.py
 
 setup: $(STAMP)
 
-## The main job.
+## The main job: planner + player over ROS 2, the bundled bags replayed, the score table printed.
 demo: setup
-	$(VENV)/bin/hapfi data stats --alfred-dir test/fixtures/alfred --split train
+	$(HAPFI) demo
 
 lint: setup
 	$(VENV)/bin/ruff check .
