@@ -18,17 +18,16 @@ import tempfile
 import time
 from pathlib import Path
 
-from hapfi_ros.paths import find_shipped_model, find_shipped_path
+from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model, find_shipped_path
 from hapfi_ros.subgoal import InvalidInput
 
-SHIPPED_MODEL = "hapfi-full"
 SHUTDOWN_WAIT_S = 15.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     demo = subparsers.add_parser("demo", help="run the planner and replay the bundled bags through it (main job)")
     demo.add_argument("--bags", help="episode bag or folder of bags (default: the bundled bags/)")
-    demo.add_argument("--checkpoint", help=f"model folder (default: the shipped models/{SHIPPED_MODEL})")
+    demo.add_argument("--checkpoint", help=f"model folder (default: the shipped models/{DEFAULT_MODEL})")
     demo.add_argument("--out", help="folder for the recorded plan bag and the ROS logs (default: a new temp folder)")
     demo.add_argument("--timeout", type=float, default=60.0,
                       help="seconds the player waits for the planner and for each answer (default 60)")
@@ -60,7 +59,7 @@ def _stop(process: subprocess.Popen) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     bags = Path(args.bags) if args.bags else find_shipped_path("bags")
-    checkpoint = Path(args.checkpoint) if args.checkpoint else find_shipped_model(SHIPPED_MODEL)
+    checkpoint = Path(args.checkpoint) if args.checkpoint else find_shipped_model(DEFAULT_MODEL)
     if not checkpoint.is_dir():
         raise InvalidInput(f"checkpoint {checkpoint} is not a folder")
     params = find_shipped_path("config", "planner.yaml")

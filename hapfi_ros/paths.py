@@ -8,6 +8,8 @@ from pathlib import Path
 
 PACKAGE = "hapfi_ros"
 SOURCE_ROOT = Path(__file__).resolve().parents[1]
+#: The planner's default checkpoint, under models/.
+DEFAULT_MODEL = "hapfi-full"
 
 
 def share_candidates() -> list[Path]:

@@ -21,6 +21,7 @@ from rosbags.rosbag2.errors import WriterError
 from rosbags.typesys import Stores, get_typestore
 
 from hapfi_ros.alfred.synth import T0_NS, EpisodeStep, SyntheticEpisode, executed_reports, expert_message
+from hapfi_ros.ros_io import rgb_from_image_msg, stamp_to_ns
 from hapfi_ros.subgoal import InvalidInput, SubGoal
 
 STRING = "std_msgs/msg/String"
@@ -29,7 +30,6 @@ EPISODE_TOPICS = {"alfred/episode", "instruction", "camera/image_raw", "detectio
                   "alfred/expert_subgoal", "hapfi/executed"}
 LATCHED_TOPICS = {"alfred/episode", "instruction"}
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 
 
 class BagError(InvalidInput):
@@ -150,18 +150,11 @@ def iter_bag_messages(folder: str | Path) -> Iterator[tuple[str, int, object]]:
 
 
 def image_array(message: object) -> np.ndarray:
-    """A sensor_msgs/Image as an (H, W, 3) RGB uint8 array (rgb8, bgr8 or mono8)."""
-    channels = ENCODINGS.get(message.encoding)
-    if channels is None:
-        raise BagError(f"image encoding {message.encoding!r} not supported (use one of {sorted(ENCODINGS)})")
-    data = np.asarray(message.data, dtype=np.uint8)
-    if message.step < message.width * channels or data.size < message.step * message.height:
-        raise BagError(f"image of {message.width}x{message.height} {message.encoding} has too little data")
-    rows = data[:message.step * message.height].reshape(message.height, message.step)
-    pixels = rows[:, :message.width * channels].reshape(message.height, message.width, channels)
-    if channels == 1:
-        return np.repeat(pixels, 3, axis=2)
-    return pixels[..., ::-1].copy() if message.encoding == "bgr8" else pixels.copy()
+    """A sensor_msgs/Image as an (H, W, 3) RGB uint8 array (rgb8, bgr8 or mono8) of its own."""
+    try:
+        return np.ascontiguousarray(rgb_from_image_msg(message))
+    except InvalidInput as error:
+        raise BagError(f"bad image in the bag: {error}") from None
 
 
 def _json(folder: Path, topic: str, text: str) -> dict:
@@ -190,12 +183,12 @@ def read_episode_bag(folder: str | Path) -> SyntheticEpisode:
         elif topic == "instruction":
             instruction = message.data
         elif topic == "camera/image_raw":
-            stamp_ns = message.header.stamp.sec * 10**9 + message.header.stamp.nanosec
+            stamp_ns = stamp_to_ns(message.header.stamp.sec, message.header.stamp.nanosec)
             images.append((stamp_ns, image_array(message)))
         elif topic == "detections":
             value = _json(folder, topic, message.data)
             stamp_value = value.get("stamp", {})
-            detections[int(stamp_value.get("sec", 0)) * 10**9 + int(stamp_value.get("nanosec", 0))] = value
+            detections[stamp_to_ns(stamp_value.get("sec", 0), stamp_value.get("nanosec", 0))] = value
         elif topic == "alfred/expert_subgoal":
             experts.append(_json(folder, topic, message.data))
     missing = sorted(EPISODE_TOPICS - topics_seen)

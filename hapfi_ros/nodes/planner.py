@@ -47,7 +47,6 @@ from hapfi_ros.step_assembler import StepAssembler, StepReady
 from hapfi_ros.subgoal import InvalidInput
 
 NODE_NAME = "hapfi_planner"
-SHIPPED_MODEL = "hapfi-full"
 TRIGGERS = ("executed", "frame")
 RELIABILITIES = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
 DURABILITIES = {"transient_local": DurabilityPolicy.TRANSIENT_LOCAL, "volatile": DurabilityPolicy.VOLATILE}
@@ -149,10 +148,10 @@ class PlannerNode(Node):
     def _load_planner(self, value: dict[str, Any]):
         from hapfi_ros.history import StreamingPlanner
         from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
-        from hapfi_ros.paths import find_shipped_model
+        from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
 
         try:
-            folder = Path(value["checkpoint"]) if value["checkpoint"] else find_shipped_model(SHIPPED_MODEL)
+            folder = Path(value["checkpoint"]) if value["checkpoint"] else find_shipped_model(DEFAULT_MODEL)
             model, tokenizer, _ = load_checkpoint(folder, value["device"])
             planner = StreamingPlanner(model, tokenizer, history_length=value["history_length"] or None,
                                        device=value["device"], score_threshold=value["score_threshold"])
