@@ -192,7 +192,10 @@ def test_load_every_report_is_answered_once_and_drops_are_counted(planner):
 
 
 def test_a_flood_of_executed_reports_is_bounded_and_the_planner_recovers(planner):
-    """Valid reports far faster than inference: at most MAX_PENDING_TASKS wait, the rest are rejected."""
+    """Valid reports far faster than inference: DDS keeps at most REPORT_DEPTH of them while the planner
+    plans (the oldest are lost there), each kept one is answered once, and the planner plans normally after."""
+    from hapfi_ros.nodes.planner import REPORT_DEPTH
+
     robot = planner["robot"]
     rgb = RNG.integers(0, 256, (40, 40, 3), dtype=np.uint8)
     robot.text(robot.instruction_pub, "Slice the bread.")
@@ -205,10 +208,11 @@ def test_a_flood_of_executed_reports_is_bounded_and_the_planner_recovers(planner
         robot.report(PICKUP, s(2) + index * 1000)
         robot.executor.spin_once(timeout_sec=0)
     robot.spin(1.0)
-    after = counters(robot.fresh_diagnostics(lambda d: True, 5))
+    diagnostics = robot.fresh_diagnostics(lambda d: True, 5)
+    after = counters(diagnostics)
     steps = [reply["step"] for reply in robot.replies]
-    assert len(steps) == len(set(steps)) and after["inputs_rejected"] > before["inputs_rejected"]
-    assert "than the planner plans" in planner["log"].read_text()
+    assert steps == sorted(set(steps)) and after["inputs_rejected"] == before["inputs_rejected"]
+    assert REPORT_DEPTH <= int(diagnostics["step"]) <= 400, diagnostics["step"]  # one step per report taken
     # Drained: the last open request is answered (stale, after frame_timeout_s) and nothing waits.
     last = int(robot.fresh_diagnostics(lambda d: d["waiting_for_frame"] == "False", 20)["step"])
     robot.wait_until(lambda: robot.replies[-1]["step"] == last, 20, "the flood's last step")

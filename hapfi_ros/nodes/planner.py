@@ -3,9 +3,10 @@
 
 A thin rclpy shell around plain objects: :class:`~hapfi_ros.step_assembler.StepAssembler` decides
 which frame answers which step (DESIGN §2), :class:`~hapfi_ros.history.StreamingPlanner` runs HAPFI.
-Subscription callbacks only parse and pair messages (cheap, under a lock); inference runs on a worker
-thread fed through a queue, so the executor keeps serving subscriptions during a step, and frames
-arriving meanwhile only refresh the assembler's bounded buffer.
+Everything runs on the single-threaded executor: a callback parses and pairs its message and, when
+that answers a step, plans it at once. No second Python thread competes for the GIL (a worker thread
+did, and under a flood of frames the two starved each other). While a step is planned, DDS keeps the
+newest camera frames (depth 2) and up to ``REPORT_DEPTH`` executed reports; nothing queues in Python.
 
     ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml -p checkpoint:=models/hapfi-full
 """
@@ -13,9 +14,7 @@ arriving meanwhile only refresh the assembler's bounded buffer.
 from __future__ import annotations
 
 import json
-import queue
 import sys
-import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -67,9 +66,9 @@ POLL_PERIOD_S = 0.05
 DIAGNOSTICS_PERIOD_S = 1.0
 WARN_THROTTLE_S = 5.0
 LATENCY_WINDOW = 500
-#: Most tasks (resets, reports, steps) waiting for the inference worker; instructions and reports
-#: arriving beyond this are rejected (counted), so a flood cannot grow the queue without bound.
-MAX_PENDING_TASKS = 64
+#: Executed reports DDS keeps for the planner while it plans (reliable, keep last): a robot waits for
+#: each answer, so more than a few never wait; a flood beyond this loses its oldest reports in DDS.
+REPORT_DEPTH = 100
 
 
 class StartupError(Exception):
@@ -105,8 +104,6 @@ class PlannerNode(Node):
             # Planning on frames needs frames, also for a row that does not look at them.
             needs_image=config.uses_vision or self.trigger == "frame", needs_detections=config.uses_boxes,
             pick_newest=self.trigger == "frame")
-        self.lock = threading.Lock()
-        self.tasks: queue.Queue = queue.Queue()
         self.instruction: str | None = None
         self.episode_message: dict[str, Any] = {}
         self.episode_id: str | None = None
@@ -118,6 +115,8 @@ class PlannerNode(Node):
         self.last_warning: dict[str, float] = {}
 
         reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        reports = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REPORT_DEPTH,
+                             reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         images = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=image_reliability)
@@ -132,14 +131,12 @@ class PlannerNode(Node):
                                  event_callbacks=self._subscription_events("detections"))
         self.create_subscription(String, "instruction", self.on_instruction, instruction,
                                  event_callbacks=self._subscription_events("instruction", "instruction_durability"))
-        self.create_subscription(String, "hapfi/executed", self.on_executed, reliable,
+        self.create_subscription(String, "hapfi/executed", self.on_executed, reports,
                                  event_callbacks=self._subscription_events("hapfi/executed"))
         self.create_subscription(String, "alfred/episode", self.on_episode, latched,
                                  event_callbacks=self._subscription_events("alfred/episode"))
         self.create_timer(POLL_PERIOD_S, self.on_poll)
         self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
-        self.worker = threading.Thread(target=self._work, name="hapfi-inference", daemon=True)
-        self.worker.start()
         self.get_logger().info(
             f"planning with {self.checkpoint} ({config.row} row, l={self.planner_history_length}) on "
             f"{value['device']}, trigger {self.trigger}; waiting for an instruction on "
@@ -182,7 +179,7 @@ class PlannerNode(Node):
 
         return PublisherEventCallbacks(incompatible_qos=incompatible)
 
-    # -- subscriptions (cheap: parse, pair, hand ready steps to the worker) ------------------------
+    # -- subscriptions (parse, pair, plan the steps that became ready) -------------------------------
     def _reject(self, topic: str, error: Exception) -> None:
         """Count a bad message; warn at most once per WARN_THROTTLE_S for each topic."""
         self.inputs_rejected += 1
@@ -191,20 +188,15 @@ class PlannerNode(Node):
             self.last_warning[topic] = now
             self.get_logger().warning(f"rejected a message on {self.resolve_topic_name(topic)}: {error}")
 
-    def _overloaded(self, topic: str) -> bool:
-        """Reject (and count) a message that would queue more work while MAX_PENDING_TASKS wait."""
-        pending = self.tasks.qsize()
-        if pending < MAX_PENDING_TASKS:
-            return False
-        self._reject(topic, InvalidInput(f"{pending} tasks already wait for inference: messages arrive faster "
-                                         "than the planner plans"))
-        return True
-
-    def _submit(self, ready: list[StepReady]) -> None:
-        """Queue ready steps for the worker with the episode id they were asked for (called under the lock)."""
-        now = time.monotonic_ns()
+    def _run(self, ready: list[StepReady]) -> None:
+        """Plan each answered step; a step that fails is counted and logged, never kills the node."""
+        started_ns = time.monotonic_ns()
         for item in ready:
-            self.tasks.put(("step", (item, self.episode_id), now))
+            try:
+                self._plan(item, started_ns)
+            except Exception as error:  # noqa: BLE001 - a bad step must not stop the planner
+                self.inputs_rejected += 1
+                self.get_logger().error(f"step {item.step} failed: {error}", throttle_duration_sec=WARN_THROTTLE_S)
 
     def on_image(self, msg: Image) -> None:
         try:
@@ -212,9 +204,7 @@ class PlannerNode(Node):
         except InvalidInput as error:
             self._reject("camera/image_raw", error)
             return
-        stamp_ns = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
-        with self.lock:
-            self._submit(self.assembler.add_image(stamp_ns, rgb))
+        self._run(self.assembler.add_image(stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec), rgb))
 
     def on_detections(self, msg: String) -> None:
         try:
@@ -222,25 +212,20 @@ class PlannerNode(Node):
         except InvalidInput as error:
             self._reject("detections", error)
             return
-        unknown = sum(class_id_of_label(box["label"]) is None for box in detections.boxes)
-        with self.lock:
-            self.unknown_labels += unknown
-            self._submit(self.assembler.add_detections(detections))
+        self.unknown_labels += sum(class_id_of_label(box["label"]) is None for box in detections.boxes)
+        self._run(self.assembler.add_detections(detections))
 
     def on_instruction(self, msg: String) -> None:
         try:
             instruction = parse_instruction(msg.data)
+            self.planner.reset(instruction)
         except InvalidInput as error:
             self._reject("instruction", error)
             return
-        if self._overloaded("instruction"):
-            return
-        with self.lock:
-            self.instruction = instruction
-            self.episode_id = self._matching_episode_id()
-            self.tasks.put(("reset", instruction, 0))
-            self._submit(self.assembler.reset(time.monotonic_ns()))
+        self.instruction = instruction
+        self.episode_id = self._matching_episode_id()
         self.get_logger().info(f"new instruction: {instruction!r:.120}")
+        self._run(self.assembler.reset(time.monotonic_ns()))
 
     def on_episode(self, msg: String) -> None:
         try:
@@ -248,10 +233,9 @@ class PlannerNode(Node):
         except InvalidInput as error:
             self._reject("alfred/episode", error)
             return
-        with self.lock:
-            self.episode_message = episode
-            if self.instruction is not None:
-                self.episode_id = self._matching_episode_id()
+        self.episode_message = episode
+        if self.instruction is not None:
+            self.episode_id = self._matching_episode_id()
 
     def _matching_episode_id(self) -> str | None:
         """The alfred/episode id when that message is about the current instruction (or says nothing of it)."""
@@ -270,40 +254,23 @@ class PlannerNode(Node):
             self.get_logger().warning("ignoring hapfi/executed: trigger is 'frame'",
                                       throttle_duration_sec=WARN_THROTTLE_S)
             return
-        if self._overloaded("hapfi/executed"):
+        try:
+            ready = self.assembler.request_next(report.stamp_ns, time.monotonic_ns())
+        except InvalidInput as error:
+            self._reject("hapfi/executed", error)
             return
-        with self.lock:
-            try:
-                ready = self.assembler.request_next(report.stamp_ns, time.monotonic_ns())
-            except InvalidInput as error:
-                self._reject("hapfi/executed", error)
-                return
-            self.reports_failed += not report.success
-            self.tasks.put(("executed", report.subgoal, 0))
-            self._submit(ready)
+        self.reports_failed += not report.success
+        # A step still open is answered (stale) before the report joins the sub-goal history.
+        self._run([item for item in ready if item.step != self.assembler.step])
+        self.planner.executed(report.subgoal)
+        self._run([item for item in ready if item.step == self.assembler.step])
 
     def on_poll(self) -> None:
-        with self.lock:
-            self._submit(self.assembler.poll(time.monotonic_ns()))
+        self._run(self.assembler.poll(time.monotonic_ns()))
 
-    # -- inference worker ------------------------------------------------------------------------
-    def _work(self) -> None:
-        while True:
-            kind, item, queued_ns = self.tasks.get()
-            if kind == "stop":
-                return
-            try:
-                if kind == "reset":
-                    self.planner.reset(item)
-                elif kind == "executed":
-                    self.planner.executed(item)
-                else:
-                    self._plan(*item, queued_ns)
-            except Exception as error:  # noqa: BLE001 - a bad step must not kill the worker
-                self.inputs_rejected += 1
-                self.get_logger().error(f"{kind} failed: {error}", throttle_duration_sec=WARN_THROTTLE_S)
-
-    def _plan(self, ready: StepReady, episode_id: str | None, queued_ns: int) -> None:
+    # -- planning ----------------------------------------------------------------------------------
+    def _plan(self, ready: StepReady, started_ns: int) -> None:
+        """Run HAPFI on the step's frame and publish the sub-goal (``latency_ms``: callback start to publish)."""
         frame = ready.frame
         rgb = detections = width = height = None
         if frame is not None:
@@ -315,8 +282,8 @@ class PlannerNode(Node):
             elif self.assembler.needs_detections:
                 detections = []
         prediction = self.planner.step(rgb=rgb, detections=detections, width=width, height=height)
-        latency_ms = (time.monotonic_ns() - queued_ns) / 1e6
-        extra: dict[str, Any] = {} if episode_id is None else {"episode": episode_id}
+        latency_ms = (time.monotonic_ns() - started_ns) / 1e6
+        extra: dict[str, Any] = {} if self.episode_id is None else {"episode": self.episode_id}
         extra["step"] = ready.step
         reply = prediction.subgoal.to_dict(**extra)
         reply["scores"] = {key: round(float(score), 4) for key, score in prediction.scores.items()}
@@ -327,27 +294,24 @@ class PlannerNode(Node):
             reply["stale_frame"] = True
             self.get_logger().warning(f"step {ready.step}: no suitable frame in time, planned from the newest")
         self.subgoal_pub.publish(String(data=json.dumps(reply)))
-        with self.lock:
-            self.steps_planned += 1
-            self.latencies_ms.append(latency_ms)
+        self.steps_planned += 1
+        self.latencies_ms.append(latency_ms)
         if self.trigger == "frame":
             self.planner.executed(prediction.subgoal)
-            with self.lock:
-                if ready.episode == self.assembler.episode:  # not when a new instruction came meanwhile
-                    self._submit(self.assembler.request_next(None, time.monotonic_ns()))
+            # The newest buffered frame may answer the next step at once; otherwise the next frame will.
+            self._run(self.assembler.request_next(None, time.monotonic_ns()))
 
     def publish_diagnostics(self) -> None:
-        with self.lock:
-            assembler = self.assembler
-            values = {
-                "steps_planned": self.steps_planned, "frames_received": assembler.frames_received,
-                "frames_dropped": assembler.frames_dropped, "duplicate_frames": assembler.duplicates,
-                "out_of_order_frames": assembler.out_of_order, "unknown_labels": self.unknown_labels,
-                "stale_frame_steps": assembler.stale_steps, "superseded_requests": assembler.superseded,
-                "inputs_rejected": self.inputs_rejected, "failed_reports": self.reports_failed,
-                "episode": self.episode_id or "", "step": assembler.step, "waiting_for_frame": assembler.waiting,
-            }
-            latencies = np.array(self.latencies_ms) if self.latencies_ms else None
+        assembler = self.assembler
+        values = {
+            "steps_planned": self.steps_planned, "frames_received": assembler.frames_received,
+            "frames_dropped": assembler.frames_dropped, "duplicate_frames": assembler.duplicates,
+            "out_of_order_frames": assembler.out_of_order, "unknown_labels": self.unknown_labels,
+            "stale_frame_steps": assembler.stale_steps, "superseded_requests": assembler.superseded,
+            "inputs_rejected": self.inputs_rejected, "failed_reports": self.reports_failed,
+            "episode": self.episode_id or "", "step": assembler.step, "waiting_for_frame": assembler.waiting,
+        }
+        latencies = np.array(self.latencies_ms) if self.latencies_ms else None
         values["latency_p50_ms"] = round(float(np.percentile(latencies, 50)), 2) if latencies is not None else ""
         values["latency_p99_ms"] = round(float(np.percentile(latencies, 99)), 2) if latencies is not None else ""
         status = DiagnosticStatus(
@@ -359,11 +323,6 @@ class PlannerNode(Node):
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.diagnostics_pub.publish(array)
-
-    def destroy_node(self) -> None:
-        self.tasks.put(("stop", None, 0))
-        self.worker.join(timeout=5.0)
-        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:
