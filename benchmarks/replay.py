@@ -4,8 +4,10 @@ The planner (``planner`` entry point, random-weight ``small`` full-row checkpoin
 (``alfred_player --episode bags/ --record ...``) run as two processes over Fast DDS, as ``hapfi demo``
 runs them. The per-step replay time is the interval between consecutive sub-goals the player records
 within an episode (its plan bag, read back with rosbags): everything a step costs, from the executed
-report and the frame's publish to the answer's recording. The model alone is ``StreamingPlanner`` on the
-same steps in this process. Goal: (replay - model) per step <= item 3's ROS overhead p50 + 2 ms.
+report and the frame's publish to the answer's recording. The model's own time is the ``inference_ms``
+each recorded sub-goal carries (HAPFI's step on that frame in the planner process); for comparison the
+same steps also run in this process with ``StreamingPlanner`` ("model alone here").
+Goal: (replay - inference) per step <= item 3's ROS overhead p50 + 2 ms.
 
     .venv/bin/python benchmarks/replay.py [--quick]
 """
@@ -38,14 +40,17 @@ from ros_overhead import HISTORY_LENGTH, model_alone_ms
 from hapfi_ros.alfred.bags import find_episode_bags, iter_bag_messages
 
 
-def recorded_intervals(record: Path) -> dict[str, list[float]]:
-    """Seconds between consecutive recorded sub-goals of each episode (the first step of each has none)."""
-    times: dict[str, list[int]] = {}
+def recorded_intervals(record: Path) -> dict[str, list[tuple[float, float]]]:
+    """(seconds since the previous recorded sub-goal, the step's inference seconds) for each step of each
+    episode but its first."""
+    answers: dict[str, list[tuple[int, float]]] = {}
     for topic, stamp_ns, message in iter_bag_messages(record):
         if topic == "hapfi/subgoal":
-            times.setdefault(json.loads(message.data)["episode"], []).append(stamp_ns)
-    return {episode: [(b - a) / 1e9 for a, b in zip(stamps, stamps[1:], strict=False)]
-            for episode, stamps in times.items()}
+            reply = json.loads(message.data)
+            answers.setdefault(reply["episode"], []).append((stamp_ns, reply["inference_ms"] / 1e3))
+    return {episode: [((b - a) / 1e9, inference_s) for (a, _), (b, inference_s) in zip(steps, steps[1:],
+                                                                                      strict=False)]
+            for episode, steps in answers.items()}
 
 
 def run(quick: bool = False, out: Path | None = None) -> dict:
@@ -72,15 +77,19 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
         if player.returncode != 0:
             raise RuntimeError(f"alfred_player failed ({player.returncode}):\n{player.stderr[-2000:]}")
         intervals = recorded_intervals(folder / "plans")
-    replay = [interval for episode in episodes for interval in intervals[episode.episode_id]]
+    replay = [interval for episode in episodes for interval, _ in intervals[episode.episode_id]]
+    inference = [seconds for episode in episodes for _, seconds in intervals[episode.episode_id]]
     model = [ms / 1e3 for times in alone for ms in times]
     steps = sum(len(episode.steps) for episode in episodes)
-    replay_ms, model_ms = sum(replay) / len(replay) * 1e3, sum(model) / len(model) * 1e3
+    replay_ms, inference_ms, model_ms = (sum(values) / len(values) * 1e3 for values in (replay, inference, model))
     result = {"machine": info, "quick": quick, "checkpoint": "random small full row", "episodes": len(episodes),
               "steps": steps, "timed_steps": len(replay),
-              "replay_steps_per_s": round(1e3 / replay_ms, 1), "model_alone_steps_per_s": round(1e3 / model_ms, 1),
-              "replay_step": percentiles_ms(replay), "model_alone_step": percentiles_ms(model),
-              "difference_per_step_ms": round(replay_ms - model_ms, 3),
+              "replay_steps_per_s": round(1e3 / replay_ms, 1), "inference_steps_per_s": round(1e3 / inference_ms, 1),
+              "model_alone_here_steps_per_s": round(1e3 / model_ms, 1),
+              "replay_step": percentiles_ms(replay), "inference_step": percentiles_ms(inference),
+              "model_alone_here_step": percentiles_ms(model),
+              "difference_per_step_ms": round(replay_ms - inference_ms, 3),
+              "difference_from_model_alone_here_ms": round(replay_ms - model_ms, 3),
               "player_wall_s_with_startup": round(wall_s, 2),
               "player_steps_per_s_with_startup": round(steps / wall_s, 1)}
     overhead = load_results(out).get("ros_overhead", {}).get("overhead", {}).get("p50_ms")
@@ -88,9 +97,11 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
         result["allowed_difference_ms"] = round(overhead + 2.0, 3)
         result["goal_difference_le_overhead_plus_2ms"] = result["difference_per_step_ms"] <= overhead + 2.0
     print(f"  replay {result['replay_steps_per_s']:.1f} steps/s (mean {replay_ms:.2f} ms/step, p50 "
-          f"{result['replay_step']['p50_ms']:.2f}), model alone {result['model_alone_steps_per_s']:.1f} steps/s "
-          f"(mean {model_ms:.2f} ms/step); difference {result['difference_per_step_ms']:.2f} ms/step"
+          f"{result['replay_step']['p50_ms']:.2f}), its inference {result['inference_steps_per_s']:.1f} steps/s "
+          f"(mean {inference_ms:.2f} ms/step); difference {result['difference_per_step_ms']:.2f} ms/step"
           + (f" (goal <= {result['allowed_difference_ms']:.2f})" if overhead is not None else ""))
+    print(f"  model alone here {result['model_alone_here_steps_per_s']:.1f} steps/s (mean {model_ms:.2f} ms/step): "
+          f"replay - that = {result['difference_from_model_alone_here_ms']:.2f} ms/step")
     print(f"  player process: {steps} steps in {wall_s:.1f} s with start-up "
           f"({result['player_steps_per_s_with_startup']} steps/s)")
     save_result("replay", result, out)

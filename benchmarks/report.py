@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from common import BENCH_DIR, RESULTS, describe_machine, load_results
+from ros_overhead import FIGURES
 
 README = BENCH_DIR / "README.md"
 START, END = "<!-- figures:start -->", "<!-- figures:end -->"
@@ -100,15 +101,16 @@ def markdown(results: dict) -> str:
         lines += ["### 3. ROS overhead (frame publish -> sub-goal, planner process, Fast DDS)", ""]
         lines += _table(["", "p50 ms", "p99 ms", "steps"],
                         [[key.replace("_", " "), ros[key]["p50_ms"], ros[key]["p99_ms"], ros[key]["n"]]
-                         for key in ("round_trip", "model_alone", "planner_reported_latency", "overhead",
-                                     "transport_only")])
+                         for key in FIGURES])
     replay = results.get("replay")
     if replay:
         lines += ["### 4. Replay throughput (bundled bags)", "",
                   f"player + planner {replay['replay_steps_per_s']} steps/s "
-                  f"(p50 {replay['replay_step']['p50_ms']} ms), model alone {replay['model_alone_steps_per_s']} "
-                  f"steps/s (p50 {replay['model_alone_step']['p50_ms']} ms); "
-                  f"difference {replay['difference_per_step_ms']} ms per step over {replay['timed_steps']} steps; "
+                  f"(p50 {replay['replay_step']['p50_ms']} ms), the planner's inference on those steps "
+                  f"{replay['inference_steps_per_s']} steps/s (p50 {replay['inference_step']['p50_ms']} ms); "
+                  f"difference {replay['difference_per_step_ms']} ms per step over {replay['timed_steps']} steps "
+                  f"({replay['difference_from_model_alone_here_ms']} ms against the model alone in the benchmark "
+                  f"process, {replay['model_alone_here_steps_per_s']} steps/s); "
                   f"the player process, start-up included: {replay['player_steps_per_s_with_startup']} steps/s.", ""]
     training = results.get("training")
     if training:

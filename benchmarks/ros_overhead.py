@@ -5,9 +5,12 @@ checkpoint) over real Fast DDS on a private domain. This process plays the robot
 publishes the ``hapfi/executed`` report of the previous step, then the bundled bags' 300x300 rgb8 frame
 and its detections, and times from just before the frame's publish to the sub-goal's arrival.
 
-The model's own time is the same planner (same checkpoint, same frames, same order) run in this process
-beforehand with ``StreamingPlanner``: overhead = round trip - model alone, step by step. The planner also
-reports ``latency_ms`` (its queue to its publish); round trip minus that is the transport alone.
+The model's own time is the ``inference_ms`` the planner reports with each sub-goal (HAPFI's step on that
+very frame, in the planner process): overhead = round trip - inference_ms, step by step. Round trip minus
+the planner's ``latency_ms`` (the answering callback to its publish) is the transport alone. For
+comparison, the same steps also run beforehand in this process with ``StreamingPlanner`` ("model alone
+here"): in another process the same step can take a few ms more or less, which ``round trip - model alone
+here`` mixes into the overhead.
 Step 0 of each episode (which follows the instruction's reset) and the whole first episode (warm-up) are
 left out.
 
@@ -41,9 +44,12 @@ from hapfi_ros.history import StreamingPlanner
 from hapfi_ros.model.checkpoint import load_checkpoint
 
 HISTORY_LENGTH = 4
-SCORE_THRESHOLD = 0.3  # the planner's default
+SCORE_THRESHOLD = 0.0  # the planner's default (config/planner.yaml)
 REPUBLISH_S = 0.5
 ANSWER_TIMEOUT_S = 30.0
+#: Per-step figures, in print order (overhead = round trip - the planner's inference_ms).
+FIGURES = ("round_trip", "inference", "planner_reported_latency", "overhead", "transport_only",
+           "model_alone_here", "round_trip_minus_model_alone_here")
 
 
 def model_alone_ms(checkpoint: Path, episodes: list[SyntheticEpisode]) -> list[list[float]]:
@@ -165,27 +171,28 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
             finally:
                 robot.close()
                 rclpy.try_shutdown()
-    round_trip, overhead, transport, model, reported, republished = [], [], [], [], [], 0
+    figures: dict[str, list[float]] = {key: [] for key in FIGURES}
+    republished = 0
     for episode_timings, episode_alone in list(zip(played, alone, strict=True))[1:]:  # the first is a warm-up
         for (total_ms, reply, again), alone_ms in list(zip(episode_timings, episode_alone, strict=True))[1:]:
             if again:
                 republished += 1
                 continue
-            round_trip.append(total_ms / 1e3)
-            model.append(alone_ms / 1e3)
-            reported.append(reply["latency_ms"] / 1e3)
-            overhead.append((total_ms - alone_ms) / 1e3)
-            transport.append((total_ms - reply["latency_ms"]) / 1e3)
+            for key, value_ms in (("round_trip", total_ms), ("inference", reply["inference_ms"]),
+                                  ("planner_reported_latency", reply["latency_ms"]),
+                                  ("overhead", total_ms - reply["inference_ms"]),
+                                  ("transport_only", total_ms - reply["latency_ms"]),
+                                  ("model_alone_here", alone_ms), ("round_trip_minus_model_alone_here",
+                                                                   total_ms - alone_ms)):
+                figures[key].append(value_ms / 1e3)
     result = {"machine": info, "quick": quick, "checkpoint": "random small full row", "history_length": HISTORY_LENGTH,
-              "image": "300x300 rgb8 + detections JSON, after an executed report", "steps": len(round_trip),
+              "image": "300x300 rgb8 + detections JSON, after an executed report", "steps": len(figures["overhead"]),
               "steps_left_out_republished": republished,
-              "round_trip": percentiles_ms(round_trip), "model_alone": percentiles_ms(model),
-              "planner_reported_latency": percentiles_ms(reported), "overhead": percentiles_ms(overhead),
-              "transport_only": percentiles_ms(transport)}
+              **{key: percentiles_ms(values) for key, values in figures.items()}}
     result["goal_p50_le_3ms"] = result["overhead"]["p50_ms"] <= 3.0
     result["goal_p99_le_10ms"] = result["overhead"]["p99_ms"] <= 10.0
-    for key in ("round_trip", "model_alone", "planner_reported_latency", "overhead", "transport_only"):
-        print(f"  {key:24s}: p50 {result[key]['p50_ms']:8.2f} ms, p99 {result[key]['p99_ms']:8.2f} ms "
+    for key in FIGURES:
+        print(f"  {key:34s}: p50 {result[key]['p50_ms']:8.2f} ms, p99 {result[key]['p99_ms']:8.2f} ms "
               f"({result[key]['n']} steps)")
     print(f"  goals: overhead p50 <= 3 ms {result['goal_p50_le_3ms']}, p99 <= 10 ms {result['goal_p99_le_10ms']}")
     save_result("ros_overhead", result, out)

@@ -84,7 +84,7 @@ def test_replay_records_every_plan_beside_the_truth(planner, bags, tmp_path):
         assert [plan["step"] for plan in plans] == [step.step for step in episode.steps]
         for plan, expert, step in zip(plans, experts, episode.steps, strict=True):
             assert plan["stamp"] == {"sec": step.stamp_ns // 10**9, "nanosec": step.stamp_ns % 10**9}
-            assert set(plan["scores"]) == {"action", "object", "receptacle"} and plan["latency_ms"] >= 0
+            assert set(plan["scores"]) == {"action", "object", "receptacle"} and plan["latency_ms"] >= plan["inference_ms"] > 0
             assert "stale_frame" not in plan
             assert (expert["step"], expert["action"], expert["object"], expert["receptacle"]) == (
                 step.step, step.expert.action, step.expert.object, step.expert.receptacle)

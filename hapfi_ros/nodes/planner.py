@@ -270,7 +270,11 @@ class PlannerNode(Node):
 
     # -- planning ----------------------------------------------------------------------------------
     def _plan(self, ready: StepReady, started_ns: int) -> None:
-        """Run HAPFI on the step's frame and publish the sub-goal (``latency_ms``: callback start to publish)."""
+        """Run HAPFI on the step's frame and publish the sub-goal.
+
+        ``latency_ms``: from the callback that answered the step to the publish; ``inference_ms``: HAPFI's
+        own step (frame encoding to logits), so that ``latency_ms - inference_ms`` is the node's own cost.
+        """
         frame = ready.frame
         rgb = detections = width = height = None
         if frame is not None:
@@ -281,7 +285,9 @@ class PlannerNode(Node):
                 width, height = frame.detections.width, frame.detections.height
             elif self.assembler.needs_detections:
                 detections = []
+        inference_started_ns = time.monotonic_ns()
         prediction = self.planner.step(rgb=rgb, detections=detections, width=width, height=height)
+        inference_ms = (time.monotonic_ns() - inference_started_ns) / 1e6
         latency_ms = (time.monotonic_ns() - started_ns) / 1e6
         extra: dict[str, Any] = {} if self.episode_id is None else {"episode": self.episode_id}
         extra["step"] = ready.step
@@ -290,6 +296,7 @@ class PlannerNode(Node):
         if frame is not None:
             reply["stamp"] = ns_to_stamp(frame.stamp_ns)
         reply["latency_ms"] = round(latency_ms, 2)
+        reply["inference_ms"] = round(inference_ms, 2)
         if ready.stale:
             reply["stale_frame"] = True
             self.get_logger().warning(f"step {ready.step}: no suitable frame in time, planned from the newest")
