@@ -26,6 +26,8 @@ BIN = Path(sys.executable).parent
 PLANNER, PLAYER, HAPFI = BIN / "planner", BIN / "alfred_player", BIN / "hapfi"
 REMAPS = ["-r", "instruction:=task/instruction", "-r", "camera/image_raw:=rgb/image",
           "-r", "detections:=rgb/detections"]
+#: The player logs each step at debug level; tests that wait for "step 1: planned" turn it on.
+STEP_LOGS = ["--log-level", "alfred_player:=debug"]
 #: Ten domains per test run, spread by pid so that runs of several engineers at once do not meet.
 DOMAINS = itertools.count(20 + os.getpid() % 20 * 10)
 NS_PER_S = 1_000_000_000

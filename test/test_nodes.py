@@ -21,7 +21,18 @@ from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.model.checkpoint import save_checkpoint
 
-from .ros_helpers import DOMAINS, HAPFI, PLANNER, PLAYER, REMAPS, read_bag, ros_env, run_player, wait_for_text
+from .ros_helpers import (
+    DOMAINS,
+    HAPFI,
+    PLANNER,
+    PLAYER,
+    REMAPS,
+    STEP_LOGS,
+    read_bag,
+    ros_env,
+    run_player,
+    wait_for_text,
+)
 from .test_model import tiny_model, tiny_tokenizer
 
 pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
@@ -84,7 +95,8 @@ def test_replay_records_every_plan_beside_the_truth(planner, bags, tmp_path):
         assert [plan["step"] for plan in plans] == [step.step for step in episode.steps]
         for plan, expert, step in zip(plans, experts, episode.steps, strict=True):
             assert plan["stamp"] == {"sec": step.stamp_ns // 10**9, "nanosec": step.stamp_ns % 10**9}
-            assert set(plan["scores"]) == {"action", "object", "receptacle"} and plan["latency_ms"] >= plan["inference_ms"] > 0
+            assert set(plan["scores"]) == {"action", "object", "receptacle"}
+            assert plan["latency_ms"] >= plan["inference_ms"] > 0
             assert "stale_frame" not in plan
             assert (expert["step"], expert["action"], expert["object"], expert["receptacle"]) == (
                 step.step, step.expert.action, step.expert.object, step.expert.receptacle)
@@ -142,7 +154,7 @@ def test_sigterm_mid_episode_leaves_a_valid_bag_with_every_step_so_far(planner, 
     total = len(read_episode_bag(bags["long"]).steps)
     with log.open("w") as out:
         player = subprocess.Popen([str(PLAYER), "--episode", str(bags["long"]), "--record", str(record),
-                                   "--timeout", "20", "--ros-args", *REMAPS],
+                                   "--timeout", "20", "--ros-args", *REMAPS, *STEP_LOGS],
                                   env=planner["env"], stdout=out, stderr=subprocess.STDOUT)
     wait_for_text(log, "step 1: planned", 30, player)
     player.send_signal(signal.SIGTERM)

@@ -28,6 +28,7 @@ from .ros_helpers import (
     NS_PER_S,
     PLANNER,
     PLAYER,
+    STEP_LOGS,
     Robot,
     detections_json,
     drive_load,
@@ -279,7 +280,8 @@ def test_sigterm_to_the_planner_during_a_recording_leaves_every_step_so_far(tmp_
     process = start_planner(env, params, planner_log)
     with player_log.open("w") as out:
         player = subprocess.Popen([str(PLAYER), "--episode", str(episode_bags["long"]), "--record", str(record),
-                                   "--timeout", "5"], env=env, stdout=out, stderr=subprocess.STDOUT)
+                                   "--timeout", "5", "--ros-args", *STEP_LOGS],
+                                  env=env, stdout=out, stderr=subprocess.STDOUT)
     try:
         wait_for_text(player_log, "step 1: planned", 60, player)
         assert stop_process(process, signal.SIGTERM) == 0
@@ -301,7 +303,8 @@ def test_ctrl_c_to_the_player_during_a_recording_leaves_every_step_so_far(planne
     record, log = tmp_path / "plans", tmp_path / "player.log"
     with log.open("w") as out:
         player = subprocess.Popen([str(PLAYER), "--episode", str(episode_bags["long"]), "--record", str(record),
-                                   "--timeout", "20"], env=planner["env"], stdout=out, stderr=subprocess.STDOUT)
+                                   "--timeout", "20", "--ros-args", *STEP_LOGS],
+                                  env=planner["env"], stdout=out, stderr=subprocess.STDOUT)
     wait_for_text(log, "step 1: planned", 60, player)
     assert stop_process(player, signal.SIGINT) == 128 + signal.SIGINT, log.read_text()
     output = log.read_text()

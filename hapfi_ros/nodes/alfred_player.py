@@ -133,11 +133,11 @@ class AlfredPlayer(Node):
         self.detections_pub.publish(String(data=json.dumps({**detections, "stamp": stamp})))
 
     def wait_for_answer(self, executor: SingleThreadedExecutor, episode_id: str, step: int, publish,
-                        timeout_s: float) -> str:
-        """Publish the frame (again every 0.5 s) until the planner answers this step; its JSON text (with the
-        episode id)."""
+                        timeout_s: float, published: bool = False) -> str:
+        """Publish the frame (unless just ``published``; again every 0.5 s) until the planner answers this
+        step; its JSON text (with the episode id)."""
         end = time.monotonic() + timeout_s
-        next_publish = 0.0
+        next_publish = time.monotonic() + REPUBLISH_PERIOD_S if published else 0.0
         while True:
             for text in self.answers:
                 try:
@@ -172,27 +172,36 @@ class AlfredPlayer(Node):
         self.answers.clear()
         self.episode_pub.publish(String(data=metadata_text))
         self.instruction_pub.publish(String(data=episode.instruction))
-        self.get_logger().info(f"{episode_id}: {len(episode.steps)} steps: {episode.instruction!r:.100}")
+        logger = self.get_logger()
+        logger.info(f"{episode_id}: {len(episode.steps)} steps: {episode.instruction!r:.100}")
         steps = episode.steps
+        matched = 0
+        publishers = [lambda step=step: self.publish_frame(step.stamp_ns, step.image, step.detections)
+                      for step in steps]
         for index, step in enumerate(steps):
-            def publish(step=step) -> None:
-                self.publish_frame(step.stamp_ns, step.image, step.detections)
-
-            answer = self.wait_for_answer(executor, episode_id, step.step, publish, timeout_s)
+            answer = self.wait_for_answer(executor, episode_id, step.step, publishers[index], timeout_s,
+                                          published=index > 0)
+            if index < len(reports):
+                # Teacher forcing: report the expert's sub-goal as done, as the episode bag does, and send the
+                # next frame at once, so that the planner works while this step is recorded.
+                self.executed_pub.publish(String(data=json.dumps(reports[index][1])))
+                publishers[index + 1]()
             self.record(SUBGOAL_TOPIC, answer)
             self.record(EXPERT_TOPIC, json.dumps(expert_message(episode, step)))
             planned = json.loads(answer)
-            self.get_logger().info(
+            matched += planned.get("action") == step.expert.action
+            # Debug, not info: an rclpy log call that prints costs about 5 ms (it inspects the caller's source).
+            logger.debug(
                 f"step {step.step}: planned {planned.get('action')} {planned.get('object')} "
                 f"{planned.get('receptacle')}; expert {step.expert.words()}{' (recovery)' if step.recovery else ''}")
-            if index < len(reports):
-                # Teacher forcing: report the expert's sub-goal as done, as the episode bag does.
-                self.executed_pub.publish(String(data=json.dumps(reports[index][1])))
+        logger.info(f"{episode_id}: done, planned action = expert action at {matched} of {len(steps)} steps")
 
 
 def main(args: list[str] | None = None) -> int:
     argv = remove_ros_args(args if args is not None else sys.argv)[1:]
-    parser = argparse.ArgumentParser(prog=NODE_NAME, description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=NODE_NAME, description=__doc__.split("\n\n")[0],
+                                     epilog="Each step's plan and truth are logged at debug level: add "
+                                            "--ros-args --log-level alfred_player:=debug")
     parser.add_argument("--episode", required=True,
                         help="an episode bag, a folder of bags (all, in order) or a bag name under bags/")
     parser.add_argument("--timeout", type=float, default=10.0,

@@ -180,13 +180,21 @@ class PlannerNode(Node):
         return PublisherEventCallbacks(incompatible_qos=incompatible)
 
     # -- subscriptions (parse, pair, plan the steps that became ready) -------------------------------
-    def _reject(self, topic: str, error: Exception) -> None:
-        """Count a bad message; warn at most once per WARN_THROTTLE_S for each topic."""
-        self.inputs_rejected += 1
+    def _warn(self, key: str, text: str, error: bool = False) -> None:
+        """Log at most once per WARN_THROTTLE_S for each key.
+
+        Throttled here rather than with rclpy's ``throttle_duration_sec``: rclpy inspects the caller's
+        source for every call, throttled or not (about 5 ms with torch loaded), too slow for a hot path.
+        """
         now = time.monotonic()
-        if now - self.last_warning.get(topic, -WARN_THROTTLE_S) >= WARN_THROTTLE_S:
-            self.last_warning[topic] = now
-            self.get_logger().warning(f"rejected a message on {self.resolve_topic_name(topic)}: {error}")
+        if now - self.last_warning.get(key, -WARN_THROTTLE_S) >= WARN_THROTTLE_S:
+            self.last_warning[key] = now
+            (self.get_logger().error if error else self.get_logger().warning)(text)
+
+    def _reject(self, topic: str, error: Exception) -> None:
+        """Count a bad message and warn (throttled per topic)."""
+        self.inputs_rejected += 1
+        self._warn(topic, f"rejected a message on {self.resolve_topic_name(topic)}: {error}")
 
     def _run(self, ready: list[StepReady]) -> None:
         """Plan each answered step; a step that fails is counted and logged, never kills the node."""
@@ -196,7 +204,7 @@ class PlannerNode(Node):
                 self._plan(item, started_ns)
             except Exception as error:  # noqa: BLE001 - a bad step must not stop the planner
                 self.inputs_rejected += 1
-                self.get_logger().error(f"step {item.step} failed: {error}", throttle_duration_sec=WARN_THROTTLE_S)
+                self._warn("step failed", f"step {item.step} failed: {error}", error=True)
 
     def on_image(self, msg: Image) -> None:
         try:
@@ -251,8 +259,7 @@ class PlannerNode(Node):
             self._reject("hapfi/executed", error)
             return
         if self.trigger == "frame":
-            self.get_logger().warning("ignoring hapfi/executed: trigger is 'frame'",
-                                      throttle_duration_sec=WARN_THROTTLE_S)
+            self._warn("executed ignored", "ignoring hapfi/executed: trigger is 'frame'")
             return
         try:
             ready = self.assembler.request_next(report.stamp_ns, time.monotonic_ns())
@@ -299,7 +306,8 @@ class PlannerNode(Node):
         reply["inference_ms"] = round(inference_ms, 2)
         if ready.stale:
             reply["stale_frame"] = True
-            self.get_logger().warning(f"step {ready.step}: no suitable frame in time, planned from the newest")
+            self._warn("stale frame", f"step {ready.step}: no suitable frame in time, planned from the newest "
+                       "(counted in /diagnostics stale_frame_steps)")
         self.subgoal_pub.publish(String(data=json.dumps(reply)))
         self.steps_planned += 1
         self.latencies_ms.append(latency_ms)
