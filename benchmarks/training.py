@@ -64,7 +64,7 @@ def measure_one(preset: str, row: str, quick: bool) -> dict:
     for group in groups:
         started = time.perf_counter()
         sequences = source.sequences(group, seed=0)
-        if sum(len(sequence.subgoals) for sequence in sequences) > batch_steps:  # paper visual: a few steps only
+        if len(sequences) == 1 and len(sequences[0].subgoals) > batch_steps:  # paper visual: part of an episode
             sequence = sequences[0]
             sequences = [StepSequence(sequence.episode_id, sequence.task_type, sequence.instruction,
                                       sequence.subgoals[:batch_steps], sequence.recovery[:batch_steps],

@@ -166,3 +166,38 @@ def test_init_from_keeps_the_source_tokenizer(tmp_path) -> None:
     train(options(tmp_path / "lang", epochs=1))
     train(options(tmp_path / "full", row="full", overrides=VISUAL_TINY, init_from=str(tmp_path / "lang")))
     assert (tmp_path / "lang" / "tokenizer.json").read_text() == (tmp_path / "full" / "tokenizer.json").read_text()
+
+
+@pytest.mark.parametrize("row", ["lang", "current", "rgb-history", "full"])
+def test_batch_logits_in_chunks_of_similar_length_equal_one_padded_chunk(row) -> None:
+    """Chunking the steps by text length (each chunk trimmed to its own longest) changes no logit."""
+    from hapfi_ros.alfred.synth import render_episode
+    from hapfi_ros.alfred.trajectories import load_episodes
+    from hapfi_ros.training.dataset import from_synthetic, make_batch
+    from hapfi_ros.training.prediction import batch_logits
+
+    from .test_model import tiny_model, tiny_tokenizer
+
+    tokenizer = tiny_tokenizer()
+    model = tiny_model(row, tokenizer)
+    episodes = load_episodes(FIXTURE_ALFRED, "train")[::-1][:6]  # text lengths out of order across episodes
+    sequences = [from_synthetic(render_episode(episode, seed=index, size=48, failure_rate=0.5))
+                 for index, episode in enumerate(episodes)]
+    batch = make_batch(sequences, model.config, tokenizer)
+    assert batch.steps > 50
+    steps = batch.episode_of_step
+    with torch.no_grad():  # the reference: one forward over all steps, padded to the batch's longest
+        current = history = counts = None
+        if model.config.uses_vision:
+            current = model.encode_frames(batch.rgb, batch.boxes)
+            if model.config.uses_visual_history:
+                pairs = [model.history_means(chunk, model.config.history_length)
+                         for chunk in current.split(batch.steps_per_episode)]
+                history, counts = torch.cat([m for m, _ in pairs]), torch.cat([c for _, c in pairs])
+        instruction = model.encode_instruction(batch.instruction_ids, batch.instruction_mask)[steps]
+        whole, _ = model(None, batch.instruction_mask[steps], batch.subgoal_ids, batch.subgoal_mask, current,
+                         history, counts, instruction_embedding=instruction)
+        chunked = batch_logits(model, batch, chunk_steps=3)
+    for name, logits in whole.items():
+        assert logits.std(0).mean() > 1e-4  # steps differ, so a step answered with another's logits shows
+        torch.testing.assert_close(chunked[name], logits, atol=1e-6, rtol=1e-5)

@@ -7,13 +7,23 @@ from collections.abc import Sequence
 import torch
 
 from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.tokenizer import trim_padding
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import Batch, StepSequence, make_batch
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
+#: Steps per chunk of similar text length in ``batch_logits``.
+CHUNK_STEPS = 64
 
-def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None) -> dict[str, torch.Tensor]:
-    """Logits for every step of a batch of episodes; each frame encoded once, the instruction once per episode."""
+
+def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None,
+                 chunk_steps: int = CHUNK_STEPS) -> dict[str, torch.Tensor]:
+    """Logits for every step of a batch of episodes; each frame encoded once, the instruction once per episode.
+
+    The steps run through the fusion and language layers in chunks of ``chunk_steps`` of similar text
+    length (instruction or sub-goal history, the longer), each trimmed to its own longest: padding
+    changes no output, so this only saves the work on padding (about half of a batch's tokens).
+    """
     config = model.config
     length = history_length or config.history_length
     steps = batch.episode_of_step
@@ -25,11 +35,24 @@ def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None) 
             pairs = [HAPFI.history_means(chunk, length) for chunk in current.split(batch.steps_per_episode)]
             history = torch.cat([means for means, _ in pairs])
             counts = torch.cat([count for _, count in pairs])
-    logits, _ = model(
-        instruction_ids=batch.instruction_ids[steps], instruction_mask=batch.instruction_mask[steps],
-        subgoal_ids=batch.subgoal_ids, subgoal_mask=batch.subgoal_mask,
-        current=current, history=history, history_count=counts, instruction_embedding=instruction[steps])
-    return logits
+    text_lengths = batch.instruction_mask.sum(1)[steps]                                      # (N,)
+    if config.uses_subgoals:
+        text_lengths = torch.maximum(text_lengths, batch.subgoal_mask.sum(1))
+    order = torch.argsort(text_lengths, stable=True)
+    parts = []
+    for chunk in order.split(chunk_steps):
+        episodes = steps[chunk]
+        instruction_embedding, instruction_mask = trim_padding(instruction[episodes], batch.instruction_mask[episodes])
+        subgoal_ids = subgoal_mask = None
+        if config.uses_subgoals:
+            subgoal_ids, subgoal_mask = trim_padding(batch.subgoal_ids[chunk], batch.subgoal_mask[chunk])
+        logits, _ = model(
+            None, instruction_mask, subgoal_ids, subgoal_mask,
+            current=None if current is None else current[chunk], history=None if history is None else history[chunk],
+            history_count=None if counts is None else counts[chunk], instruction_embedding=instruction_embedding)
+        parts.append(logits)
+    inverse = torch.argsort(order)
+    return {name: torch.cat([part[name] for part in parts])[inverse] for name in parts[0]}
 
 
 class StepModel(torch.nn.Module):
