@@ -76,23 +76,20 @@ class Robot:
     def __init__(self):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Image
         from std_msgs.msg import String
 
+        from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, LATCHED, RELIABLE, REPORTS
+
         self.Image, self.String = Image, String
         self.node = rclpy.create_node("hapfi_benchmark_robot")
-        reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        camera = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
-        self.instruction_pub = self.node.create_publisher(String, "instruction", latched)
-        self.image_pub = self.node.create_publisher(Image, "camera/image_raw", camera)
-        self.detections_pub = self.node.create_publisher(String, "detections", reliable)
-        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", reliable)
+        self.instruction_pub = self.node.create_publisher(String, "instruction", LATCHED)
+        self.image_pub = self.node.create_publisher(Image, "camera/image_raw", CAMERA_PUBLISHER)
+        self.detections_pub = self.node.create_publisher(String, "detections", RELIABLE)
+        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", REPORTS)
         self.answers: list[tuple[int, str]] = []
         self.node.create_subscription(String, "hapfi/subgoal",
-                                      lambda msg: self.answers.append((time.perf_counter_ns(), msg.data)), reliable)
+                                      lambda msg: self.answers.append((time.perf_counter_ns(), msg.data)), RELIABLE)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
 

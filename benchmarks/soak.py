@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import describe_machine, machine, random_checkpoint, save_result  # noqa: E402
+from common import describe_machine, machine, random_checkpoint, results_path, save_result  # noqa: E402
 
 from test.ros_helpers import (  # noqa: E402
     Robot,
@@ -111,8 +111,8 @@ def main() -> int:
           f"latency p50 {figures['latency_p50_ms']} ms p99 {figures['latency_p99_ms']} ms; "
           f"planner RSS start {figures['rss_start_mib']} MiB, end {figures['rss_end_mib']} MiB")
     if frames >= SOAK_FRAMES and not options.quick:
-        save_result("soak", {"machine": info, **figures}, options.out)
-        print(f"saved to {options.out}")
+        save_result("soak", {"machine": info, **figures}, results_path(False, options.out))
+        print(f"saved to {results_path(False, options.out)}")
     return 0 if answered_once else 1
 
 

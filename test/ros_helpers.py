@@ -125,9 +125,10 @@ class Robot:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Image
         from std_msgs.msg import String
+
+        from hapfi_ros.nodes.qos import LATCHED, RELIABLE, REPORTS
 
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         self.context = rclpy.Context()
@@ -135,21 +136,18 @@ class Robot:
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.String = String
-        self.instruction_pub = self.node.create_publisher(String, "instruction", latched)
-        self.episode_pub = self.node.create_publisher(String, "alfred/episode", latched)
-        self.image_pub = self.node.create_publisher(Image, "camera/image_raw", reliable)
-        self.detections_pub = self.node.create_publisher(String, "detections", reliable)
-        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", reliable)
+        self.instruction_pub = self.node.create_publisher(String, "instruction", LATCHED)
+        self.episode_pub = self.node.create_publisher(String, "alfred/episode", LATCHED)
+        self.image_pub = self.node.create_publisher(Image, "camera/image_raw", RELIABLE)
+        self.detections_pub = self.node.create_publisher(String, "detections", RELIABLE)
+        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", REPORTS)
         self.replies: list[dict[str, Any]] = []
         self.diagnostics: list[dict[str, str]] = []
         self.node.create_subscription(String, "hapfi/subgoal", lambda msg: self.replies.append(json.loads(msg.data)),
-                                      reliable)
+                                      RELIABLE)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda msg: self.diagnostics.extend(
-            {value.key: value.value for value in status.values} for status in msg.status), reliable)
+            {value.key: value.value for value in status.values} for status in msg.status), RELIABLE)
 
     def wait_for_planner(self, timeout: float = 30) -> None:
         """Until a planner subscribes to every input and publishes sub-goals (discovery done)."""

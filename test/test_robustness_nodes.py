@@ -192,11 +192,9 @@ def test_load_every_report_is_answered_once_and_drops_are_counted(planner):
     assert rss_after - rss_before < 100, (rss_before, rss_after)
 
 
-def test_a_flood_of_executed_reports_is_bounded_and_the_planner_recovers(planner):
-    """Valid reports far faster than inference: DDS keeps at most REPORT_DEPTH of them while the planner
-    plans (the oldest are lost there), each kept one is answered once, and the planner plans normally after."""
-    from hapfi_ros.nodes.planner import REPORT_DEPTH
-
+def test_a_flood_of_executed_reports_is_answered_report_by_report_and_the_planner_recovers(planner):
+    """400 valid reports far faster than inference: DDS holds them (reliable, keep all) while the planner
+    plans; each opens exactly one step, answered once, in order; then the planner plans normally."""
     robot = planner["robot"]
     rgb = RNG.integers(0, 256, (40, 40, 3), dtype=np.uint8)
     robot.text(robot.instruction_pub, "Slice the bread.")
@@ -208,12 +206,10 @@ def test_a_flood_of_executed_reports_is_bounded_and_the_planner_recovers(planner
     for index in range(400):
         robot.report(PICKUP, s(2) + index * 1000)
         robot.executor.spin_once(timeout_sec=0)
-    robot.spin(1.0)
-    diagnostics = robot.fresh_diagnostics(lambda d: True, 5)
+    diagnostics = robot.fresh_diagnostics(lambda d: d["step"] == "400", 60)  # every report taken
     after = counters(diagnostics)
     steps = [reply["step"] for reply in robot.replies]
     assert steps == sorted(set(steps)) and after["inputs_rejected"] == before["inputs_rejected"]
-    assert REPORT_DEPTH <= int(diagnostics["step"]) <= 400, diagnostics["step"]  # one step per report taken
     # Drained: the last open request is answered (stale, after frame_timeout_s) and nothing waits.
     last = int(robot.fresh_diagnostics(lambda d: d["waiting_for_frame"] == "False", 20)["step"])
     robot.wait_until(lambda: robot.replies[-1]["step"] == last, 20, "the flood's last step")

@@ -25,12 +25,12 @@ import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
+from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, LATCHED, RELIABLE, REPORTS
 from hapfi_ros.recording import EPISODE_TOPIC, EXPERT_TOPIC, SUBGOAL_TOPIC, PlanPairer
 from hapfi_ros.ros_io import ns_to_stamp
 from hapfi_ros.subgoal import InvalidInput
@@ -72,17 +72,12 @@ class AlfredPlayer(Node):
 
     def __init__(self, record: Path | None, stop_signals: list[int]) -> None:
         super().__init__(NODE_NAME)
-        reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        # A reliable publisher serves both best-effort and reliable camera subscriptions.
-        camera = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
-        self.episode_pub = self.create_publisher(String, EPISODE_TOPIC, latched)
-        self.instruction_pub = self.create_publisher(String, "instruction", latched)
-        self.image_pub = self.create_publisher(Image, "camera/image_raw", camera)
-        self.detections_pub = self.create_publisher(String, "detections", reliable)
-        self.executed_pub = self.create_publisher(String, "hapfi/executed", reliable)
-        self.create_subscription(String, SUBGOAL_TOPIC, self.on_subgoal, reliable)
+        self.episode_pub = self.create_publisher(String, EPISODE_TOPIC, LATCHED)
+        self.instruction_pub = self.create_publisher(String, "instruction", LATCHED)
+        self.image_pub = self.create_publisher(Image, "camera/image_raw", CAMERA_PUBLISHER)
+        self.detections_pub = self.create_publisher(String, "detections", RELIABLE)
+        self.executed_pub = self.create_publisher(String, "hapfi/executed", REPORTS)
+        self.create_subscription(String, SUBGOAL_TOPIC, self.on_subgoal, RELIABLE)
         self.answers: list[str] = []
         #: Signals received (appended by the handlers main installs); checked at every spin.
         self.stop_signals = stop_signals

@@ -6,7 +6,7 @@ which frame answers which step (DESIGN §2), :class:`~hapfi_ros.history.Streamin
 Everything runs on the single-threaded executor: a callback parses and pairs its message and, when
 that answers a step, plans it at once. No second Python thread competes for the GIL (a worker thread
 did, and under a flood of frames the two starved each other). While a step is planned, DDS keeps the
-newest camera frames (depth 2) and up to ``REPORT_DEPTH`` executed reports; nothing queues in Python.
+newest camera frames (depth 2) and every executed report (keep all); nothing queues in Python.
 
     ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml -p checkpoint:=models/hapfi-full
 """
@@ -27,12 +27,14 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from hapfi_ros.model.inputs import class_id_of_label
+from hapfi_ros.nodes.qos import LATCHED, RELIABLE, REPORTS, camera_subscription, instruction_subscription
 from hapfi_ros.ros_io import (
     ns_to_stamp,
     parse_detections,
@@ -45,6 +47,7 @@ from hapfi_ros.ros_io import (
 from hapfi_ros.step_assembler import StepAssembler, StepReady
 from hapfi_ros.subgoal import InvalidInput
 
+RCLError = rclpy_implementation.RCLError
 NODE_NAME = "hapfi_planner"
 TRIGGERS = ("executed", "frame")
 RELIABILITIES = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
@@ -66,9 +69,6 @@ POLL_PERIOD_S = 0.05
 DIAGNOSTICS_PERIOD_S = 1.0
 WARN_THROTTLE_S = 5.0
 LATENCY_WINDOW = 500
-#: Executed reports DDS keeps for the planner while it plans (reliable, keep last): a robot waits for
-#: each answer, so more than a few never wait; a flood beyond this loses its oldest reports in DDS.
-REPORT_DEPTH = 100
 
 
 class StartupError(Exception):
@@ -114,26 +114,19 @@ class PlannerNode(Node):
         self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.last_warning: dict[str, float] = {}
 
-        reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        reports = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REPORT_DEPTH,
-                             reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        images = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=image_reliability)
-        instruction = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=instruction_durability)
-        self.subgoal_pub = self.create_publisher(String, "hapfi/subgoal", reliable,
+        self.subgoal_pub = self.create_publisher(String, "hapfi/subgoal", RELIABLE,
                                                  event_callbacks=self._publisher_events("hapfi/subgoal"))
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
-        self.create_subscription(Image, "camera/image_raw", self.on_image, images,
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", RELIABLE)
+        self.create_subscription(Image, "camera/image_raw", self.on_image, camera_subscription(image_reliability),
                                  event_callbacks=self._subscription_events("camera/image_raw", "image_reliability"))
-        self.create_subscription(String, "detections", self.on_detections, reliable,
+        self.create_subscription(String, "detections", self.on_detections, RELIABLE,
                                  event_callbacks=self._subscription_events("detections"))
-        self.create_subscription(String, "instruction", self.on_instruction, instruction,
+        self.create_subscription(String, "instruction", self.on_instruction,
+                                 instruction_subscription(instruction_durability),
                                  event_callbacks=self._subscription_events("instruction", "instruction_durability"))
-        self.create_subscription(String, "hapfi/executed", self.on_executed, reports,
+        self.create_subscription(String, "hapfi/executed", self.on_executed, REPORTS,
                                  event_callbacks=self._subscription_events("hapfi/executed"))
-        self.create_subscription(String, "alfred/episode", self.on_episode, latched,
+        self.create_subscription(String, "alfred/episode", self.on_episode, LATCHED,
                                  event_callbacks=self._subscription_events("alfred/episode"))
         self.create_timer(POLL_PERIOD_S, self.on_poll)
         self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
@@ -351,6 +344,11 @@ def main(args: list[str] | None = None) -> int:
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # A SIGTERM that shuts the context down while the executor builds its wait set surfaces as
+        # RCLError ("the given context is not valid") instead of ExternalShutdownException.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
