@@ -87,6 +87,23 @@ def time_calls(call: Callable[[], Any], repeats: int, warmup: int = 1) -> list[f
     return durations
 
 
+def interleaved_durations(calls: dict[Any, Callable[[], Any]], repeats: dict[Any, int],
+                          warmup: int) -> dict[Any, list[float]]:
+    """Durations (s) of each call, timed round-robin (one call of each per round) so that a machine that
+    speeds up or slows down during the run shifts every history length alike, not one of them."""
+    for _ in range(warmup):
+        for call in calls.values():
+            call()
+    durations: dict[Any, list[float]] = {key: [] for key in calls}
+    for round_number in range(max(repeats.values())):
+        for key, call in calls.items():
+            if round_number < repeats[key]:
+                started = time.perf_counter()
+                call()
+                durations[key].append(time.perf_counter() - started)
+    return durations
+
+
 def peak_rss_mib() -> float:
     """This process's peak resident set size so far (VmHWM; ru_maxrss where /proc is missing).
 

@@ -23,13 +23,13 @@ import torch
 from common import (
     bundled_episodes,
     describe_machine,
+    interleaved_durations,
     machine,
     percentiles_ms,
     random_model,
     results_path,
     save_result,
     standard_arguments,
-    time_calls,
 )
 from tokenizers import Tokenizer
 
@@ -145,14 +145,17 @@ def measure_preset(preset: str, quick: bool, episodes: list[SyntheticEpisode]) -
         cached_repeats, naive_repeats, warmup = (5, 3, 1) if quick else (60, 20, 5)
     else:
         cached_repeats, naive_repeats, warmup = (1, 1, 1) if quick else (8, 3, 1)
-    rows = []
+    calls, repeats = {}, {}
     for length in lengths:
         cached, naive = prepared_planners(model, tokenizer, episodes[0], length, frames)
-        row = {"history_length": length}
-        row["cached"] = percentiles_ms(time_calls(lambda planner=cached: planner.step(*frames.next()),
-                                                  cached_repeats, warmup))
-        row["naive"] = percentiles_ms(time_calls(lambda planner=naive: planner.step(*frames.next()),
-                                                 naive_repeats, warmup))
+        calls[("cached", length)] = lambda planner=cached: planner.step(*frames.next())
+        calls[("naive", length)] = lambda planner=naive: planner.step(*frames.next())
+        repeats[("cached", length)], repeats[("naive", length)] = cached_repeats, naive_repeats
+    durations = interleaved_durations(calls, repeats, warmup)
+    rows = []
+    for length in lengths:
+        row = {"history_length": length, "cached": percentiles_ms(durations[("cached", length)]),
+               "naive": percentiles_ms(durations[("naive", length)])}
         row["naive_over_cached_p50"] = round(row["naive"]["p50_ms"] / row["cached"]["p50_ms"], 2)
         print(f"  {preset:5s} l={length:3d}: cached p50 {row['cached']['p50_ms']:9.2f} ms p99 "
               f"{row['cached']['p99_ms']:9.2f} | naive p50 {row['naive']['p50_ms']:9.2f} ms p99 "
