@@ -49,7 +49,8 @@ def goals(results: dict) -> list[list[Any]]:
         rows.append([3, "ROS overhead p99 <= 10 ms", f"{overhead['p99_ms']:.2f} ms", _yes(ros["goal_p99_le_10ms"])])
     replay = results.get("replay")
     if replay and "allowed_difference_ms" in replay:
-        rows.append([4, f"replay - inference per step <= overhead p50 + 2 ms ({replay['allowed_difference_ms']:.2f} ms)",
+        allowed = replay["allowed_difference_ms"]
+        rows.append([4, f"replay - inference per step <= overhead p50 + 2 ms ({allowed:.2f} ms)",
                      f"{replay['difference_per_step_ms']:.2f} ms",
                      _yes(replay["goal_difference_le_overhead_plus_2ms"])])
     training = results.get("training")
