@@ -79,17 +79,18 @@ class Robot:
         from sensor_msgs.msg import Image
         from std_msgs.msg import String
 
-        from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, LATCHED, RELIABLE, REPORTS
+        from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
 
         self.Image, self.String = Image, String
         self.node = rclpy.create_node("hapfi_benchmark_robot")
         self.instruction_pub = self.node.create_publisher(String, "instruction", LATCHED)
         self.image_pub = self.node.create_publisher(Image, "camera/image_raw", CAMERA_PUBLISHER)
         self.detections_pub = self.node.create_publisher(String, "detections", RELIABLE)
-        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", REPORTS)
+        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", EVERY_MESSAGE)
         self.answers: list[tuple[int, str]] = []
         self.node.create_subscription(String, "hapfi/subgoal",
-                                      lambda msg: self.answers.append((time.perf_counter_ns(), msg.data)), RELIABLE)
+                                      lambda msg: self.answers.append((time.perf_counter_ns(), msg.data)),
+                                      EVERY_MESSAGE)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
 

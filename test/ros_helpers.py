@@ -128,7 +128,7 @@ class Robot:
         from sensor_msgs.msg import Image
         from std_msgs.msg import String
 
-        from hapfi_ros.nodes.qos import LATCHED, RELIABLE, REPORTS
+        from hapfi_ros.nodes.qos import EVERY_MESSAGE, LATCHED, RELIABLE
 
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         self.context = rclpy.Context()
@@ -141,11 +141,11 @@ class Robot:
         self.episode_pub = self.node.create_publisher(String, "alfred/episode", LATCHED)
         self.image_pub = self.node.create_publisher(Image, "camera/image_raw", RELIABLE)
         self.detections_pub = self.node.create_publisher(String, "detections", RELIABLE)
-        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", REPORTS)
+        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", EVERY_MESSAGE)
         self.replies: list[dict[str, Any]] = []
         self.diagnostics: list[dict[str, str]] = []
         self.node.create_subscription(String, "hapfi/subgoal", lambda msg: self.replies.append(json.loads(msg.data)),
-                                      RELIABLE)
+                                      EVERY_MESSAGE)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda msg: self.diagnostics.extend(
             {value.key: value.value for value in status.values} for status in msg.status), RELIABLE)
 

@@ -30,7 +30,7 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, LATCHED, RELIABLE, REPORTS
+from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
 from hapfi_ros.recording import EPISODE_TOPIC, EXPERT_TOPIC, SUBGOAL_TOPIC, PlanPairer
 from hapfi_ros.ros_io import ns_to_stamp
 from hapfi_ros.subgoal import InvalidInput
@@ -76,8 +76,8 @@ class AlfredPlayer(Node):
         self.instruction_pub = self.create_publisher(String, "instruction", LATCHED)
         self.image_pub = self.create_publisher(Image, "camera/image_raw", CAMERA_PUBLISHER)
         self.detections_pub = self.create_publisher(String, "detections", RELIABLE)
-        self.executed_pub = self.create_publisher(String, "hapfi/executed", REPORTS)
-        self.create_subscription(String, SUBGOAL_TOPIC, self.on_subgoal, RELIABLE)
+        self.executed_pub = self.create_publisher(String, "hapfi/executed", EVERY_MESSAGE)
+        self.create_subscription(String, SUBGOAL_TOPIC, self.on_subgoal, EVERY_MESSAGE)
         self.answers: list[str] = []
         #: Signals received (appended by the handlers main installs); checked at every spin.
         self.stop_signals = stop_signals

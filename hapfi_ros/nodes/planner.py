@@ -34,7 +34,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from hapfi_ros.model.inputs import class_id_of_label
-from hapfi_ros.nodes.qos import LATCHED, RELIABLE, REPORTS, camera_subscription, instruction_subscription
+from hapfi_ros.nodes.qos import EVERY_MESSAGE, LATCHED, RELIABLE, camera_subscription, instruction_subscription
 from hapfi_ros.ros_io import (
     ns_to_stamp,
     parse_detections,
@@ -114,7 +114,7 @@ class PlannerNode(Node):
         self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.last_warning: dict[str, float] = {}
 
-        self.subgoal_pub = self.create_publisher(String, "hapfi/subgoal", RELIABLE,
+        self.subgoal_pub = self.create_publisher(String, "hapfi/subgoal", EVERY_MESSAGE,
                                                  event_callbacks=self._publisher_events("hapfi/subgoal"))
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", RELIABLE)
         self.create_subscription(Image, "camera/image_raw", self.on_image, camera_subscription(image_reliability),
@@ -124,7 +124,7 @@ class PlannerNode(Node):
         self.create_subscription(String, "instruction", self.on_instruction,
                                  instruction_subscription(instruction_durability),
                                  event_callbacks=self._subscription_events("instruction", "instruction_durability"))
-        self.create_subscription(String, "hapfi/executed", self.on_executed, REPORTS,
+        self.create_subscription(String, "hapfi/executed", self.on_executed, EVERY_MESSAGE,
                                  event_callbacks=self._subscription_events("hapfi/executed"))
         self.create_subscription(String, "alfred/episode", self.on_episode, LATCHED,
                                  event_callbacks=self._subscription_events("alfred/episode"))
