@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -159,16 +162,24 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
         os.environ.update({key: env[key] for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")})
         import rclpy
 
-        with planner_process(checkpoint, env, folder / "planner.log", "-p", f"history_length:={HISTORY_LENGTH}",
-                             "-p", "image_reliability:=reliable"):
-            rclpy.init()
-            robot = Robot()
-            try:
+        rclpy.init()
+        robot = Robot()
+        try:
+            with planner_process(checkpoint, env, folder / "planner.log", "-p", f"history_length:={HISTORY_LENGTH}",
+                                 "-p", "image_reliability:=reliable"):
                 robot.wait_for_planner()
                 played = [robot.play(episode) for episode in episodes]
+            echo = subprocess.Popen([sys.executable, __file__, "--echo-server"], env=env)
+            try:
+                robot.wait_for_planner()
+                echoed = [robot.play(episode) for episode in episodes]
             finally:
-                robot.close()
-                rclpy.try_shutdown()
+                echo.send_signal(signal.SIGINT)
+                echo.wait(timeout=15)
+        finally:
+            robot.close()
+            rclpy.try_shutdown()
+    floor = [total_ms / 1e3 for timings in echoed[1:] for total_ms, _, again in timings[1:] if not again]
     figures: dict[str, list[float]] = {key: [] for key in FIGURES}
     republished = 0
     for episode_timings, episode_alone in list(zip(played, alone, strict=True))[1:]:  # the first is a warm-up
@@ -186,17 +197,71 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     result = {"machine": info, "quick": quick, "checkpoint": "random small full row", "history_length": HISTORY_LENGTH,
               "image": "300x300 rgb8 + detections JSON, after an executed report", "steps": len(figures["overhead"]),
               "steps_left_out_republished": republished,
-              **{key: percentiles_ms(values) for key, values in figures.items()}}
+              **{key: percentiles_ms(values) for key, values in figures.items()},
+              "echo_round_trip": percentiles_ms(floor)}
     result["goal_p50_le_3ms"] = result["overhead"]["p50_ms"] <= 3.0
     result["goal_p99_le_10ms"] = result["overhead"]["p99_ms"] <= 10.0
     for key in FIGURES:
         print(f"  {key:34s}: p50 {result[key]['p50_ms']:8.2f} ms, p99 {result[key]['p99_ms']:8.2f} ms "
               f"({result[key]['n']} steps)")
+    print(f"  {'echo_round_trip (transport floor)':34s}: p50 {result['echo_round_trip']['p50_ms']:8.2f} ms, p99 "
+          f"{result['echo_round_trip']['p99_ms']:8.2f} ms ({result['echo_round_trip']['n']} steps)")
     print(f"  goals: overhead p50 <= 3 ms {result['goal_p50_le_3ms']}, p99 <= 10 ms {result['goal_p99_le_10ms']}")
     save_result("ros_overhead", result, out)
     return result
 
 
+def echo_server() -> None:
+    """A planner without a model, on the planner's topics and QoS: each step is answered (step number only) as
+    soon as its frame and detections are in. Its round trip is the floor rclpy and Fast DDS set here."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import ReliabilityPolicy
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+
+    from hapfi_ros.nodes.qos import EVERY_MESSAGE, LATCHED, RELIABLE, camera_subscription
+    from hapfi_ros.ros_io import parse_detections, stamp_to_ns
+
+    rclpy.init()
+    node = rclpy.create_node("hapfi_benchmark_echo")
+    state = {"step": -1, "answered": True, "image": None, "detections": None}
+    reply = node.create_publisher(String, "hapfi/subgoal", EVERY_MESSAGE)
+
+    def answer_when_paired() -> None:
+        if not state["answered"] and state["image"] is not None and state["image"] == state["detections"]:
+            reply.publish(String(data=json.dumps({"step": state["step"], "latency_ms": 0.0, "inference_ms": 0.0})))
+            state["answered"] = True
+
+    def open_step(step: int) -> None:
+        state.update(step=step, answered=False, image=None, detections=None)
+
+    def on_image(msg: Image) -> None:
+        state["image"] = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+        answer_when_paired()
+
+    def on_detections(msg: String) -> None:
+        state["detections"] = parse_detections(msg.data).stamp_ns
+        answer_when_paired()
+
+    node.create_subscription(String, "instruction", lambda msg: open_step(0), LATCHED)
+    node.create_subscription(String, "hapfi/executed", lambda msg: open_step(state["step"] + 1), EVERY_MESSAGE)
+    node.create_subscription(Image, "camera/image_raw", on_image, camera_subscription(ReliabilityPolicy.RELIABLE))
+    node.create_subscription(String, "detections", on_detections, RELIABLE)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 if __name__ == "__main__":
-    arguments = standard_arguments(__doc__.split("\n\n")[0]).parse_args()
-    run(arguments.quick, arguments.out)
+    parser = standard_arguments(__doc__.split("\n\n")[0])
+    parser.add_argument("--echo-server", action="store_true", help="run the model-free echo node (internal)")
+    arguments = parser.parse_args()
+    if arguments.echo_server:
+        echo_server()
+    else:
+        run(arguments.quick, arguments.out)

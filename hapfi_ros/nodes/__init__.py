@@ -1,1 +1,11 @@
-"""The rclpy nodes: ``planner`` (hapfi_planner) and ``alfred_player``, thin shells over plain objects."""
+"""The rclpy nodes: ``planner`` (hapfi_planner) and ``alfred_player``, thin shells over plain objects.
+
+Before torch loads: libgomp's worker threads spin for about a millisecond after every parallel region
+by default (GOMP_SPINCOUNT 300,000). On a two-core machine that spinning takes the core DDS needs to
+deliver the next message; a shorter spin cut the planner's ROS overhead from about 3.2 to 1.5 ms p50
+here with no slower inference. Set GOMP_SPINCOUNT yourself to override.
+"""
+
+import os
+
+os.environ.setdefault("GOMP_SPINCOUNT", "100000")
