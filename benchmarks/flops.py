@@ -22,6 +22,7 @@ import torch
 from common import (
     bundled_episodes,
     describe_machine,
+    interleaved_durations,
     machine,
     percentiles_ms,
     random_model,
@@ -135,12 +136,15 @@ def measure_preset(preset: str, quick: bool, peak_gflops: float, frames: Frames,
         planner.step(*frames.next())
     trimmed = TrimmedTextPlanner(planner, episode.instruction)
     difference = trimmed_agreement(model, tokenizer, episode)
-    repeats = (3 if quick else 40) if preset == "small" else (1 if quick else 6)
+    repeats = (3 if quick else 40) if preset == "small" else (1 if quick else 12)
     result = {"history_length": HISTORY_LENGTH, "prior_subgoals": PRIOR_SUBGOALS,
               "max_logit_difference_trimmed": difference}
-    for name, step in (("padded", planner.step), ("trimmed", trimmed.step)):
+    steps = {"padded": planner.step, "trimmed": trimmed.step}
+    durations = interleaved_durations({name: lambda step=step: step(*frames.next()) for name, step in steps.items()},
+                                      dict.fromkeys(steps, repeats), warmup=1)
+    for name, step in steps.items():
         flops, per_module = counted(step, frames.next())
-        timing = percentiles_ms(time_calls(lambda step=step: step(*frames.next()), repeats, warmup=1))
+        timing = percentiles_ms(durations[name])
         ideal_ms = flops / (peak_gflops * 1e9) * 1e3
         result[name] = {"gflops_per_step": round(flops / 1e9, 4),
                         "gflops_by_module": {key: round(value / 1e9, 4) for key, value in per_module.items()},
