@@ -111,8 +111,9 @@ def main() -> int:
           f"latency p50 {figures['latency_p50_ms']} ms p99 {figures['latency_p99_ms']} ms; "
           f"planner RSS start {figures['rss_start_mib']} MiB, end {figures['rss_end_mib']} MiB")
     if frames >= SOAK_FRAMES and not options.quick:
-        save_result("soak", {"machine": info, **figures}, results_path(False, options.out))
-        print(f"saved to {results_path(False, options.out)}")
+        out = results_path(False, options.out)
+        save_result("soak", {"machine": info, **figures}, out)
+        print(f"saved to {out}")
     return 0 if answered_once else 1
 
 

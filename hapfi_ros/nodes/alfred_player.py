@@ -128,9 +128,9 @@ class AlfredPlayer(Node):
         self.detections_pub.publish(String(data=json.dumps({**detections, "stamp": stamp})))
 
     def wait_for_answer(self, executor: SingleThreadedExecutor, episode_id: str, step: int, publish,
-                        timeout_s: float, published: bool = False) -> str:
+                        timeout_s: float, published: bool = False) -> dict[str, Any]:
         """Publish the frame (unless just ``published``; again every 0.5 s) until the planner answers this
-        step; its JSON text (with the episode id)."""
+        step; the answer (with the episode id)."""
         end = time.monotonic() + timeout_s
         next_publish = time.monotonic() + REPUBLISH_PERIOD_S if published else 0.0
         while True:
@@ -143,7 +143,7 @@ class AlfredPlayer(Node):
                 if answered and data.get("episode", episode_id) == episode_id:
                     self.answers.clear()
                     # A planner that has not heard alfred/episode answers without the id: pair it by ours.
-                    return json.dumps({"episode": episode_id, **data})
+                    return {"episode": episode_id, **data}
             self.answers.clear()
             now = time.monotonic()
             if now > end:
@@ -174,16 +174,15 @@ class AlfredPlayer(Node):
         publishers = [lambda step=step: self.publish_frame(step.stamp_ns, step.image, step.detections)
                       for step in steps]
         for index, step in enumerate(steps):
-            answer = self.wait_for_answer(executor, episode_id, step.step, publishers[index], timeout_s,
-                                          published=index > 0)
+            planned = self.wait_for_answer(executor, episode_id, step.step, publishers[index], timeout_s,
+                                           published=index > 0)
             if index < len(reports):
                 # Teacher forcing: report the expert's sub-goal as done, as the episode bag does, and send the
                 # next frame at once, so that the planner works while this step is recorded.
                 self.executed_pub.publish(String(data=json.dumps(reports[index][1])))
                 publishers[index + 1]()
-            self.record(SUBGOAL_TOPIC, answer)
+            self.record(SUBGOAL_TOPIC, json.dumps(planned))
             self.record(EXPERT_TOPIC, json.dumps(expert_message(episode, step)))
-            planned = json.loads(answer)
             matched += planned.get("action") == step.expert.action
             # Debug, not info: an rclpy log call that prints costs about 5 ms (it inspects the caller's source).
             logger.debug(

@@ -287,8 +287,8 @@ class PlannerNode(Node):
                 detections = []
         inference_started_ns = time.monotonic_ns()
         prediction = self.planner.step(rgb=rgb, detections=detections, width=width, height=height)
-        inference_ms = (time.monotonic_ns() - inference_started_ns) / 1e6
-        latency_ms = (time.monotonic_ns() - started_ns) / 1e6
+        finished_ns = time.monotonic_ns()
+        inference_ms, latency_ms = (finished_ns - inference_started_ns) / 1e6, (finished_ns - started_ns) / 1e6
         extra: dict[str, Any] = {} if self.episode_id is None else {"episode": self.episode_id}
         extra["step"] = ready.step
         reply = prediction.subgoal.to_dict(**extra)

@@ -4,19 +4,6 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-#: Detections and diagnostics.
-RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
-#: Instruction and alfred/episode: a late subscriber (a restarted planner) still gets the last one.
-LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: A camera publisher: reliable serves both best-effort and reliable subscriptions; only the newest frames.
-CAMERA_PUBLISHER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
-#: hapfi/executed and hapfi/subgoal, at both ends: none is lost. With keep-last a flood of camera frames
-#: on the same machine lost reports (depth 10, 100 and 1000 tried) and sub-goals (depth 10) now and then,
-#: somewhere in Fast DDS's keep-last handling under load (not pinned down); keep-all lost none. The DDS
-#: resource limits bound the queue, and a keep-all writer blocks when they are reached.
-EVERY_MESSAGE = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-
 
 def camera_subscription(reliability: ReliabilityPolicy) -> QoSProfile:
     """The planner's camera subscription: the two newest frames, best effort (a robot's driver) or reliable."""
@@ -27,3 +14,16 @@ def instruction_subscription(durability: DurabilityPolicy) -> QoSProfile:
     """The planner's instruction subscription: transient local (hears the latched instruction) or volatile."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=durability)
+
+
+#: Detections and diagnostics.
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+#: Instruction and alfred/episode: a late subscriber (a restarted planner) still gets the last one.
+LATCHED = instruction_subscription(DurabilityPolicy.TRANSIENT_LOCAL)
+#: A camera publisher: reliable serves both best-effort and reliable subscriptions; only the newest frames.
+CAMERA_PUBLISHER = camera_subscription(ReliabilityPolicy.RELIABLE)
+#: hapfi/executed and hapfi/subgoal, at both ends: none is lost. With keep-last a flood of camera frames
+#: on the same machine lost reports (depth 10, 100 and 1000 tried) and sub-goals (depth 10) now and then,
+#: somewhere in Fast DDS's keep-last handling under load (not pinned down); keep-all lost none. The DDS
+#: resource limits bound the queue, and a keep-all writer blocks when they are reached.
+EVERY_MESSAGE = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
