@@ -1,20 +1,18 @@
 """Issue 6 item 2: FLOPs per planner step against the machine's measured dense matmul throughput.
 
 FLOPs of one cached ``StreamingPlanner.step`` (full row, l = 4, mid-episode) are counted with
-``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions, attention), split by encoder. The
-machine's dense float32 throughput is measured in the same run (square ``torch.mm``, best of several),
-so ideal time = FLOPs / throughput and efficiency = measured p50 / ideal.
-
-The planner pads the instruction to ``max_instruction_tokens`` and the sub-goal history to
-``max_subgoal_tokens`` at every step; the "trimmed" figures run the same step with the padding columns no
-token needs removed (``hapfi_ros.training.dataset.trim_padding``, as training batches do), to show what
-that reuse gives: same logits, fewer FLOPs.
+``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions, attention), split by encoder.
+The machine's dense float32 throughput is a square 2048 ``torch.mm`` timed round-robin with the steps
+(one matmul, one step per round), so a minute in which this machine runs slow slows both alike: each
+round gives ideal time = FLOPs / that round's matmul throughput, and measured / ideal is the median over
+the rounds. The same against the best matmul of the run is printed too (the strictest ideal).
 
     .venv/bin/python benchmarks/flops.py [--quick]
 """
 
 from __future__ import annotations
 
+import statistics
 import time
 from pathlib import Path
 
@@ -34,15 +32,11 @@ from common import (
 from latency import Frames
 from torch.utils.flop_counter import FlopCounterMode
 
-from hapfi_ros.history import Prediction, StreamingPlanner
-from hapfi_ros.model.inputs import box_mask, image_tensor
-from hapfi_ros.model.tokenizer import encode_texts
-from hapfi_ros.subgoal import history_string
-from hapfi_ros.training.dataset import trim_padding
+from hapfi_ros.history import StreamingPlanner
 
 HISTORY_LENGTH = 4
 PRIOR_SUBGOALS = 6
-AGREEMENT_STEPS = 4
+PEAK_SIZE = 2048  # the square matmul timed beside the steps
 MODULES = ("rgb", "boxes", "text", "fusion1", "grid", "text_stage2", "fusion2", "heads")
 
 
@@ -60,58 +54,6 @@ def shaped_matmul_gflops(rows: int, inner: int, columns: int, repeats: int) -> f
     return 2 * rows * inner * columns / best / 1e9
 
 
-class TrimmedTextPlanner:
-    """A cached-history step whose instruction and sub-goal tokens are cut to what the texts need.
-
-    Shares the StreamingPlanner's model, tokenizer and history buffer; only the text padding differs.
-    """
-
-    def __init__(self, planner: StreamingPlanner, instruction: str):
-        self.planner = planner
-        model = planner.model
-        ids, mask = trim_padding(*encode_texts(planner.tokenizer, [instruction], model.config.max_instruction_tokens))
-        with torch.inference_mode():
-            self.instruction = (model.encode_instruction(ids, mask), mask)
-
-    def step(self, rgb, detections, width, height) -> Prediction:
-        planner, model = self.planner, self.planner.model
-        config = model.config
-        with torch.inference_mode():
-            frame_rgb, frame_boxes = planner_input(planner, rgb, detections, width, height)
-            current = model.encode_frames(frame_rgb[None], frame_boxes[None])
-            ids, mask = trim_padding(*encode_texts(planner.tokenizer, [history_string(planner.buffer.subgoals)],
-                                                   config.max_subgoal_tokens, keep="end"))
-            mean, count = planner.buffer.frame_mean()
-            history = torch.zeros_like(current) if mean is None else mean[None].to(current.dtype)
-            logits, _ = model(None, self.instruction[1], ids, mask, current, history, torch.tensor([count]),
-                              instruction_embedding=self.instruction[0])
-        planner.buffer.add_frame(current[0])
-        return Prediction.from_logits(logits)
-
-
-def planner_input(planner: StreamingPlanner, rgb, detections, width, height):
-    """(rgb (3, S, S), boxes (S, S)) of one frame, converted as the planner converts it."""
-    size = planner.model.config.image_size
-    return image_tensor(rgb, size), box_mask(detections, width, height, size, planner.score_threshold)
-
-
-def trimmed_agreement(model, tokenizer, episode) -> float:
-    """Largest logit difference, padded vs trimmed text, over an episode's first steps fed to two planners."""
-    padded = StreamingPlanner(model, tokenizer, HISTORY_LENGTH)
-    other = StreamingPlanner(model, tokenizer, HISTORY_LENGTH)
-    padded.reset(episode.instruction)
-    other.reset(episode.instruction)
-    trimmed = TrimmedTextPlanner(other, episode.instruction)
-    worst = 0.0
-    for step in episode.steps[:AGREEMENT_STEPS]:
-        inputs = (step.image, step.detections["detections"], step.detections["width"], step.detections["height"])
-        first, second = padded.step(*inputs).logits, trimmed.step(*inputs).logits
-        worst = max(worst, *(float((first[head] - second[head]).abs().max()) for head in first))
-        padded.executed(step.expert)
-        other.executed(step.expert)
-    return worst
-
-
 def counted(step, inputs) -> tuple[int, dict[str, int]]:
     """(total FLOPs of one call, FLOPs per top-level HAPFI module)."""
     with FlopCounterMode(display=False) as counter:
@@ -126,7 +68,7 @@ def counted(step, inputs) -> tuple[int, dict[str, int]]:
     return int(counter.get_total_flops()), per_module
 
 
-def measure_preset(preset: str, quick: bool, peak_gflops: float, frames: Frames, episode) -> dict:
+def measure_preset(preset: str, quick: bool, frames: Frames, episode) -> dict:
     model, tokenizer = random_model(preset, "full")
     planner = StreamingPlanner(model, tokenizer, HISTORY_LENGTH)
     planner.reset(episode.instruction)
@@ -134,29 +76,33 @@ def measure_preset(preset: str, quick: bool, peak_gflops: float, frames: Frames,
         planner.executed(step.expert)
     for _ in range(HISTORY_LENGTH):
         planner.step(*frames.next())
-    trimmed = TrimmedTextPlanner(planner, episode.instruction)
-    difference = trimmed_agreement(model, tokenizer, episode)
+    flops, per_module = counted(planner.step, frames.next())
+    a, b = torch.randn(PEAK_SIZE, PEAK_SIZE), torch.randn(PEAK_SIZE, PEAK_SIZE)
     repeats = (3 if quick else 40) if preset == "small" else (1 if quick else 12)
+    durations = interleaved_durations({"step": lambda: planner.step(*frames.next()), "matmul": lambda: torch.mm(a, b)},
+                                      {"step": repeats, "matmul": repeats}, warmup=1)
+    matmul_flops = 2 * PEAK_SIZE ** 3
+    # per round: step time / (FLOPs / that round's matmul throughput) = step time x matmul FLOPs / (FLOPs x matmul time)
+    ratios = [step * matmul_flops / (flops * matmul) for step, matmul in zip(durations["step"], durations["matmul"],
+                                                                                strict=True)]
+    timing = percentiles_ms(durations["step"])
+    matmul_gflops_rounds = [matmul_flops / seconds / 1e9 for seconds in durations["matmul"]]
+    best_gflops = max(matmul_gflops_rounds)
     result = {"history_length": HISTORY_LENGTH, "prior_subgoals": PRIOR_SUBGOALS,
-              "max_logit_difference_trimmed": difference}
-    steps = {"padded": planner.step, "trimmed": trimmed.step}
-    durations = interleaved_durations({name: lambda step=step: step(*frames.next()) for name, step in steps.items()},
-                                      dict.fromkeys(steps, repeats), warmup=1)
-    for name, step in steps.items():
-        flops, per_module = counted(step, frames.next())
-        timing = percentiles_ms(durations[name])
-        ideal_ms = flops / (peak_gflops * 1e9) * 1e3
-        result[name] = {"gflops_per_step": round(flops / 1e9, 4),
-                        "gflops_by_module": {key: round(value / 1e9, 4) for key, value in per_module.items()},
-                        "step": timing, "ideal_ms": round(ideal_ms, 3),
-                        "measured_over_ideal": round(timing["p50_ms"] / ideal_ms, 2),
-                        "achieved_gflops": round(flops / (timing["p50_ms"] / 1e3) / 1e9, 1)}
-        print(f"  {preset:5s} {name:7s}: {flops / 1e9:8.3f} GFLOP/step, p50 {timing['p50_ms']:9.2f} ms, ideal "
-              f"{ideal_ms:8.2f} ms, measured/ideal {result[name]['measured_over_ideal']:.2f} "
-              f"({result[name]['achieved_gflops']:.1f} GFLOP/s)", flush=True)
-    print(f"  {preset:5s} padded and trimmed logits agree within {difference:.2e}")
+              "gflops_per_step": round(flops / 1e9, 4),
+              "gflops_by_module": {key: round(value / 1e9, 4) for key, value in per_module.items()},
+              "step": timing, "achieved_gflops": round(flops / (timing["p50_ms"] / 1e3) / 1e9, 1),
+              "matmul_gflops_p50": round(statistics.median(matmul_gflops_rounds), 1),
+              "matmul_gflops_best": round(best_gflops, 1),
+              "ideal_ms_at_p50_matmul": round(flops / statistics.median(matmul_gflops_rounds) / 1e6, 3),
+              "measured_over_ideal": round(statistics.median(ratios), 2),
+              "measured_over_ideal_at_best_matmul": round(timing["p50_ms"] / (flops / best_gflops / 1e6), 2)}
+    print(f"  {preset:5s}: {flops / 1e9:8.3f} GFLOP/step, p50 {timing['p50_ms']:9.2f} ms "
+          f"({result['achieved_gflops']:.1f} GFLOP/s); matmul beside it p50 {result['matmul_gflops_p50']:.1f}, "
+          f"best {best_gflops:.1f} GFLOP/s; measured/ideal {result['measured_over_ideal']:.2f} (median of "
+          f"{repeats} rounds), {result['measured_over_ideal_at_best_matmul']:.2f} at the best matmul", flush=True)
     if preset == "paper":
-        result["goal_within_2x_of_ideal"] = result["padded"]["measured_over_ideal"] <= 2.0
+        result["goal_within_2x_of_ideal"] = result["measured_over_ideal"] <= 2.0
     return result
 
 
@@ -168,13 +114,12 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     matmul = {f"mm_{size}": round(matmul_gflops(size, 3 if quick else 10), 1) for size in (1024, 2048)}
     matmul["paper_mlp_197x768x3072"] = round(shaped_matmul_gflops(197, 768, 3072, 5 if quick else 30), 1)
     matmul["small_mlp_197x128x256"] = round(shaped_matmul_gflops(197, 128, 256, 20 if quick else 200), 1)
-    peak = max(matmul["mm_1024"], matmul["mm_2048"])
-    print(f"  dense float32 matmul: {matmul} GFLOP/s; peak used for ideal times {peak:.1f} GFLOP/s "
-          f"({time.perf_counter() - started:.1f} s)", flush=True)
+    print(f"  dense float32 matmul, best of each: {matmul} GFLOP/s ({time.perf_counter() - started:.1f} s)",
+          flush=True)
     episode = bundled_episodes()[0]
     frames = Frames(bundled_episodes())
-    presets = {preset: measure_preset(preset, quick, peak, frames, episode) for preset in ("small", "paper")}
-    result = {"machine": info, "quick": quick, "row": "full", "matmul_gflops": matmul, "peak_gflops": peak,
+    presets = {preset: measure_preset(preset, quick, frames, episode) for preset in ("small", "paper")}
+    result = {"machine": info, "quick": quick, "row": "full", "matmul_gflops": matmul,
               "presets": presets}
     save_result("flops", result, out)
     return result

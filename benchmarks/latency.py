@@ -3,8 +3,8 @@
 Cached: ``hapfi_ros.history.StreamingPlanner.step`` encodes only the current frame; the past l frames'
 embeddings come from its buffer. Naive (a plain reading of the paper): every step re-encodes all l past
 frames and the current one with ``HAPFI.encode_frames`` and averages the past ones. Both convert the
-current camera frame and detections (``image_tensor``, ``box_mask``) and reuse the episode's instruction
-encoding, so the difference is the history alone. Frames and detections come from the bundled bags
+current camera frame and detections (``image_tensor``, ``box_mask``), trim the text padding and reuse the
+episode's instruction encoding, so the difference is the history alone. Frames and detections come from the bundled bags
 (300x300 rgb8); the models have random weights (``full`` row: RGB, boxes, visual and sub-goal history).
 
     .venv/bin/python benchmarks/latency.py [--quick]
@@ -37,7 +37,7 @@ from hapfi_ros.alfred.synth import SyntheticEpisode
 from hapfi_ros.history import Prediction, StreamingPlanner
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.inputs import box_mask, image_tensor
-from hapfi_ros.model.tokenizer import encode_texts
+from hapfi_ros.model.tokenizer import encode_texts, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string
 
 PLOT_NAME = "latency_vs_history.png"  # written beside the results JSON (benchmarks/ for a full run)
@@ -69,7 +69,7 @@ class NaivePlanner:
         self.instruction: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def reset(self, instruction: str) -> None:
-        ids, mask = encode_texts(self.tokenizer, [instruction], self.model.config.max_instruction_tokens)
+        ids, mask = trim_padding(*encode_texts(self.tokenizer, [instruction], self.model.config.max_instruction_tokens))
         with torch.inference_mode():
             self.instruction = (self.model.encode_instruction(ids, mask), mask)
         self.past.clear()
@@ -94,8 +94,8 @@ class NaivePlanner:
             count = len(frames) - 1
             history = (embeddings[:-1].to(torch.float64).mean(0, keepdim=True).to(current.dtype) if count
                        else torch.zeros_like(current))
-            subgoal_ids, subgoal_mask = encode_texts(self.tokenizer, [history_string(self.subgoals)],
-                                                     config.max_subgoal_tokens, keep="end")
+            subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
+                self.tokenizer, [history_string(self.subgoals)], config.max_subgoal_tokens, keep="end"))
             logits, _ = self.model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
                                    torch.tensor([count]), instruction_embedding=instruction)
         self.past.append(current_inputs)

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from common import BENCH_DIR, RESULTS, describe_machine, load_results
+from flops import PEAK_SIZE
 from ros_overhead import FIGURES
 
 README = BENCH_DIR / "README.md"
@@ -40,7 +41,7 @@ def goals(results: dict) -> list[list[Any]]:
                          f"{preset['naive_over_cached_l16']:.1f}x", _yes(preset["goal_10x_at_l16"])])
     flops = results.get("flops", {}).get("presets", {}).get("paper")
     if flops:
-        rows.append([2, "paper: measured within 2x of ideal", f"{flops['padded']['measured_over_ideal']:.2f}x",
+        rows.append([2, "paper: measured within 2x of ideal", f"{flops['measured_over_ideal']:.2f}x",
                      _yes(flops["goal_within_2x_of_ideal"])])
     ros = results.get("ros_overhead")
     if ros:
@@ -89,14 +90,16 @@ def markdown(results: dict) -> str:
     flops = results.get("flops")
     if flops:
         lines += ["### 2. FLOPs per step against the machine", "",
-                  f"Dense float32 matmul: {flops['matmul_gflops']} GFLOP/s; ideal time = FLOPs / "
-                  f"{flops['peak_gflops']} GFLOP/s.", ""]
-        rows = [[preset, variant, result[variant]["gflops_per_step"], result[variant]["step"]["p50_ms"],
-                 result[variant]["ideal_ms"], f"{result[variant]['measured_over_ideal']:.2f}x",
-                 result[variant]["achieved_gflops"]]
-                for preset, result in flops["presets"].items() for variant in ("padded", "trimmed")]
-        lines += _table(["preset", "text tokens", "GFLOP/step", "p50 ms", "ideal ms", "measured/ideal",
-                         "GFLOP/s achieved"], rows)
+                  f"Dense float32 matmul, best of each: {flops['matmul_gflops']} GFLOP/s. Ideal time = FLOPs / the "
+                  f"throughput of a {PEAK_SIZE}x{PEAK_SIZE} matmul timed in the same round as each step; "
+                  "measured/ideal is the median over the rounds.", ""]
+        rows = [[preset, result["gflops_per_step"], result["step"]["p50_ms"], result["matmul_gflops_p50"],
+                 result["ideal_ms_at_p50_matmul"], f"{result['measured_over_ideal']:.2f}x",
+                 result["matmul_gflops_best"], f"{result['measured_over_ideal_at_best_matmul']:.2f}x",
+                 result["achieved_gflops"]]
+                for preset, result in flops["presets"].items()]
+        lines += _table(["preset", "GFLOP/step", "p50 ms", "matmul GFLOP/s (p50)", "ideal ms", "measured/ideal",
+                         "best matmul GFLOP/s", "measured/ideal at best", "GFLOP/s achieved"], rows)
     ros = results.get("ros_overhead")
     if ros:
         lines += ["### 3. ROS overhead (frame publish -> sub-goal, planner process, Fast DDS)", ""]
