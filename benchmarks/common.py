@@ -157,8 +157,12 @@ def median(values: list[float]) -> float:
 
 def save_result(name: str, result: dict[str, Any], path: Path = RESULTS) -> None:
     """Store one benchmark's result under ``name`` in results.json (other entries kept)."""
-    data = json.loads(path.read_text()) if path.exists() else {}
+    data = load_results(path)
     data[name] = result
+    write_results(data, path)
+
+
+def write_results(data: dict[str, Any], path: Path = RESULTS) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 

@@ -105,7 +105,7 @@ def markdown(results: dict) -> str:
         lines += ["### 3. ROS overhead (frame publish -> sub-goal, planner process, Fast DDS)", ""]
         lines += _table(["", "p50 ms", "p99 ms", "steps"],
                         [[key.replace("_", " "), ros[key]["p50_ms"], ros[key]["p99_ms"], ros[key]["n"]]
-                         for key in FIGURES])
+                         for key in (*FIGURES, "echo_round_trip") if key in ros])
     replay = results.get("replay")
     if replay:
         lines += ["### 4. Replay throughput (bundled bags)", "",

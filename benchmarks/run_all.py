@@ -19,7 +19,16 @@ import replay
 import ros_overhead
 import scaling
 import training
-from common import RESULTS, describe_machine, load_results, machine, results_path, save_result, standard_arguments
+from common import (
+    RESULTS,
+    describe_machine,
+    load_results,
+    machine,
+    results_path,
+    save_result,
+    standard_arguments,
+    write_results,
+)
 from report import markdown, update_readme
 
 BENCHMARKS = {"latency": latency, "flops": flops, "ros_overhead": ros_overhead, "replay": replay,
@@ -32,8 +41,9 @@ def main() -> int:
     arguments = parser.parse_args()
     out = results_path(arguments.quick, arguments.out)
     names = arguments.only or list(BENCHMARKS)
-    if not arguments.only and out.exists():
-        out.unlink()  # a full run replaces every figure
+    if not arguments.only and out.exists():  # a full run replaces every figure it makes (soak.py's stay)
+        kept = {name: entry for name, entry in load_results(out).items() if name not in (*BENCHMARKS, "run")}
+        write_results(kept, out)
     info = machine()
     print(f"benchmarks {', '.join(names)} on {describe_machine(info)}; results -> {out}", flush=True)
     started = time.perf_counter()
