@@ -196,9 +196,9 @@ def drive_load(robot: Robot, frames: int, size: int = 300, seed: int = 0, fps: f
                report_every_s: tuple[float, float] = (1.0, 2.0), answer_timeout: float = 60.0) -> dict[str, Any]:
     """Publish ``frames`` camera+detections frames as fast as possible, stamped at ``fps`` (stamp time).
 
-    An instruction opens the episode; an executed report (stamped just before the next frame) comes
-    every 1 to 2 s of stamp time. Returns what was sent and every reply; waits until each report is
-    answered (or ``answer_timeout``).
+    An instruction opens the episode and its first frame is answered (step 0) before the others go out;
+    an executed report (stamped just before the next frame) comes every 1 to 2 s of stamp time. Returns
+    what was sent and every reply; waits until each report is answered (or ``answer_timeout``).
     """
     rng = random.Random(seed)
     pixels = np.random.default_rng(seed).integers(0, 256, (4, size, size, 3), dtype=np.uint8)
@@ -209,8 +209,20 @@ def drive_load(robot: Robot, frames: int, size: int = 300, seed: int = 0, fps: f
     reports = 0
     robot.replies.clear()
     robot.text(robot.instruction_pub, "Put a washed apple in the fridge.")
+    # As a robot does, wait for sub-goal 0 before the flood: the instruction travels on its own topic and
+    # can reach the planner after frames and reports sent later (a lost sample is resent on the writer's
+    # heartbeat), and a report the planner takes before the instruction belongs to the previous episode.
+    set_stamp(images[0], start_ns)
+    end = time.monotonic() + answer_timeout
+    while not any(reply["step"] == 0 for reply in robot.replies):
+        if time.monotonic() > end:
+            raise AssertionError(f"step 0: not within {answer_timeout} s (replies {robot.replies[-3:]})")
+        robot.image_pub.publish(images[0])  # again: a frame that came before the instruction was reset away
+        robot.text(robot.detections_pub, detections_json(start_ns, size, size))
+        robot.spin(0.25)
+    del robot.replies[:next(index for index, reply in enumerate(robot.replies) if reply["step"] == 0)]
     started = time.monotonic()
-    for index in range(frames):
+    for index in range(1, frames):
         stamp_ns = start_ns + index * period_ns
         if stamp_ns >= next_report_ns:
             robot.report({"action": "PickupObject", "object": "Apple", "receptacle": "empty"}, stamp_ns - 1)
