@@ -4,8 +4,9 @@ Cached: ``hapfi_ros.history.StreamingPlanner.step`` encodes only the current fra
 embeddings come from its buffer. Naive (a plain reading of the paper): every step re-encodes all l past
 frames and the current one with ``HAPFI.encode_frames`` and averages the past ones. Both convert the
 current camera frame and detections (``image_tensor``, ``box_mask``), trim the text padding and reuse the
-episode's instruction encoding, so the difference is the history alone. Frames and detections come from the bundled bags
-(300x300 rgb8); the models have random weights (``full`` row: RGB, boxes, visual and sub-goal history).
+episode's instruction encoding, so the difference is the history alone. Frames and detections come from
+the bundled bags (300x300 rgb8); the models have random weights (``full`` row: RGB, boxes, visual and
+sub-goal history).
 
     .venv/bin/python benchmarks/latency.py [--quick]
 

@@ -210,8 +210,8 @@ def drive_load(robot: Robot, frames: int, size: int = 300, seed: int = 0, fps: f
     robot.replies.clear()
     robot.text(robot.instruction_pub, "Put a washed apple in the fridge.")
     # As a robot does, wait for sub-goal 0 before the flood: the instruction travels on its own topic and
-    # can reach the planner after frames and reports sent later (a lost sample is resent on the writer's
-    # heartbeat), and a report the planner takes before the instruction belongs to the previous episode.
+    # was seen to reach the planner after frames and reports sent later (one run in two after the bad-input
+    # test); a report the planner takes before the instruction belongs to the previous episode.
     set_stamp(images[0], start_ns)
     end = time.monotonic() + answer_timeout
     while not any(reply["step"] == 0 for reply in robot.replies):
