@@ -22,8 +22,7 @@ RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=Rel
 LATCHED = instruction_subscription(DurabilityPolicy.TRANSIENT_LOCAL)
 #: A camera publisher: reliable serves both best-effort and reliable subscriptions; only the newest frames.
 CAMERA_PUBLISHER = camera_subscription(ReliabilityPolicy.RELIABLE)
-#: hapfi/executed and hapfi/subgoal, at both ends: none is lost. With keep-last a flood of camera frames
-#: on the same machine lost reports (depth 10, 100 and 1000 tried) and sub-goals (depth 10) now and then,
-#: somewhere in Fast DDS's keep-last handling under load (not pinned down); keep-all lost none. The DDS
-#: resource limits bound the queue, and a keep-all writer blocks when they are reached.
+#: hapfi/executed and hapfi/subgoal, at both ends: none is lost or overwritten, also when reports come in
+#: a burst faster than inference (the 400-report flood test). The DDS resource limits bound the queue, and
+#: a keep-all writer blocks when they are reached.
 EVERY_MESSAGE = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
