@@ -81,12 +81,10 @@ def measure_preset(preset: str, quick: bool, frames: Frames, episode) -> dict:
     repeats = (3 if quick else 40) if preset == "small" else (1 if quick else 12)
     durations = interleaved_durations({"step": lambda: planner.step(*frames.next()), "matmul": lambda: torch.mm(a, b)},
                                       {"step": repeats, "matmul": repeats}, warmup=1)
-    matmul_flops = 2 * PEAK_SIZE ** 3
-    # per round: step time / (FLOPs / that round's matmul throughput) = step time x matmul FLOPs / (FLOPs x matmul time)
-    ratios = [step * matmul_flops / (flops * matmul) for step, matmul in zip(durations["step"], durations["matmul"],
-                                                                                strict=True)]
+    matmul_gflops_rounds = [2 * PEAK_SIZE ** 3 / seconds / 1e9 for seconds in durations["matmul"]]
+    # per round: step time / ideal time, ideal = FLOPs / that round's matmul throughput
+    ratios = [step * gflops * 1e9 / flops for step, gflops in zip(durations["step"], matmul_gflops_rounds, strict=True)]
     timing = percentiles_ms(durations["step"])
-    matmul_gflops_rounds = [matmul_flops / seconds / 1e9 for seconds in durations["matmul"]]
     best_gflops = max(matmul_gflops_rounds)
     result = {"history_length": HISTORY_LENGTH, "prior_subgoals": PRIOR_SUBGOALS,
               "gflops_per_step": round(flops / 1e9, 4),

@@ -171,12 +171,18 @@ class Robot:
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
 
-    def wait_until(self, condition: Callable[[], bool], timeout: float, what: str) -> None:
+    def wait_until(self, condition: Callable[[], bool], timeout: float, what: str,
+                   resend: Callable[[], None] | None = None, resend_every_s: float = 0.25) -> None:
+        """Spin until ``condition()``; call ``resend`` at once and every ``resend_every_s`` meanwhile."""
         end = time.monotonic() + timeout
+        next_resend = time.monotonic()
         while not condition():
             if time.monotonic() > end:
                 raise AssertionError(f"{what}: not within {timeout} s (replies {self.replies[-3:]}, "
                                      f"diagnostics {self.diagnostics[-1:]})")
+            if resend is not None and time.monotonic() >= next_resend:
+                resend()
+                next_resend = time.monotonic() + resend_every_s
             self.executor.spin_once(timeout_sec=0.05)
 
     def fresh_diagnostics(self, condition: Callable[[dict[str, str]], bool], timeout: float) -> dict[str, str]:
@@ -213,13 +219,13 @@ def drive_load(robot: Robot, frames: int, size: int = 300, seed: int = 0, fps: f
     # was seen to reach the planner after frames and reports sent later (one run in two after the bad-input
     # test); a report the planner takes before the instruction belongs to the previous episode.
     set_stamp(images[0], start_ns)
-    end = time.monotonic() + answer_timeout
-    while not any(reply["step"] == 0 for reply in robot.replies):
-        if time.monotonic() > end:
-            raise AssertionError(f"step 0: not within {answer_timeout} s (replies {robot.replies[-3:]})")
-        robot.image_pub.publish(images[0])  # again: a frame that came before the instruction was reset away
+
+    def first_frame() -> None:  # again and again: a frame that came before the instruction was reset away
+        robot.image_pub.publish(images[0])
         robot.text(robot.detections_pub, detections_json(start_ns, size, size))
-        robot.spin(0.25)
+
+    robot.wait_until(lambda: any(reply["step"] == 0 for reply in robot.replies), answer_timeout, "step 0",
+                     resend=first_frame)
     del robot.replies[:next(index for index, reply in enumerate(robot.replies) if reply["step"] == 0)]
     started = time.monotonic()
     for index in range(1, frames):
