@@ -165,7 +165,7 @@ def test_cli_evaluate_json_last_line(capsys, tiny_classifier) -> None:
     result = json.loads(out[-1])
     assert result["planner"] == "oracle-template" and result["navigate_target"] == "object"
     assert result["steps"] > 0 and 0.0 <= result["total"] <= 100.0
-    assert set(result["per_step_kind"]) == {"first_navigate", "later_navigate", "interaction", "stop"}
+    assert set(result["per_step_kind"]) == {"first_navigate", "later_navigate", "interaction", "stop", "recovery"}
     assert any(line.startswith("oracle-template |") for line in out)
     assert cli.main(["evaluate", "--planner", "film", "--classifier", str(folder), "--alfred-dir",
                      str(FIXTURE_ALFRED), "--split", "train", "--limit", "3", "--json"]) == 0

@@ -45,6 +45,7 @@ def test_pooled_percentages_and_plan_exact() -> None:
     assert kinds["later_navigate"] == {"steps": 2, "errors": 1, "total": 50.0}
     assert kinds["interaction"] == {"steps": 4, "errors": 1, "total": 75.0}
     assert kinds["stop"] == {"steps": 3, "errors": 0, "total": 100.0}
+    assert kinds["recovery"] == {"steps": 0, "errors": 0, "total": 0.0}
     assert "recovery_steps" not in summary
 
 
@@ -66,6 +67,7 @@ def test_recovery_scores() -> None:
     assert summary["recovery_total"] == 50.0
     assert summary["recovery_actions"] == 100.0 and summary["recovery_objects"] == 50.0
     assert summary["recovery_receptacles"] == 100.0
+    assert summary["per_step_kind"]["recovery"] == {"steps": 2, "errors": 1, "total": 50.0}
     assert "Recovery Total" in format_table([("x", summary)])
 
 

@@ -135,3 +135,39 @@ def test_detector_misses_small_boxes_more_than_large_ones():
     false_positives = detect([], 100, np.random.default_rng(1), ["Mug"] * 3) + detect(
         [], 100, np.random.default_rng(2), ["Mug"]) + detect([], 100, np.random.default_rng(3), ["Mug"])
     assert all(d["score"] < 0.7 for d in false_positives)
+
+
+def test_confusable_partners_lie_in_the_room_and_never_the_episode_classes(episodes, scenes):
+    from hapfi_ros.alfred.world import CONFUSABLE, confusable_partners, initial_world
+
+    assert confusable_partners({"Knife", "Apple"}) == ["AppleSliced", "ButterKnife"]
+    assert confusable_partners({"Knife", "ButterKnife"}) == []
+    with_partners = placed = 0
+    for number, episode in enumerate(episodes[:300]):
+        used = {name for step in episode.steps for name in (step.subgoal.object, step.subgoal.receptacle)}
+        partners = [name for name in confusable_partners(used) if name in CONFUSABLE or name.endswith("Sliced")]
+        if not partners:
+            continue
+        with_partners += 1
+        state, _ = initial_world(episode, scenes.get(episode.floor_plan, []), np.random.default_rng(number))
+        lying = {name for objects in state.contents.values() for name in objects}
+        placed += any(name in lying for name in partners)
+    assert with_partners > 30
+    assert 0.45 < placed / with_partners < 0.75  # CONFUSABLE_P = 0.6
+
+
+def test_frame_labels_say_what_is_in_front_and_in_hand(episodes, scenes):
+    from hapfi_ros.alfred.render import LABEL_GRID, RENDER_VERSION
+
+    rendered = render_episode(episodes[7], 0, 112, 0.0, scenes)
+    assert rendered.metadata["render_version"] == RENDER_VERSION
+    held_somewhere = False
+    for step in rendered.steps:
+        labels = step.labels
+        assert labels["patch_classes"].shape == (LABEL_GRID, LABEL_GRID)
+        assert labels["place"] in labels["in_view"] and labels["place"] in set(labels["patch_classes"].ravel())
+        if labels["held"]:
+            held_somewhere = True
+            assert labels["held"] in labels["in_view"]
+    assert held_somewhere
+    assert len({step.labels["place"] for step in rendered.steps}) > 1  # the agent moves, the label follows

@@ -63,7 +63,7 @@ def test_train_writes_checkpoint_log_and_plot_and_is_deterministic(tmp_path) -> 
     assert not (tmp_path / "a.resume").exists()
     log = [json.loads(line) for line in (tmp_path / "a" / "train_log.jsonl").read_text().splitlines()]
     assert [row["epoch"] for row in log] == [1, 2]
-    assert log[0]["holdout"]["steps"] > 0 and 0 <= result["best_holdout_total"] <= 100
+    assert log[0]["holdout"]["steps"] > 0 and 0 <= result["best_holdout_selection"] <= 150
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["row"] == "lang" and config["navigate_target"] == "location"
     train(options(tmp_path / "b", epochs=2))
@@ -138,9 +138,29 @@ def test_visual_rows_train_on_rendered_episodes_and_need_frames_to_evaluate(tmp_
     assert main(["evaluate", "--checkpoint", str(tmp_path / "full"), "--bags", "bags", "--json"]) == 0
     result = last_json(capsys)
     assert result["episodes"] == 10 and result["recovery_steps"] > 0 and "recovery_total" in result
+    assert result["per_step_kind"]["recovery"]["steps"] == result["recovery_steps"]
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "full"), "--bags", "bags", "--json",
+                 "--ablate", "frames"]) == 0
+    ablated = last_json(capsys)
+    assert ablated["ablate"] == "frames" and ablated["steps"] == result["steps"]
+    assert main(["evaluate", "--planner", "film", "--alfred-dir", str(FIXTURE_ALFRED), "--ablate", "frames"]) == 2
 
 
-def test_a_visual_row_started_from_the_language_row_predicts_what_it_predicts(tmp_path) -> None:
+def test_the_frames_ablation_gives_each_episode_the_next_ones_frames() -> None:
+    from hapfi_ros.commands.evaluate import swap_frames
+    from hapfi_ros.subgoal import SubGoal
+    from hapfi_ros.training.dataset import StepSequence
+
+    def sequence(name: str, steps: int) -> StepSequence:
+        return StepSequence(name, "t", name, [SubGoal("Stop")] * steps, images=[f"{name}{k}" for k in range(steps)],
+                            detections=[{"n": f"{name}{k}"} for k in range(steps)])
+
+    a, b = swap_frames([sequence("a", 3), sequence("b", 2)])
+    assert (a.episode_id, a.images, a.detections[2]) == ("a", ["b0", "b1", "b1"], {"n": "b1"})
+    assert (b.episode_id, b.images) == ("b", ["a0", "a1"])
+
+
+def test_a_visual_row_started_from_the_language_row_keeps_its_text_side_and_trains_its_vision(tmp_path) -> None:
     from hapfi_ros.model.checkpoint import load_checkpoint
     from hapfi_ros.model.config import HAPFIConfig
     from hapfi_ros.model.hapfi import HAPFI
@@ -148,18 +168,82 @@ def test_a_visual_row_started_from_the_language_row_predicts_what_it_predicts(tm
 
     train(options(tmp_path / "lang", epochs=1))
     source, tokenizer, _ = load_checkpoint(tmp_path / "lang")
-    config = dict(source.config.to_dict(), **json.loads(VISUAL_TINY), row="full", fusion_layer_scale=0.0)
-    model = HAPFI(HAPFIConfig.from_dict(config)).eval()
+    config = dict(source.config.to_dict(), **json.loads(VISUAL_TINY), row="full", fusion_layer_scale=0.1)
+    model = HAPFI(HAPFIConfig.from_dict(config))
     copied = warm_start(model, source)
     assert any(name.startswith("text.") for name in copied) and "heads.action.net.0.weight" in copied
+    head, source_head = model.heads["action"].net[0].weight, source.heads["action"].net[0].weight
+    width = model.config.vision_width
+    assert torch.equal(head[:, width:], source_head) and head[:, :width].abs().sum() > 0
     ids, mask = torch.tensor([[2, 5, 6, 3]]), torch.tensor([[True] * 4])
-    frames = torch.randn(1, model.config.num_patches, model.config.vision_width)
+    frames = torch.randn(1, model.config.num_patches, width, requires_grad=True)
+    logits, loss = model(ids, mask, ids, mask, current=frames, history=frames.detach(),
+                         history_count=torch.tensor([1]), targets=(torch.tensor([1]),) * 3)
+    loss.backward()
+    # The vision side gets gradient from the first update (zero vision columns would pass none back).
+    assert frames.grad.abs().sum() > 0 and model.boxes is not None
+
+
+def test_cached_frames_give_the_logits_of_rendering_and_encoding_them(tmp_path) -> None:
+    from hapfi_ros.alfred.synth import render_episode
+    from hapfi_ros.alfred.trajectories import load_episodes
+    from hapfi_ros.training.dataset import cache_frames, from_synthetic, make_batch
+    from hapfi_ros.training.prediction import batch_logits
+
+    from .test_model import tiny_model, tiny_tokenizer
+
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer, freeze_rgb=True)
+    episodes = load_episodes(FIXTURE_ALFRED, "train")[:3]
+    fresh = [from_synthetic(render_episode(episode, seed=index, size=48, failure_rate=0.5))
+             for index, episode in enumerate(episodes)]
+    cached = [cache_frames(from_synthetic(render_episode(episode, seed=index, size=48, failure_rate=0.5)), model)
+              for index, episode in enumerate(episodes)]
+    assert cached[0].images is None and cached[0].rgb_embedding.dtype == torch.float16
     with torch.no_grad():
-        lang = source(ids, mask, ids, mask)[0]
-        full = model(ids, mask, ids, mask, current=frames, history=frames, history_count=torch.tensor([1]))[0]
-    # With the fusion residuals at zero the visual row starts out as the language row.
-    for name in lang:
-        assert torch.allclose(lang[name], full[name], atol=1e-5), name
+        expected = batch_logits(model, make_batch(fresh, model.config, tokenizer))
+        got = batch_logits(model, make_batch(cached, model.config, tokenizer))
+    for name in expected:
+        torch.testing.assert_close(got[name], expected[name], atol=2e-2, rtol=1e-2)  # float16 cache
+    model.train()
+    assert not model.rgb.training and not any(p.requires_grad for p in model.rgb.parameters())
+    unfrozen = tiny_model("full", tokenizer)
+    with pytest.raises(ValueError, match="frozen"):
+        cache_frames(fresh[0], unfrozen)
+
+
+def test_selection_weighs_recovery_where_the_holdout_has_recovery_steps() -> None:
+    from hapfi_ros.training.trainer import selection_score
+
+    assert selection_score({"total": 72.0}) == 72.0
+    never_recovers = selection_score({"total": 72.5, "recovery_steps": 40, "recovery_total": 0.0})
+    recovers = selection_score({"total": 71.0, "recovery_steps": 40, "recovery_total": 60.0})
+    assert recovers > never_recovers
+
+
+def test_optimizer_groups_give_each_parameter_its_learning_rate() -> None:
+    from .test_model import tiny_model
+
+    model = tiny_model("full")
+    optimizer = model.configure_optimizer(1e-4, lr_of=lambda name: 1e-4 if name.startswith("text.") else 1e-3)
+    names = {id(parameter): name for name, parameter in model.named_parameters()}
+    for group in optimizer.param_groups:
+        for parameter in group["params"]:
+            assert group["lr"] == (1e-4 if names[id(parameter)].startswith("text.") else 1e-3)
+            assert group["weight_decay"] == (0.01 if parameter.dim() >= 2 else 0.0)
+    assert sum(len(group["params"]) for group in optimizer.param_groups) == len(names)
+
+
+def test_recovery_weight_scales_the_loss_of_recovery_steps() -> None:
+    from hapfi_ros.training.trainer import step_loss
+
+    logits = {name: torch.randn(4, 9) for name in ("action", "object", "receptacle")}
+    targets = torch.randint(0, 9, (4, 3))
+    plain = step_loss(logits, targets, 4.0)
+    assert torch.allclose(step_loss(logits, targets, 4.0, torch.ones(4)), plain)
+    weights = torch.tensor([1.0, 3.0, 1.0, 1.0])
+    single = step_loss({k: v[1:2] for k, v in logits.items()}, targets[1:2], 4.0)
+    assert torch.allclose(step_loss(logits, targets, 4.0, weights), plain + 2 * single)
 
 
 def test_init_from_keeps_the_source_tokenizer(tmp_path) -> None:

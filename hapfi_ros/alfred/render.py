@@ -31,7 +31,13 @@ import cv2
 import numpy as np
 
 from hapfi_ros.alfred.world import FIXTURES, STANDALONE, WorldState
-from hapfi_ros.vocab import OPENABLE
+from hapfi_ros.vocab import OBJECT_INDEX, OPENABLE
+
+#: Bumped whenever what a frame or a detection shows changes; cached renders of another version are stale.
+#: 2: distractors include classes confusable with the episode's own (``world.CONFUSABLE``).
+RENDER_VERSION = 2
+#: Side of the grid of ``frame_labels``' patch classes (the model's 14 x 14 patch grid).
+LABEL_GRID = 14
 
 SHAPES = ("rect", "ellipse", "triangle", "diamond", "capsule", "hexagon")
 TEXTURES = ("solid", "hstripes", "vstripes", "dots", "checker", "diagonal")
@@ -281,6 +287,29 @@ def render_view(state: WorldState, view: PlaceView, size: int,
         held_box = _object_box(state.held, 0.74 * size, 0.97 * size, 0.24 * size)
         _draw_receptacle(image, state, state.held, held_box, view.key, "held", drawn)
     return _light(image, rng), drawn
+
+
+def frame_labels(state: WorldState, drawn: list[Drawn], size: int) -> dict[str, object]:
+    """What the simulator knows about a frame, for training only (never in a bag or on a topic).
+
+    ``place`` and ``held``: OBJECT_INDEX of the receptacle in front and of the held object (0 = none);
+    ``place_open`` / ``place_on``: whether the receptacle in front is open, or on (its faucet included);
+    ``patch_classes``: (14, 14) int64 OBJECT_INDEX of the thing drawn on top at each patch centre (0 = none);
+    ``in_view``: the OBJECT_INDEX of every class drawn.
+    """
+    centres = (np.arange(LABEL_GRID) + 0.5) * size / LABEL_GRID
+    patches = np.zeros((LABEL_GRID, LABEL_GRID), np.int64)
+    for thing in drawn:  # in drawing order: later things lie on top
+        x0, y0, x1, y1 = thing.box
+        rows, columns = (centres >= y0) & (centres < y1), (centres >= x0) & (centres < x1)
+        patches[np.ix_(rows, columns)] = OBJECT_INDEX.get(thing.label, 0)
+    fixture = FIXTURES.get(state.place)
+    return {"place": OBJECT_INDEX.get(state.place, 0),
+            "held": OBJECT_INDEX.get(state.held, 0) if state.held is not None else 0,
+            "place_open": state.place in state.opened,
+            "place_on": state.place in state.toggled_on or (fixture is not None and fixture in state.toggled_on),
+            "patch_classes": patches,
+            "in_view": sorted({OBJECT_INDEX[thing.label] for thing in drawn if thing.label in OBJECT_INDEX})}
 
 
 def _light(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hapfi_ros.alfred.render import detect, place_view, render_view, stable_hash
+from hapfi_ros.alfred.render import RENDER_VERSION, detect, frame_labels, place_view, render_view, stable_hash
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
 from hapfi_ros.ros_io import ns_to_stamp
@@ -47,6 +47,8 @@ class EpisodeStep:
     detections: dict
     expert: SubGoal
     recovery: bool = False
+    #: ``render.frame_labels`` of a rendered frame (training only; bags do not carry it).
+    labels: dict | None = None
 
 
 @dataclass
@@ -158,7 +160,8 @@ def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: f
         image, drawn = render_view(state, view, size, rng)
         stamp = step_stamp(number)
         detections = detections_message(stamp, (size, size), detect(drawn, size, rng, scene_labels))
-        steps.append(EpisodeStep(number, stamp, image, detections, subgoal, recovery))
+        steps.append(EpisodeStep(number, stamp, image, detections, subgoal, recovery,
+                                 frame_labels(state, drawn, size)))
         after = builder.apply(state, index, subgoal)
         if failure == WRONG_NAVIGATION:
             shown = _wrong_place(state, subgoal.object, rng)
@@ -169,5 +172,6 @@ def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: f
             injected.append({"step": number, "kind": failure, "object": subgoal.object})
         state = after
     metadata = {**episode.metadata("synthetic"), "steps": len(steps), "plan_steps": len(episode.steps),
-                "failures": injected, "seed": seed, "size": size, "failure_rate": failure_rate}
+                "failures": injected, "seed": seed, "size": size, "failure_rate": failure_rate,
+                "render_version": RENDER_VERSION}
     return SyntheticEpisode(metadata, episode.instruction, steps)

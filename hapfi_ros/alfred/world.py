@@ -16,6 +16,7 @@ state, so early frames already show objects that are only used later.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -194,20 +195,53 @@ def scene_receptacles(scene: list[str]) -> list[str]:
     return sorted(name for name in set(scene) if is_fixed_receptacle(name))
 
 
+#: Classes a detector (or a reader of the frame) confuses with each other; the renderer puts them beside
+#: an episode's own classes so that finding the target means grounding the instruction, not spotting a class.
+CONFUSABLE: dict[str, tuple[str, ...]] = {
+    "Knife": ("ButterKnife",), "ButterKnife": ("Knife",), "Pot": ("Pan",), "Pan": ("Pot",),
+    "Cup": ("Mug",), "Mug": ("Cup",), "FloorLamp": ("DeskLamp",), "Spoon": ("Spatula", "Ladle"),
+    "Spatula": ("Spoon",), "Ladle": ("Spoon",), "Pen": ("Pencil",), "Pencil": ("Pen",),
+    "SaltShaker": ("PepperShaker",), "PepperShaker": ("SaltShaker",), "Towel": ("HandTowel",),
+    "HandTowel": ("Towel",), "SoapBar": ("SoapBottle",), "SoapBottle": ("SoapBar",),
+}
+#: Probability that an episode's confusable partners (and whole/sliced twins) are put in the room.
+CONFUSABLE_P = 0.6
+
+
+def confusable_partners(used: set[str]) -> list[str]:
+    """Classes that look like an episode's own: the CONFUSABLE partners, and the sliced pieces of a
+    sliceable it never slices (or the whole of one it does), none of them the episode's own classes."""
+    partners = {partner for name in used for partner in CONFUSABLE.get(name, ())}
+    for name in SLICEABLE:
+        if name in used and sliced_name(name) not in used:
+            partners.add(sliced_name(name))
+        elif sliced_name(name) in used:
+            partners.add(name)
+    return sorted(partners - used)
+
+
 def add_distractors(contents: dict[str, list[str]], scene: list[str], exclude: set[str],
-                    rng: np.random.Generator) -> None:
-    """Scatter 0-3 small objects of the floor plan on each receptacle (never the episode's own classes)."""
+                    rng: np.random.Generator, confusable: Sequence[str] = ()) -> None:
+    """Scatter 0-3 small objects of the floor plan on each receptacle (never the classes in ``exclude``),
+    then, with probability CONFUSABLE_P, each ``confusable`` class on one receptacle drawn at random."""
+    fixed = sorted(name for name in contents if is_fixed_receptacle(name))
     pool = sorted(name for name in set(scene)
                   if name in OBJECT_INDEX and not is_fixed_receptacle(name) and name not in exclude
-                  and name not in STANDALONE and name not in FIXTURES.values() and name in SMALL_OBJECTS)
-    if not pool:
+                  and name not in confusable and name not in STANDALONE and name not in FIXTURES.values()
+                  and name in SMALL_OBJECTS)
+    if pool:
+        for receptacle in fixed:
+            for _ in range(int(rng.choice(4, p=(0.3, 0.35, 0.25, 0.1)))):
+                contents[receptacle].insert(int(rng.integers(len(contents[receptacle]) + 1)),
+                                            pool[int(rng.integers(len(pool)))])
+    surfaces = [name for name in fixed if name not in STANDALONE]
+    if not surfaces or rng.random() >= CONFUSABLE_P:
         return
-    for receptacle in sorted(contents):
-        if not is_fixed_receptacle(receptacle):
+    for name in confusable:
+        if name in exclude or name in STANDALONE:
             continue
-        for _ in range(int(rng.choice(4, p=(0.3, 0.35, 0.25, 0.1)))):
-            contents[receptacle].insert(int(rng.integers(len(contents[receptacle]) + 1)),
-                                        pool[int(rng.integers(len(pool)))])
+        receptacle = surfaces[int(rng.integers(len(surfaces)))]
+        contents[receptacle].insert(int(rng.integers(len(contents[receptacle]) + 1)), name)
 
 
 #: Objects that can lie on a receptacle (the ones that make sense as distractors).
@@ -239,8 +273,9 @@ def initial_world(episode: Episode, scene: list[str], rng: np.random.Generator) 
     for name, objects in builder.initial.items():
         contents.setdefault(name, list(objects))
     used = {name for step in episode.steps for name in (step.subgoal.object, step.subgoal.receptacle, step.location)}
+    partners = confusable_partners(used)
     used |= {sliced_name(name) for name in used}
-    add_distractors(contents, scene, used, rng)
+    add_distractors(contents, scene, used, rng, partners)
     start = receptacles[int(rng.integers(len(receptacles)))]
     builder.initial = {}
     state = WorldState(location=start, place=start, contents=contents)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from dataclasses import replace
+from typing import TYPE_CHECKING
 
 from tqdm import tqdm
 
@@ -10,7 +13,10 @@ from hapfi_ros.alfred.trajectories import NAVIGATE_TARGETS, load_episodes
 from hapfi_ros.commands.common import add_navigate_arg, print_json_last
 from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.training.baselines import PLANNERS, make_template_planner
-from hapfi_ros.training.metrics import STEP_KINDS, EpisodePlanner, Scorer, evaluate_planner, format_table
+from hapfi_ros.training.metrics import RECOVERY, STEP_KINDS, EpisodePlanner, Scorer, evaluate_planner, format_table
+
+if TYPE_CHECKING:
+    from hapfi_ros.training.dataset import StepSequence
 
 TEMPLATE_NOTE = ("note: template planners navigate to the next interaction's target (the 'object' convention); "
                  "under 'location' they cannot know where things lie, so their Navigate steps mostly miss.")
@@ -39,6 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--classifier", help="instruction classifier folder for --planner film "
                                                "(default: the shipped models/film-classifier)")
     evaluate.add_argument("--limit", type=int, help="score only the first N episodes (or bags)")
+    evaluate.add_argument("--ablate", choices=("frames",),
+                          help="frames: every bag's frames and detections are taken from the next bag (the "
+                               "instruction, sub-goal history and labels stay), to measure what a row reads "
+                               "from what it sees")
     evaluate.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
     evaluate.add_argument("--plot", metavar="OUT.png",
                           help="write a PNG of the action confusion matrix and the errors per step kind")
@@ -72,27 +82,50 @@ def make_planner(args: argparse.Namespace) -> tuple[EpisodePlanner, dict]:
     return planner, identity
 
 
-def evaluate_bags(planner, folder: str, limit: int | None) -> tuple[Scorer, str]:
+def swap_frames(sequences: list[StepSequence]) -> list[StepSequence]:
+    """The frames ablation: episode i gets the frames and detections of episode i + 1 (the last gets the
+    first's), cut to its length or padded with that episode's last frame; text and labels stay its own."""
+    if len(sequences) < 2:
+        raise InvalidInput("--ablate frames needs at least two episodes to swap frames between")
+    swapped = []
+    for index, sequence in enumerate(sequences):
+        donor = sequences[(index + 1) % len(sequences)]
+        picks = [min(step, len(donor.images) - 1) for step in range(len(sequence.subgoals))]
+        swapped.append(replace(sequence, images=[donor.images[k] for k in picks],
+                               detections=[donor.detections[k] for k in picks]))
+    return swapped
+
+
+def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = None) -> tuple[Scorer, str]:
     """Score a checkpoint on episode bags (recovery steps included); returns the scorer and the bags' convention."""
     from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
+    from hapfi_ros.alfred.render import RENDER_VERSION
     from hapfi_ros.training.dataset import from_synthetic
 
-    scorer, conventions = Scorer(), set()
-    for path in tqdm(find_episode_bags(folder)[:limit], desc="evaluate", unit="episode"):
+    scorer, conventions, versions, sequences = Scorer(), set(), set(), []
+    for path in tqdm(find_episode_bags(folder)[:limit], desc="read bags", unit="episode"):
         episode = read_episode_bag(path)
         conventions.add(episode.metadata.get("navigate_target", NAVIGATE_TARGETS[0]))
-        sequence = from_synthetic(episode)
-        scorer.add_episode(sequence.episode_id, sequence.task_type, planner.predict_sequence(sequence),
-                           sequence.subgoals, sequence.recovery)
+        versions.add(episode.metadata.get("render_version"))
+        sequences.append(from_synthetic(episode))
     if len(conventions) > 1:
         raise InvalidInput(f"{folder} mixes Navigate conventions {sorted(conventions)}")
+    stale = sorted(str(version) for version in versions if version not in (None, RENDER_VERSION))
+    if stale:
+        print(f"warning: {folder} holds renders of version {', '.join(stale)}, this renderer is version "
+              f"{RENDER_VERSION}; render them again with hapfi synth", file=sys.stderr)
+    if ablate == "frames":
+        sequences = swap_frames(sequences)
+    for sequence in tqdm(sequences, desc="evaluate", unit="episode"):
+        scorer.add_episode(sequence.episode_id, sequence.task_type, planner.predict_sequence(sequence),
+                           sequence.subgoals, sequence.recovery)
     return scorer, conventions.pop() if conventions else NAVIGATE_TARGETS[0]
 
 
 def step_kind_table(summary: dict) -> str:
     lines = [f"{'step kind':<16} | {'steps':>6} | {'errors':>6} | {'Total':>6}"]
     lines.append("-" * len(lines[0]))
-    for kind in STEP_KINDS:
+    for kind in (*STEP_KINDS, RECOVERY):
         row = summary["per_step_kind"][kind]
         lines.append(f"{kind:<16} | {row['steps']:>6} | {row['errors']:>6} | {row['total']:>6.2f}")
     return "\n".join(lines)
@@ -101,9 +134,13 @@ def step_kind_table(summary: dict) -> str:
 def run_evaluate(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
+    if args.ablate and not args.bags:
+        raise InvalidInput("--ablate frames needs episode bags (--bags FOLDER) and a checkpoint")
     planner, identity = make_planner(args)
+    if args.ablate:
+        identity["ablate"] = args.ablate
     if args.bags:
-        scorer, convention = evaluate_bags(planner, args.bags, args.limit)
+        scorer, convention = evaluate_bags(planner, args.bags, args.limit, args.ablate)
         if convention != args.navigate_target:
             raise InvalidInput(f"the bags use the {convention!r} Navigate convention, the checkpoint "
                                f"{args.navigate_target!r}")

@@ -12,9 +12,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "train", help="train a HAPFI row on ALFRED train (validation on a train hold-out)",
         description="Train HAPFI on ALFRED train with teacher forcing. Validation after each epoch runs on a "
-                    "held-out slice of train trajectories (never valid_seen); the best checkpoint is kept in "
-                    "--out with train_log.jsonl and training.png. Visual rows train on synthetic episodes "
-                    "rendered on the fly. Several processes: torchrun --nproc-per-node N -m hapfi_ros.cli train ...")
+                    "held-out slice of train trajectories (never valid_seen); the checkpoint with the best "
+                    "selection score is kept in --out with train_log.jsonl and training.png. The selection score "
+                    "is the hold-out Total, plus half the recovery-step Total where the hold-out is rendered "
+                    "with failures. Visual rows train on synthetic episodes rendered on the fly; with a frozen "
+                    "RGB encoder (overrides freeze_rgb) each episode is rendered once and its frame inputs are "
+                    "cached. Several processes: torchrun --nproc-per-node N -m hapfi_ros.cli train ...")
     add_alfred_args(parser, split=None)
     parser.add_argument("--row", choices=ROWS, default="lang", help="Table 1 row (default lang)")
     parser.add_argument("--preset", choices=("small", "paper"), default="small", help="model size (default small)")
@@ -34,6 +37,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--failure-rate", type=float, default=0.3,
                         help="probability that a rendered episode gets injected failures (visual rows and "
                              "--synthetic; default 0.3)")
+    parser.add_argument("--holdout-failure-rate", type=float, default=0.5,
+                        help="share of the rendered hold-out's episodes with failures (default 0.5)")
+    parser.add_argument("--recovery-weight", type=float, default=1.0,
+                        help="loss weight of recovery steps, the others weighing 1 (default 1)")
+    parser.add_argument("--vision-lr", type=float, default=0.0,
+                        help="peak learning rate of everything --init-from did not start: vision side, fusion, "
+                             "heads (default: --lr)")
     parser.add_argument("--init-from", default="", metavar="CHECKPOINT",
                         help="start from this checkpoint's tokenizer and language side (e.g. a visual row "
                              "from models/hapfi-lang); matching tensors are copied")
@@ -41,6 +51,43 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
+    register_pretrain(subparsers)
+
+
+def register_pretrain(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "pretrain-vit", help="pretrain the RGB ViT on rendered frames of ALFRED train (labels from the renderer)",
+        description="Pretrain HAPFI's RGB ViT on rendered frames of ALFRED train trajectories (never valid_seen), "
+                    "grounding-style: the class at each patch, the classes in view, the receptacle in front, "
+                    "the held object, open/on states. Writes a ViTModel folder for --overrides "
+                    "'{\"pretrained_vit\": \"DIR\"}' of hapfi train, with each label's accuracy on held-out "
+                    "train frames (labels.json, pretrain_log.jsonl).")
+    add_alfred_args(parser, split=None)
+    parser.add_argument("--out", required=True, help="folder to write, e.g. models/vit-synth")
+    parser.add_argument("--episodes", type=int, default=5000, help="train annotations to render (default 5000)")
+    parser.add_argument("--holdout-episodes", type=int, default=300,
+                        help="hold-out annotations to render for the accuracies (default 300)")
+    parser.add_argument("--epochs", type=int, default=3, help="epochs (default 3)")
+    parser.add_argument("--batch-size", type=int, default=128, help="frames per batch (default 128)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--failure-rate", type=float, default=0.5,
+                        help="share of rendered episodes with injected failures (default 0.5)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--overrides", default="", help="JSON object of model config overrides (ViT sizes)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run_pretrain)
+
+
+def run_pretrain(args: argparse.Namespace) -> int:
+    from hapfi_ros.training.pretrain_vit import PretrainOptions, pretrain_vit
+
+    summary = pretrain_vit(PretrainOptions(
+        alfred_dir=args.alfred_dir, out=args.out, episodes=args.episodes, holdout_episodes=args.holdout_episodes,
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, failure_rate=args.failure_rate,
+        seed=args.seed, overrides=args.overrides, progress=not args.no_progress))
+    print(f"pretrained ViT in {args.out}: hold-out " + ", ".join(
+        f"{name} {value:.1f} %" for name, value in summary["holdout"].items()))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
         navigate_target=args.navigate_target, epochs=args.epochs, batch_steps=args.batch_size, lr=args.lr,
         seed=args.seed, resume=args.resume, holdout_fraction=args.holdout, limit=args.limit,
         failure_rate=args.failure_rate, synthetic=args.synthetic, init_from=args.init_from, device=args.device,
-        overrides=args.overrides,
+        overrides=args.overrides, holdout_failure_rate=args.holdout_failure_rate,
+        recovery_weight=args.recovery_weight, vision_lr=args.vision_lr,
         progress=not args.no_progress))
-    print(f"best hold-out total {result['best_holdout_total']:.2f} %, checkpoint in {result['out']}")
+    print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
     return 0

@@ -13,10 +13,12 @@ from hapfi_ros.subgoal import InvalidInput
 
 
 def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
-               channels: int) -> ViTConfig:
+               channels: int, dropout: float | None = None) -> ViTConfig:
+    """A ViT of the vision width; ``dropout`` defaults to the config's."""
+    dropout = config.dropout if dropout is None else dropout
     return ViTConfig(hidden_size=config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
-                     intermediate_size=mlp, hidden_dropout_prob=config.dropout,
-                     attention_probs_dropout_prob=config.dropout, image_size=image_size,
+                     intermediate_size=mlp, hidden_dropout_prob=dropout,
+                     attention_probs_dropout_prob=dropout, image_size=image_size,
                      patch_size=patch_size, num_channels=channels)
 
 
@@ -40,18 +42,23 @@ class RGBEncoder(nn.Module):
     def __init__(self, config: HAPFIConfig, load_pretrained: bool = True):
         super().__init__()
         wanted = vit_config(config, config.rgb_layers, config.rgb_heads, config.rgb_mlp, config.image_size,
-                            config.patch_size, 3)
+                            config.patch_size, 3, dropout=0.0 if config.freeze_rgb else None)
         if config.pretrained_vit is not None and load_pretrained:
             self.vit = self._pretrained(Path(config.pretrained_vit), wanted)
         else:
             self.vit = ViTModel(wanted, add_pooling_layer=False)
+        self.frozen = config.freeze_rgb
+        if self.frozen:
+            self.vit.requires_grad_(False)
 
     @staticmethod
     def _pretrained(folder: Path, wanted: ViTConfig) -> ViTModel:
         if not (folder / "config.json").is_file():
             raise InvalidInput(f"pretrained_vit {folder} is not a local ViT folder (no config.json); "
                                "give a folder saved with ViTModel.save_pretrained, or none to train from scratch")
-        vit = ViTModel.from_pretrained(folder, add_pooling_layer=False, local_files_only=True)
+        vit = ViTModel.from_pretrained(folder, add_pooling_layer=False, local_files_only=True,
+                                       hidden_dropout_prob=wanted.hidden_dropout_prob,
+                                       attention_probs_dropout_prob=wanted.attention_probs_dropout_prob)
         fields = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size",
                   "image_size", "patch_size", "num_channels")
         wrong = [f"{name} {getattr(vit.config, name)} (config wants {getattr(wanted, name)})"
@@ -60,8 +67,15 @@ class RGBEncoder(nn.Module):
             raise InvalidInput(f"pretrained_vit {folder} does not match the model config: {', '.join(wrong)}")
         return vit
 
+    def train(self, mode: bool = True) -> RGBEncoder:
+        """A frozen encoder stays in eval mode."""
+        return super().train(mode and not self.frozen)
+
     def forward(self, rgb: Tensor) -> Tensor:
         # rgb (N, 3, S, S) in [0, 1] -> (N, P, Dv); normalised to [-1, 1] as ViT checkpoints expect
+        if self.frozen:
+            with torch.no_grad():
+                return patch_tokens(self.vit, rgb * 2.0 - 1.0)
         return patch_tokens(self.vit, rgb * 2.0 - 1.0)
 
 

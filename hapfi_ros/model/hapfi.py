@@ -8,6 +8,8 @@ Table 1 row have modules; the language-only row has no V and so no fusion.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as functional
 from torch import Tensor, nn
@@ -79,18 +81,22 @@ class HAPFI(nn.Module):
             nn.init.normal_(module.weight, std=0.02)
             nn.init.zeros_(module.bias)
 
-    def encode_frames(self, rgb: Tensor | None, boxes: Tensor | None) -> Tensor:
+    def encode_frames(self, rgb: Tensor | None, boxes: Tensor | None, rgb_embedding: Tensor | None = None) -> Tensor:
         """Per-frame visual embedding E^O + E^B (only the row's encoders): (N, P, Dv).
 
-        rgb (N, 3, S, S) float in [0, 1]; boxes (N, S, S) int64 class ids.
+        rgb (N, 3, S, S) float in [0, 1], or its E^O already computed by a frozen RGB encoder
+        (``rgb_embedding`` (N, P, Dv), any float dtype); boxes (N, S, S) int64 class ids.
         """
         if not self.config.uses_vision:
             raise InvalidInput(f"row {self.config.row!r} uses no camera frames")
         embedding = None
         if self.rgb is not None:
-            if rgb is None:
+            if rgb_embedding is not None:
+                embedding = rgb_embedding.float()
+            elif rgb is None:
                 raise InvalidInput(f"row {self.config.row!r} needs the RGB image")
-            embedding = self.rgb(rgb)
+            else:
+                embedding = self.rgb(rgb)
         if self.boxes is not None:
             if boxes is None:
                 raise InvalidInput(f"row {self.config.row!r} needs the box image (detections)")
@@ -168,9 +174,14 @@ class HAPFI(nn.Module):
         means = (sums[steps] - sums[start]) / counts.clamp(min=1).to(torch.float64)[:, None, None]
         return means.to(frames.dtype), counts
 
-    def configure_optimizer(self, lr: float, weight_decay: float = 0.01) -> torch.optim.AdamW:
-        """AdamW with weight decay on matrices and embeddings (>= 2-D), none on biases, norms, gammas."""
-        parameters = [p for p in self.parameters() if p.requires_grad]
-        groups = [{"params": [p for p in parameters if p.dim() >= 2], "weight_decay": weight_decay},
-                  {"params": [p for p in parameters if p.dim() < 2], "weight_decay": 0.0}]
-        return torch.optim.AdamW(groups, lr=lr)
+    def configure_optimizer(self, lr: float, weight_decay: float = 0.01,
+                            lr_of: Callable[[str], float] | None = None) -> torch.optim.AdamW:
+        """AdamW with weight decay on matrices and embeddings (>= 2-D), none on biases, norms, gammas;
+        ``lr_of(parameter name)`` gives a parameter its own learning rate (default ``lr`` for all)."""
+        groups: dict[tuple[float, float], list[nn.Parameter]] = {}
+        for name, parameter in self.named_parameters():
+            if parameter.requires_grad:
+                key = (lr_of(name) if lr_of is not None else lr, weight_decay if parameter.dim() >= 2 else 0.0)
+                groups.setdefault(key, []).append(parameter)
+        return torch.optim.AdamW([{"params": params, "lr": group_lr, "weight_decay": decay}
+                                  for (group_lr, decay), params in groups.items()], lr=lr)

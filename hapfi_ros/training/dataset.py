@@ -33,6 +33,9 @@ class StepSequence:
     recovery: list[bool] = field(default_factory=list)
     images: list[np.ndarray] | None = None
     detections: list[dict] | None = None
+    #: Cached inputs (``cache_frames``): E^O of a frozen RGB encoder (T, P, Dv) and the box masks (T, S, S).
+    rgb_embedding: torch.Tensor | None = None
+    box_masks: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if not self.recovery:
@@ -77,6 +80,7 @@ class Batch:
     boxes: torch.Tensor | None         # (N, S, S)
     targets: torch.Tensor              # (N, 3) action, object, receptacle
     recovery: torch.Tensor             # (N,) bool
+    rgb_embedding: torch.Tensor | None = None  # (N, P, Dv) cached E^O in place of rgb
 
     @property
     def steps(self) -> int:
@@ -98,24 +102,51 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
     if config.uses_subgoals:
         texts = [text for sequence in sequences for text in history_strings(sequence.subgoals)]
         subgoal_ids, subgoal_mask = trim_padding(*encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end"))
+    rgb_embedding = None
     if config.uses_vision:
-        missing = [sequence.episode_id for sequence in sequences if sequence.images is None]
-        if missing:
-            raise ValueError(f"row {config.row!r} needs frames, episode {missing[0]} has none "
-                             "(train visual rows on synthetic episodes or bags)")
-        frames = [image for sequence in sequences for image in sequence.images]
-        if config.uses_rgb:
-            rgb = torch.stack([image_tensor(image, config.image_size) for image in frames])
-        if config.uses_boxes:
-            detections = [d for sequence in sequences for d in sequence.detections]
-            boxes = torch.stack([
-                box_mask(d.get("detections", []), d.get("width", image.shape[1]), d.get("height", image.shape[0]),
-                         config.image_size)
-                for d, image in zip(detections, frames, strict=True)])
+        if config.uses_rgb and all(sequence.rgb_embedding is not None for sequence in sequences):
+            rgb_embedding = torch.cat([sequence.rgb_embedding for sequence in sequences])
+        if config.uses_boxes and all(sequence.box_masks is not None for sequence in sequences):
+            boxes = torch.cat([sequence.box_masks for sequence in sequences]).long()
+        if (config.uses_rgb and rgb_embedding is None) or (config.uses_boxes and boxes is None):
+            missing = [sequence.episode_id for sequence in sequences if sequence.images is None]
+            if missing:
+                raise ValueError(f"row {config.row!r} needs frames, episode {missing[0]} has none "
+                                 "(train visual rows on synthetic episodes or bags)")
+            if config.uses_rgb and rgb_embedding is None:
+                rgb = torch.stack([image_tensor(image, config.image_size)
+                                   for sequence in sequences for image in sequence.images])
+            if config.uses_boxes and boxes is None:
+                boxes = torch.cat([frame_box_masks(sequence, config.image_size) for sequence in sequences])
     targets = torch.tensor([subgoal.indices for sequence in sequences for subgoal in sequence.subgoals])
     recovery = torch.tensor([flag for sequence in sequences for flag in sequence.recovery], dtype=torch.bool)
     return Batch(instruction_ids, instruction_mask, episode_of_step, lengths, subgoal_ids, subgoal_mask,
-                 rgb, boxes, targets, recovery)
+                 rgb, boxes, targets, recovery, rgb_embedding)
+
+
+def frame_box_masks(sequence: StepSequence, size: int) -> torch.Tensor:
+    """B_k of every frame of a sequence: (T, size, size) int64."""
+    return torch.stack([
+        box_mask(d.get("detections", []), d.get("width", image.shape[1]), d.get("height", image.shape[0]), size)
+        for d, image in zip(sequence.detections, sequence.images, strict=True)])
+
+
+@torch.no_grad()
+def cache_frames(sequence: StepSequence, model, chunk: int = 128) -> StepSequence:
+    """The sequence with its model inputs computed once: E^O of the model's frozen RGB encoder (float16)
+    and the box masks (uint8), its images and detections dropped (what training over epochs keeps)."""
+    config = model.config
+    if config.uses_rgb:
+        if not config.freeze_rgb:
+            raise ValueError("only a frozen RGB encoder's output can be cached (freeze_rgb)")
+        device = next(model.rgb.parameters()).device
+        images = [image_tensor(image, config.image_size) for image in sequence.images]
+        sequence.rgb_embedding = torch.cat([model.rgb(torch.stack(images[start:start + chunk]).to(device)).cpu()
+                                            for start in range(0, len(images), chunk)]).half()
+    if config.uses_boxes:
+        sequence.box_masks = frame_box_masks(sequence, config.image_size).to(torch.uint8)
+    sequence.images = sequence.detections = None
+    return sequence
 
 
 def episode_batches(count: int, steps: Sequence[int], steps_per_batch: int, rng: np.random.Generator | None,

@@ -21,6 +21,8 @@ from hapfi_ros.subgoal import InvalidInput, SubGoal
 from hapfi_ros.vocab import ACTION_INDEX, ACTIONS
 
 STEP_KINDS = ("first_navigate", "later_navigate", "interaction", "stop")
+#: ``per_step_kind`` also counts the recovery steps (which are of one of the kinds too).
+RECOVERY = "recovery"
 FIELDS = ("actions", "objects", "receptacles")
 
 
@@ -133,8 +135,8 @@ class Scorer:
                                    "plan_exact": _percent(sum(exact.values()), len(exact))}
         result["per_task_type"] = per_task
         per_kind: dict[str, dict] = {}
-        for kind in STEP_KINDS:
-            subset = [record for record in records if record.kind == kind]
+        for kind in (*STEP_KINDS, RECOVERY):
+            subset = [record for record in records if (record.recovery if kind == RECOVERY else record.kind == kind)]
             wrong = sum(not all(record.correct()) for record in subset)
             per_kind[kind] = {"steps": len(subset), "errors": wrong,
                               "total": _percent(len(subset) - wrong, len(subset))}

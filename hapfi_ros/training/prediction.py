@@ -30,7 +30,7 @@ def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None,
     instruction = model.encode_instruction(batch.instruction_ids, batch.instruction_mask)  # (E, Ti, Dt)
     current = history = counts = None
     if config.uses_vision:
-        current = model.encode_frames(batch.rgb, batch.boxes)                                # (N, P, Dv)
+        current = model.encode_frames(batch.rgb, batch.boxes, batch.rgb_embedding)          # (N, P, Dv)
         if config.uses_visual_history:
             pairs = [HAPFI.history_means(chunk, length) for chunk in current.split(batch.steps_per_episode)]
             history = torch.cat([means for means, _ in pairs])

@@ -33,6 +33,7 @@ from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.training.dataset import (
     Batch,
     StepSequence,
+    cache_frames,
     episode_batches,
     from_episode,
     in_holdout,
@@ -67,6 +68,9 @@ class TrainOptions:
     limit: int = 0                  # use N training episodes drawn at random with the seed (0 = all)
     synthetic: bool = False         # language row on rendered episodes (with failures), as the visual rows
     failure_rate: float = 0.3       # synthetic episodes of the visual rows
+    holdout_failure_rate: float = 0.5  # the rendered hold-out's share of episodes with failures (selection)
+    recovery_weight: float = 1.0    # loss weight of recovery steps (the rest weigh 1)
+    vision_lr: float = 0.0          # learning rate of what --init-from did not start (0 = lr)
     device: str = "cpu"
     overrides: str = ""             # JSON object of config overrides, e.g. '{"dropout": 0.0}'
     init_from: str = ""             # checkpoint whose tokenizer and language side start this model
@@ -85,26 +89,46 @@ def split_episodes(episodes: Sequence[Episode], fraction: float) -> tuple[list[E
 
 
 class SequenceSource:
-    """Step sequences for the episodes of a split: plain for the language row, rendered for visual rows."""
+    """Step sequences for the episodes of a split: plain for the language row, rendered for visual rows.
 
-    def __init__(self, episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float):
+    With a ``cache_model`` (a visual row whose RGB encoder is frozen) every episode is rendered once
+    (seed ``cache_seed``) and kept with its inputs computed (``cache_frames``): epochs then re-use the
+    same renders, and an update costs no rendering and no RGB encoding.
+    """
+
+    def __init__(self, episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
+                 cache_model: HAPFI | None = None, cache_seed: int = 0, progress: bool = False):
         self.episodes = list(episodes)
         self.rendered = rendered
         self.image_size = image_size
         self.failure_rate = failure_rate
-        self.steps = [self._step_count(episode) for episode in self.episodes]
+        self.cached: list[StepSequence] | None = None
+        if cache_model is not None:
+            self.cached = []
+            indices = range(len(self.episodes))
+            for start in tqdm(range(0, len(self.episodes), 64), desc="render and encode", unit="batch",
+                              disable=not progress):
+                self.cached += [cache_frames(sequence, cache_model)
+                                for sequence in self._render(indices[start:start + 64], cache_seed)]
+        self.steps = ([len(sequence.subgoals) for sequence in self.cached] if self.cached is not None
+                      else [self._step_count(episode) for episode in self.episodes])
 
     def _step_count(self, episode: Episode) -> int:
         return len(episode.steps) + (2 if self.rendered else 0)  # rough: failures add a step or two
 
-    def sequences(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
-        if not self.rendered:
-            return [from_episode(self.episodes[index]) for index in indices]
+    def _render(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
         from hapfi_ros.alfred.synth import render_episode
         from hapfi_ros.training.dataset import from_synthetic
         return [from_synthetic(render_episode(self.episodes[index], seed=seed * 1_000_003 + index,
                                               size=self.image_size, failure_rate=self.failure_rate))
                 for index in indices]
+
+    def sequences(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
+        if self.cached is not None:
+            return [self.cached[index] for index in indices]
+        if not self.rendered:
+            return [from_episode(self.episodes[index]) for index in indices]
+        return self._render(indices, seed)
 
 
 class BatchDataset(torch.utils.data.Dataset):
@@ -125,11 +149,24 @@ class BatchDataset(torch.utils.data.Dataset):
         return make_batch(local, self.config, self.tokenizer), total
 
 
-def step_loss(logits: dict[str, torch.Tensor], targets: torch.Tensor, normaliser: float) -> torch.Tensor:
-    """Sum over steps of the mean of the three cross-entropies, divided by ``normaliser``."""
-    losses = [F.cross_entropy(logits[name], targets[:, column], reduction="sum")
+def step_loss(logits: dict[str, torch.Tensor], targets: torch.Tensor, normaliser: float,
+              weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Sum over steps of the mean of the three cross-entropies (times each step's weight), over ``normaliser``."""
+    losses = [F.cross_entropy(logits[name], targets[:, column], reduction="none")
               for column, name in enumerate(("action", "object", "receptacle"))]
-    return sum(losses) / (3.0 * normaliser)
+    per_step = sum(losses)
+    if weights is not None:
+        per_step = per_step * weights
+    return per_step.sum() / (3.0 * normaliser)
+
+
+def selection_score(holdout: dict) -> float:
+    """The one criterion that picks a checkpoint: hold-out Total plus half its recovery-step Total where the
+    hold-out has recovery steps (so a row that never recovers cannot win on a tenth of a point of Total),
+    else Total."""
+    if holdout.get("recovery_steps"):
+        return holdout["total"] + 0.5 * holdout["recovery_total"]
+    return holdout["total"]
 
 
 def validate(model: HAPFI, tokenizer, source: SequenceSource, seed: int, device: str) -> dict:
@@ -140,15 +177,18 @@ def validate(model: HAPFI, tokenizer, source: SequenceSource, seed: int, device:
         for sequence, predicted in zip(sequences, predict_sequences(model, tokenizer, sequences, device), strict=True):
             scorer.add_episode(sequence.episode_id, sequence.task_type, predicted, sequence.subgoals,
                                sequence.recovery)
-    return scorer.summary("train-holdout")
+    summary = scorer.summary("train-holdout")
+    summary["selection"] = selection_score(summary)
+    return summary
 
 
 def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
     """Copy a trained checkpoint's matching tensors (the language side, the heads) into a new model.
 
     Tensors of the same name and shape are copied. A head's first layer that reads F = [vision, text]
-    where the source read F = [text] gets the source's weights for the text columns and zeros for the
-    vision columns, so the new model starts out as the source and learns what vision adds.
+    where the source read F = [text] gets the source's weights for the text columns and keeps its own
+    random initialisation for the vision columns: zeros there would pass no gradient back to the
+    vision side, which then learns from the first update only through the fusion residuals.
     Returns the names copied.
     """
     target, copied = model.state_dict(), []
@@ -160,7 +200,6 @@ def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
                 target[name].copy_(value)
             elif name.startswith("heads.") and target[name].dim() == 2 and \
                     target[name].shape[1] == value.shape[1] + model.config.vision_width:
-                target[name].zero_()
                 target[name][:, model.config.vision_width:].copy_(value)
             else:
                 continue
@@ -254,11 +293,15 @@ def train(options: TrainOptions) -> dict:
         tokenizer = train_tokenizer(sorted({episode.instruction for episode in train_episodes}))
     config.text_vocab_size = tokenizer.get_vocab_size()
     model = HAPFI(config).to(device)
+    warm: set[str] = set()
     if source is not None:
         copied = warm_start(model, source.to(device))
+        warm = {name for name in copied if not name.startswith("heads.")}
         if is_main():
             print(f"started from {options.init_from}: {len(copied)} tensors copied (its tokenizer kept)")
-    optimizer = model.configure_optimizer(options.lr, options.weight_decay)
+    vision_lr = options.vision_lr or options.lr
+    optimizer = model.configure_optimizer(options.lr, options.weight_decay,
+                                          lr_of=lambda name: options.lr if name in warm else vision_lr)
     start_epoch, best = 0, -1.0
     if options.resume and (state_folder(out) / "state.json").exists():
         start_epoch, best = load_state(state_folder(out), model, optimizer)
@@ -266,8 +309,12 @@ def train(options: TrainOptions) -> dict:
     if world > 1:
         trainable = torch.nn.parallel.DistributedDataParallel(trainable)
     rendered = config.uses_vision or options.synthetic
-    train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate)
-    holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.failure_rate)
+    cache_model = model if config.uses_vision and (config.freeze_rgb or not config.uses_rgb) else None
+    progress = options.progress and is_main()
+    train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
+                                  cache_model, cache_seed=options.seed, progress=progress)
+    holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.holdout_failure_rate,
+                                    cache_model, cache_seed=12345, progress=progress)
     batches_per_epoch = sum(1 for _ in episode_batches(len(train_episodes), train_source.steps,
                                                        options.batch_steps, None))
     total_updates = max(1, batches_per_epoch * options.epochs)
@@ -286,7 +333,7 @@ def train(options: TrainOptions) -> dict:
         batches = list(episode_batches(len(train_episodes), train_source.steps, options.batch_steps, rng))
         dataset = BatchDataset(train_source, batches, options.seed * 104_729 + epoch, config, tokenizer, rank, world)
         loader = torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
-                                             num_workers=1 if rendered else 0)
+                                             num_workers=1 if rendered and train_source.cached is None else 0)
         model.train()
         started, seen, loss_sum = time.time(), 0, 0.0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", disable=not (options.progress and is_main()),
@@ -294,7 +341,10 @@ def train(options: TrainOptions) -> dict:
         for batch, global_steps in bar:
             batch = batch.to(device)
             logits = trainable(batch)
-            loss = step_loss(logits, batch.targets, global_steps / world)
+            weights = None
+            if options.recovery_weight != 1.0:
+                weights = 1.0 + (options.recovery_weight - 1.0) * batch.recovery.to(torch.float32)
+            loss = step_loss(logits, batch.targets, global_steps / world, weights)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -310,11 +360,14 @@ def train(options: TrainOptions) -> dict:
                       "samples_per_s": seen / elapsed, "epoch_s": elapsed, "holdout": holdout}
             with log_path.open("a") as log:
                 log.write(json.dumps(record) + "\n")
+            recovery = (f", recovery {holdout['recovery_total']:.2f} % of {holdout['recovery_steps']}"
+                        if holdout.get("recovery_steps") else "")
             print(f"epoch {epoch + 1}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.0f} steps/s, "
                   f"hold-out total {holdout['total']:.2f} % (actions {holdout['actions']:.2f}, "
-                  f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f})")
-            if holdout["total"] > best:
-                best = holdout["total"]
+                  f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f}){recovery}, "
+                  f"selection {holdout['selection']:.2f}")
+            if holdout["selection"] > best:
+                best = holdout["selection"]
                 save_checkpoint(out, model, tokenizer, metadata={
                     "training": {**asdict(options), "epoch": epoch + 1, "holdout": holdout,
                                  "world_size": world, "object_classes": len(OBJECTS)}})
@@ -326,7 +379,7 @@ def train(options: TrainOptions) -> dict:
         shutil.rmtree(state_folder(out), ignore_errors=True)
     if world > 1:
         dist.destroy_process_group()
-    return {"best_holdout_total": best, "out": str(out)}
+    return {"best_holdout_selection": best, "out": str(out)}
 
 
 def warmup_cosine(update: int, total: int, warmup_fraction: float = 0.05) -> float:
