@@ -9,7 +9,11 @@ export PYTHONUNBUFFERED := 1
 
 VALID := $(ALFRED)/alfred-json_2.1.0-valid_seen.tar.xz
 TRAIN := $(ALFRED)/alfred-json_2.1.0-train.tar.xz
-VALID_BAGS := .cache/valid_seen_synth
+RENDER_VERSION := $(shell sed -n 's/^RENDER_VERSION = \([0-9]*\).*/\1/p' hapfi_ros/alfred/render.py)
+## The Table 1 protocol: 150 valid_seen episodes, failures in half of them, rendered per seed (300 px, and
+## 112 px for seed 11); the folder names carry the renderer's version, so stale renders are never reused.
+PROTOCOL := .cache/protocol-r$(RENDER_VERSION)
+PROTOCOL_SEEDS := 11 12 13
 RESULTS := .cache/results
 HAPFI := $(VENV)/bin/hapfi
 
@@ -42,12 +46,17 @@ test: setup
 bench: setup
 	$(PY) benchmarks/run_all.py
 
-## Synthetic valid_seen episodes (all 820 annotations, 30 % with injected failures) for the visual rows.
-$(VALID_BAGS): | setup
-	$(HAPFI) synth --alfred-dir $(VALID) --split valid_seen --out $@ --failure-rate 0.3 --seed 1 --size 112
+$(PROTOCOL)/seed%: | setup
+	$(HAPFI) synth --alfred-dir $(VALID) --split valid_seen --out $@ --limit 150 --failure-rate 0.5 --seed $*
+
+$(PROTOCOL)/size112: | setup
+	$(HAPFI) synth --alfred-dir $(VALID) --split valid_seen --out $@ --limit 150 --failure-rate 0.5 --seed 11 \
+	  --size 112
+
+VISUAL_ROWS := hapfi-lang-synth hapfi-current hapfi-rgb-history hapfi-full
 
 ## Every number of the README's result tables (JSON per run in .cache/results/).
-evaluate: setup $(VALID_BAGS)
+evaluate: setup $(foreach seed,$(PROTOCOL_SEEDS),$(PROTOCOL)/seed$(seed)) $(PROTOCOL)/size112
 	mkdir -p $(RESULTS)
 	for target in location object; do \
 	  for planner in film oracle-template; do \
@@ -57,6 +66,10 @@ evaluate: setup $(VALID_BAGS)
 	for model in hapfi-lang hapfi-lang-object; do \
 	  $(HAPFI) evaluate --checkpoint models/$$model --alfred-dir $(VALID) --json --plot $(RESULTS)/$$model.png \
 	    | tee $(RESULTS)/$$model.txt | tail -1 > $(RESULTS)/$$model.json; done
-	for model in hapfi-lang-synth hapfi-current hapfi-rgb-history hapfi-full; do \
-	  $(HAPFI) evaluate --checkpoint models/$$model --bags $(VALID_BAGS) --json \
-	    | tee $(RESULTS)/$$model-bags.txt | tail -1 > $(RESULTS)/$$model-bags.json; done
+	for model in $(VISUAL_ROWS); do \
+	  for bags in $(foreach seed,$(PROTOCOL_SEEDS),seed$(seed)) size112; do \
+	    $(HAPFI) evaluate --checkpoint models/$$model --bags $(PROTOCOL)/$$bags --json \
+	      | tee $(RESULTS)/$$model-$$bags.txt | tail -1 > $(RESULTS)/$$model-$$bags.json; done; \
+	  $(HAPFI) evaluate --checkpoint models/$$model --bags $(PROTOCOL)/seed11 --json --ablate frames \
+	    | tee $(RESULTS)/$$model-seed11-ablate.txt | tail -1 > $(RESULTS)/$$model-seed11-ablate.json; done
+	$(PY) benchmarks/table1.py $(RESULTS)

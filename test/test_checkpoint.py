@@ -129,7 +129,7 @@ def test_a_pretrained_vit_folder_is_not_needed_to_load(tmp_path):
     for path in (tmp_path / "vit").iterdir():
         path.unlink()
     loaded, _, metadata = load_checkpoint(tmp_path / "model")
-    assert metadata == {} and loaded.config.pretrained_vit == str(tmp_path / "vit")
+    assert metadata == {"pretrained_vit": str(tmp_path / "vit")} and loaded.config.pretrained_vit is None
     assert torch.equal(loaded.rgb.vit.embeddings.patch_embeddings.projection.weight,
                        vit.embeddings.patch_embeddings.projection.weight)
 

@@ -44,6 +44,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--vision-lr", type=float, default=0.0,
                         help="peak learning rate of everything --init-from did not start: vision side, fusion, "
                              "heads (default: --lr)")
+    parser.add_argument("--bf16", action="store_true",
+                        help="forward passes in bfloat16 autocast (weights and updates stay float32): faster "
+                             "on CPUs with AMX and on GPUs")
     parser.add_argument("--init-from", default="", metavar="CHECKPOINT",
                         help="start from this checkpoint's tokenizer and language side (e.g. a visual row "
                              "from models/hapfi-lang); matching tensors are copied")
@@ -99,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed, resume=args.resume, holdout_fraction=args.holdout, limit=args.limit,
         failure_rate=args.failure_rate, synthetic=args.synthetic, init_from=args.init_from, device=args.device,
         overrides=args.overrides, holdout_failure_rate=args.holdout_failure_rate,
-        recovery_weight=args.recovery_weight, vision_lr=args.vision_lr,
+        recovery_weight=args.recovery_weight, vision_lr=args.vision_lr, bf16=args.bf16,
         progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
     return 0

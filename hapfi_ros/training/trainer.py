@@ -71,6 +71,7 @@ class TrainOptions:
     holdout_failure_rate: float = 0.5  # the rendered hold-out's share of episodes with failures (selection)
     recovery_weight: float = 1.0    # loss weight of recovery steps (the rest weigh 1)
     vision_lr: float = 0.0          # learning rate of what --init-from did not start (0 = lr)
+    bf16: bool = False              # forward in bfloat16 autocast (AMX on CPU, tensor cores on GPU); fp32 weights
     device: str = "cpu"
     overrides: str = ""             # JSON object of config overrides, e.g. '{"dropout": 0.0}'
     init_from: str = ""             # checkpoint whose tokenizer and language side start this model
@@ -207,6 +208,23 @@ def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
     return copied
 
 
+def score_replaced(out: Path, holdout_episodes: Sequence[Episode], rendered: bool, failure_rate: float,
+                   device: str) -> dict | None:
+    """The hold-out score of the checkpoint already in ``out`` (the one this run would replace), on the
+    same hold-out episodes and renders; None where there is none (or it does not load)."""
+    if not (out / "model.safetensors").is_file():
+        return None
+    try:
+        shipped, tokenizer, _ = load_checkpoint(out, device)
+    except InvalidInput as error:
+        print(f"not comparing with {out}: {error}")
+        return None
+    source = SequenceSource(holdout_episodes, rendered, shipped.config.image_size, failure_rate)
+    if shipped.config.uses_vision and not rendered:
+        return None
+    return validate(shipped, tokenizer, source, seed=12345, device=device)
+
+
 def save_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer, epoch: int, best: float) -> None:
     """Resume state (no pickle): parameters and AdamW moments as safetensors, counters as JSON."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -326,8 +344,14 @@ def train(options: TrainOptions) -> dict:
               f"({sum(len(e.steps) for e in train_episodes)} steps), hold-out {len(holdout_episodes)} episodes, "
               f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters, {world} process(es)")
     log_path = out / "train_log.jsonl"
-    if start_epoch == 0 and is_main() and log_path.exists():
-        log_path.unlink()
+    replaced = None
+    if start_epoch == 0 and is_main():
+        log_path.unlink(missing_ok=True)
+        replaced = score_replaced(out, holdout_episodes, rendered, options.holdout_failure_rate, device)
+        if replaced is not None:
+            best = replaced["selection"]
+            print(f"the checkpoint in {out} scores {replaced['selection']:.2f} (selection) on this hold-out: "
+                  "it is replaced only by a better epoch")
     for epoch in range(start_epoch, options.epochs):
         rng = np.random.default_rng(options.seed * 7919 + epoch)
         batches = list(episode_batches(len(train_episodes), train_source.steps, options.batch_steps, rng))
@@ -340,7 +364,9 @@ def train(options: TrainOptions) -> dict:
                    unit="batch")
         for batch, global_steps in bar:
             batch = batch.to(device)
-            logits = trainable(batch)
+            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=options.bf16):
+                logits = trainable(batch)
+            logits = {name: value.float() for name, value in logits.items()}
             weights = None
             if options.recovery_weight != 1.0:
                 weights = 1.0 + (options.recovery_weight - 1.0) * batch.recovery.to(torch.float32)
@@ -369,7 +395,7 @@ def train(options: TrainOptions) -> dict:
             if holdout["selection"] > best:
                 best = holdout["selection"]
                 save_checkpoint(out, model, tokenizer, metadata={
-                    "training": {**asdict(options), "epoch": epoch + 1, "holdout": holdout,
+                    "training": {**asdict(options), "epoch": epoch + 1, "holdout": holdout, "replaced": replaced,
                                  "world_size": world, "object_classes": len(OBJECTS)}})
             save_state(state_folder(out), model, optimizer, epoch + 1, best)
             plot_log(log_path, out / "training.png")
