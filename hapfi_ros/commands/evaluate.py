@@ -18,6 +18,8 @@ from hapfi_ros.training.metrics import RECOVERY, STEP_KINDS, EpisodePlanner, Sco
 if TYPE_CHECKING:
     from hapfi_ros.training.dataset import StepSequence
 
+#: Bags scored in one batched forward by ``evaluate --bags``.
+EPISODES_PER_FORWARD = 16
 TEMPLATE_NOTE = ("note: template planners navigate to the next interaction's target (the 'object' convention); "
                  "under 'location' they cannot know where things lie, so their Navigate steps mostly miss.")
 
@@ -116,9 +118,13 @@ def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = 
               f"{RENDER_VERSION}; render them again with hapfi synth", file=sys.stderr)
     if ablate == "frames":
         sequences = swap_frames(sequences)
-    for sequence in tqdm(sequences, desc="evaluate", unit="episode"):
-        scorer.add_episode(sequence.episode_id, sequence.task_type, planner.predict_sequence(sequence),
-                           sequence.subgoals, sequence.recovery)
+    with tqdm(total=len(sequences), desc="evaluate", unit="episode") as bar:
+        for start in range(0, len(sequences), EPISODES_PER_FORWARD):
+            chunk = sequences[start:start + EPISODES_PER_FORWARD]
+            for sequence, predicted in zip(chunk, planner.predict_sequences(chunk), strict=True):
+                scorer.add_episode(sequence.episode_id, sequence.task_type, predicted, sequence.subgoals,
+                                   sequence.recovery)
+            bar.update(len(chunk))
     return scorer, conventions.pop() if conventions else NAVIGATE_TARGETS[0]
 
 

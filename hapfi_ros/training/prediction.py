@@ -104,7 +104,11 @@ class CheckpointPlanner:
         return self.model.config
 
     def predict_sequence(self, sequence: StepSequence) -> list[SubGoal]:
-        return predict_sequences(self.model, self.tokenizer, [sequence], self.device, self.history_length)[0]
+        return self.predict_sequences([sequence])[0]
+
+    def predict_sequences(self, sequences: Sequence[StepSequence]) -> list[list[SubGoal]]:
+        """Several episodes in one batched forward (the same predictions as one at a time)."""
+        return predict_sequences(self.model, self.tokenizer, sequences, self.device, self.history_length)
 
     def predict_episode(self, episode) -> list[SubGoal]:
         from hapfi_ros.training.dataset import from_episode
