@@ -97,6 +97,68 @@ def measure_one(preset: str, row: str, quick: bool) -> dict:
             "peak_training_mib": round(peak_rss_mib() - rss_before_model, 1)}
 
 
+#: The shipped full row's recipe (models/hapfi-full/README.md) against the one before it.
+SHIPPED_FULL = {"dropout": 0.0, "freeze_rgb": True, "fusion_layer_scale": 0.1}
+
+
+def measure_full_recipes(quick: bool) -> dict:
+    """Samples/s of the small full row's update, before (dropout 0.1, RGB ViT trained, float32, frames
+    rendered and converted per batch) and after (no dropout, frozen RGB ViT whose output is cached with
+    the box masks once per render, bfloat16 autocast), timed round-robin on the same episodes."""
+    from hapfi_ros.alfred.trajectories import load_episodes
+    from hapfi_ros.model.config import preset_config
+    from hapfi_ros.model.hapfi import HAPFI
+    from hapfi_ros.model.tokenizer import train_tokenizer
+    from hapfi_ros.training.dataset import cache_frames, episode_batches, make_batch
+    from hapfi_ros.training.prediction import StepModel
+    from hapfi_ros.training.trainer import SequenceSource, step_loss
+
+    episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
+    tokenizer = train_tokenizer(sorted({episode.instruction for episode in episodes}))
+    source = SequenceSource(episodes, True, 112, failure_rate=0.8)
+    rounds = 2 if quick else 6
+    groups = list(episode_batches(len(episodes), source.steps, 64, np.random.default_rng(0)))[:rounds + 1]
+    recipes = {}
+    for name, overrides, bf16 in (("before", {}, False), ("after", SHIPPED_FULL, True)):
+        torch.manual_seed(0)
+        config = preset_config("small", "full", text_vocab_size=tokenizer.get_vocab_size(), **overrides)
+        model = HAPFI(config).train()
+        build, cache = [], 0.0
+        for group in groups:
+            sequences = source.sequences(group, seed=0)
+            started = time.perf_counter()
+            if config.freeze_rgb:
+                sequences = [cache_frames(sequence, model) for sequence in sequences]
+                cache += time.perf_counter() - started
+            build.append(make_batch(sequences, config, tokenizer))
+        recipes[name] = {"model": model, "optimizer": model.configure_optimizer(5e-4), "batches": build,
+                         "bf16": bf16, "seconds": [], "cache_s": cache}
+
+    def update(recipe: dict, batch) -> float:
+        started = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=recipe["bf16"]):
+            logits = StepModel(recipe["model"])(batch)
+        loss = step_loss({k: v.float() for k, v in logits.items()}, batch.targets, batch.steps)
+        recipe["optimizer"].zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(recipe["model"].parameters(), 1.0)
+        recipe["optimizer"].step()
+        return time.perf_counter() - started
+
+    for index in range(rounds + 1):  # round-robin; round 0 is warm-up
+        for recipe in recipes.values():
+            seconds = update(recipe, recipe["batches"][index])
+            if index:
+                recipe["seconds"].append(seconds)
+    steps = sum(batch.steps for batch in recipes["before"]["batches"][1:])
+    result = {name: {"samples_per_s": round(steps / sum(recipe["seconds"]), 2),
+                     "cache_s_per_step": round(recipe["cache_s"] / sum(b.steps for b in recipe["batches"]), 5)}
+              for name, recipe in recipes.items()}
+    result["speedup"] = round(result["after"]["samples_per_s"] / result["before"]["samples_per_s"], 2)
+    result["goal_after_100_samples_per_s"] = result["after"]["samples_per_s"] >= 100
+    return result
+
+
 def train_steps() -> int:
     if not TRAIN_TAR.exists():
         return TRAIN_STEPS
@@ -124,10 +186,20 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
                   f"samples/s ({measured['samples_per_s_with_batch_build']:9.2f} with batch build), peak "
                   f"{measured['peak_rss_mib']:7.0f} MiB RSS ({measured['peak_training_mib']:7.0f} MiB for training)",
                   flush=True)
+    command = [sys.executable, __file__, "--full-recipes"] + (["--quick"] if quick else [])
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    if done.returncode != 0:
+        raise RuntimeError(f"training benchmark of the full row's recipes failed:\n{done.stderr[-2000:]}")
+    recipes = json.loads(done.stdout.strip().splitlines()[-1])
+    goal = "met" if recipes["goal_after_100_samples_per_s"] else "NOT met"
+    print(f"  small full row, before (dropout 0.1, RGB trained, float32): {recipes['before']['samples_per_s']:.1f} "
+          f"samples/s; after (frozen cached RGB, no dropout, bfloat16): {recipes['after']['samples_per_s']:.1f} "
+          f"samples/s ({recipes['speedup']:.2f}x; goal >= 100: {goal}), caching "
+          f"{1000 * recipes['after']['cache_s_per_step']:.1f} ms per step once per render", flush=True)
     steps = TRAIN_STEPS if quick else train_steps()
     lang = next(r for r in rows if r["preset"] == "small" and r["row"] == "lang")
     epoch_s = steps / lang["samples_per_s_with_batch_build"]
-    result = {"machine": info, "quick": quick, "rows": rows, "alfred_train_steps": steps,
+    result = {"machine": info, "quick": quick, "rows": rows, "alfred_train_steps": steps, "full_recipes": recipes,
               "small_lang_epoch_projected_s": round(epoch_s, 1), "goal_lang_epoch_within_600s": epoch_s <= 600}
     print(f"  one epoch of the small language row over ALFRED train ({steps} steps): {epoch_s:.0f} s projected "
           "(goal <= 600 s)")
@@ -138,8 +210,12 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
 if __name__ == "__main__":
     parser = standard_arguments(__doc__.split("\n\n")[0])
     parser.add_argument("--one", nargs=2, metavar=("PRESET", "ROW"), help="measure one (preset, row), print JSON")
+    parser.add_argument("--full-recipes", action="store_true",
+                        help="measure the small full row's training recipe before and after, print JSON")
     arguments = parser.parse_args()
-    if arguments.one:
+    if arguments.full_recipes:
+        print(json.dumps(measure_full_recipes(arguments.quick)))
+    elif arguments.one:
         print(json.dumps(measure_one(*arguments.one, arguments.quick)))
     else:
         run(arguments.quick, arguments.out)

@@ -264,8 +264,9 @@ def plot_log(log_path: Path, out: Path) -> None:
     figure, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
     left.plot(epochs, [row["train_loss"] for row in rows], marker="o")
     left.set(xlabel="epoch", ylabel="train loss", title="loss")
-    for key in ("actions", "objects", "receptacles", "total"):
-        right.plot(epochs, [row["holdout"][key] for row in rows], marker="o", label=key)
+    for key in ("actions", "objects", "receptacles", "total", "recovery_total"):
+        if all(key in row["holdout"] for row in rows):
+            right.plot(epochs, [row["holdout"][key] for row in rows], marker="o", label=key.replace("_", " "))
     right.set(xlabel="epoch", ylabel="% (train hold-out)", title="hold-out accuracy")
     right.legend()
     figure.tight_layout()
