@@ -82,7 +82,8 @@ def test_replay_records_every_plan_beside_the_truth(planner, bags, tmp_path):
     result = run_player(planner["env"], "--episode", str(bags["replay"]), "--record", str(record),
                         "--timeout", "20", "--ros-args", *REMAPS)
     assert result.returncode == 0, result.stderr
-    assert "Recovery Total" in result.stdout and "recorded 11 steps" in result.stdout
+    steps = sum(len(read_episode_bag(bag).steps) for bag in bags["replay"].iterdir())
+    assert "Recovery Total" in result.stdout and f"recorded {steps} steps" in result.stdout
     assert "l=2" in planner["log"].read_text()  # history_length from the YAML file
     messages = read_bag(record)
     assert {topic for topic, _, _ in messages} == {"alfred/episode", "hapfi/subgoal", "alfred/expert_subgoal"}
@@ -104,7 +105,8 @@ def test_replay_records_every_plan_beside_the_truth(planner, bags, tmp_path):
     score = subprocess.run([str(HAPFI), "score", str(record), "--json"], capture_output=True, text=True, timeout=60)
     assert score.returncode == 0, score.stderr
     summary = json.loads(score.stdout.strip().splitlines()[-1])
-    assert (summary["steps"], summary["episodes"], summary["recovery_steps"]) == (11, 2, 1)
+    recovery = sum(step.recovery for bag in bags["replay"].iterdir() for step in read_episode_bag(bag).steps)
+    assert recovery >= 1 and (summary["steps"], summary["episodes"], summary["recovery_steps"]) == (steps, 2, recovery)
     assert summary["unanswered_steps"] == 0 and summary["unpaired_plans"] == 0
 
 
