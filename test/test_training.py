@@ -285,3 +285,15 @@ def test_batch_logits_in_chunks_of_similar_length_equal_one_padded_chunk(row) ->
     for name, logits in whole.items():
         assert logits.std(0).mean() > 1e-4  # steps differ, so a step answered with another's logits shows
         torch.testing.assert_close(chunked[name], logits, atol=1e-6, rtol=1e-5)
+
+
+def test_a_run_that_does_not_beat_the_checkpoint_in_its_folder_leaves_it_and_its_log(tmp_path, capsys) -> None:
+    out = tmp_path / "lang"
+    train(options(out, epochs=2, lr=2e-3))
+    before = {name: (out / name).read_bytes() for name in ("model.safetensors", "config.json", "train_log.jsonl")}
+    train(options(out, epochs=1, lr=1e-9, seed=4))  # an untrained model: worse on the same hold-out
+    assert "scores" in capsys.readouterr().out
+    assert {name: (out / name).read_bytes() for name in before} == before
+    log = [json.loads(line) for line in (out / "train_log.not_kept.jsonl").read_text().splitlines()]
+    assert len(log) == 1 and (out / "training.not_kept.png").is_file()
+    assert json.loads((out / "config.json").read_text())["metadata"]["training"]["replaced"] is None

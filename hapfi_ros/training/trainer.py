@@ -43,6 +43,9 @@ from hapfi_ros.training.metrics import Scorer
 from hapfi_ros.training.prediction import StepModel, predict_sequences
 from hapfi_ros.vocab import OBJECTS
 
+#: A run that does not replace the checkpoint in its folder logs here (train_log.jsonl stays the checkpoint's).
+NOT_KEPT_LOG, NOT_KEPT_PLOT = "train_log.not_kept.jsonl", "training.not_kept.png"
+
 
 def state_folder(out: Path) -> Path:
     """Where an unfinished run keeps what ``--resume`` needs (beside the checkpoint, removed when done)."""
@@ -344,15 +347,20 @@ def train(options: TrainOptions) -> dict:
         print(f"training row {config.row} ({config.preset}) on {len(train_episodes)} episodes "
               f"({sum(len(e.steps) for e in train_episodes)} steps), hold-out {len(holdout_episodes)} episodes, "
               f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters, {world} process(es)")
-    log_path = out / "train_log.jsonl"
+    kept_log, other_log = out / "train_log.jsonl", out / NOT_KEPT_LOG
+    kept = not other_log.exists()  # whether this run's checkpoint is the one in out (it is once it saves)
     replaced = None
     if start_epoch == 0 and is_main():
-        log_path.unlink(missing_ok=True)
+        kept = True
+        other_log.unlink(missing_ok=True)
+        (out / NOT_KEPT_PLOT).unlink(missing_ok=True)
         replaced = score_replaced(out, holdout_episodes, rendered, options.holdout_failure_rate, device)
         if replaced is not None:
-            best = replaced["selection"]
+            best, kept = replaced["selection"], False
             print(f"the checkpoint in {out} scores {replaced['selection']:.2f} (selection) on this hold-out: "
                   "it is replaced only by a better epoch")
+        else:
+            kept_log.unlink(missing_ok=True)
     for epoch in range(start_epoch, options.epochs):
         rng = np.random.default_rng(options.seed * 7919 + epoch)
         batches = list(episode_batches(len(train_episodes), train_source.steps, options.batch_steps, rng))
@@ -385,7 +393,7 @@ def train(options: TrainOptions) -> dict:
             holdout = validate(model, tokenizer, holdout_source, seed=12345, device=device)
             record = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen / world, 1),
                       "samples_per_s": seen / elapsed, "epoch_s": elapsed, "holdout": holdout}
-            with log_path.open("a") as log:
+            with (kept_log if kept else other_log).open("a") as log:
                 log.write(json.dumps(record) + "\n")
             recovery = (f", recovery {holdout['recovery_total']:.2f} % of {holdout['recovery_steps']}"
                         if holdout.get("recovery_steps") else "")
@@ -398,12 +406,18 @@ def train(options: TrainOptions) -> dict:
                 save_checkpoint(out, model, tokenizer, metadata={
                     "training": {**asdict(options), "epoch": epoch + 1, "holdout": holdout, "replaced": replaced,
                                  "world_size": world, "object_classes": len(OBJECTS)}})
+                if not kept:  # this run's log now describes the checkpoint in out
+                    other_log.replace(kept_log)
+                    (out / NOT_KEPT_PLOT).unlink(missing_ok=True)
+                    kept = True
             save_state(state_folder(out), model, optimizer, epoch + 1, best)
-            plot_log(log_path, out / "training.png")
+            plot_log(kept_log if kept else other_log, out / ("training.png" if kept else NOT_KEPT_PLOT))
         if world > 1:
             dist.barrier()
     if is_main():
         shutil.rmtree(state_folder(out), ignore_errors=True)
+        if not kept:
+            print(f"no epoch beat the checkpoint already in {out}: it stays, this run's log is {other_log}")
     if world > 1:
         dist.destroy_process_group()
     return {"best_holdout_selection": best, "out": str(out)}
