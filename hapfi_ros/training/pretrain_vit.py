@@ -52,6 +52,7 @@ class PretrainOptions:
     lr: float = 1e-3
     failure_rate: float = 0.5     # rendered episodes with a dropped object or a wrong navigation
     seed: int = 0
+    holdout_fraction: float = 0.05  # the train hold-out of hapfi train (in_holdout)
     overrides: str = ""           # JSON object of HAPFIConfig overrides for the ViT's sizes
     progress: bool = True
 
@@ -172,8 +173,12 @@ def pretrain_vit(options: PretrainOptions) -> dict:
     if not episodes:
         raise InvalidInput(f"no train episodes in {options.alfred_dir}")
     rng = np.random.default_rng(options.seed)
-    train_pool = [e for e in episodes if not in_holdout(e.episode_id, 0.05)]
-    holdout_pool = [e for e in episodes if in_holdout(e.episode_id, 0.05)]
+    train_pool = [e for e in episodes if not in_holdout(e.episode_id, options.holdout_fraction)]
+    holdout_pool = [e for e in episodes if in_holdout(e.episode_id, options.holdout_fraction)]
+    if not train_pool or not holdout_pool or options.episodes < 1 or options.holdout_episodes < 1:
+        raise InvalidInput(f"pretraining needs train episodes on both sides of the hold-out split "
+                           f"({len(train_pool)} and {len(holdout_pool)} in {options.alfred_dir}) and "
+                           "--episodes, --holdout-episodes of at least 1")
     chosen = [train_pool[i] for i in sorted(rng.choice(len(train_pool), min(options.episodes, len(train_pool)),
                                                        replace=False))]
     held_out = [holdout_pool[i] for i in sorted(rng.choice(len(holdout_pool),
