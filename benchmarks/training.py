@@ -42,6 +42,23 @@ QUICK_SIZES = {"small": {"lang": (64, 1, 1), "visual": (16, 1, 1)}, "paper": {"l
 TRAIN_STEPS = 224_881  # steps of ALFRED json_2.1.0 train (counted again when the data is there)
 
 
+def timed_update(model, optimizer: torch.optim.Optimizer, batch, bf16: bool = False) -> float:
+    """Seconds of one teacher-forced update as ``hapfi train`` does it: ``batch_logits`` forward (in
+    bfloat16 autocast if asked), loss, backward, gradient clipping, AdamW step."""
+    from hapfi_ros.training.prediction import StepModel
+    from hapfi_ros.training.trainer import step_loss
+
+    started = time.perf_counter()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        logits = StepModel(model)(batch)
+    loss = step_loss({name: value.float() for name, value in logits.items()}, batch.targets, batch.steps)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    optimizer.step()
+    return time.perf_counter() - started
+
+
 def measure_one(preset: str, row: str, quick: bool) -> dict:
     """Samples/s and memory of one (preset, row), in this process."""
     from hapfi_ros.alfred.trajectories import load_episodes
@@ -49,8 +66,7 @@ def measure_one(preset: str, row: str, quick: bool) -> dict:
     from hapfi_ros.model.hapfi import HAPFI
     from hapfi_ros.model.tokenizer import train_tokenizer
     from hapfi_ros.training.dataset import StepSequence, episode_batches, make_batch
-    from hapfi_ros.training.prediction import StepModel
-    from hapfi_ros.training.trainer import SequenceSource, step_loss
+    from hapfi_ros.training.trainer import SequenceSource
 
     episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
     config = preset_config(preset, row)
@@ -77,16 +93,7 @@ def measure_one(preset: str, row: str, quick: bool) -> dict:
     torch.manual_seed(0)
     model = HAPFI(config).train()
     optimizer = model.configure_optimizer(5e-4, 0.01)
-    trainable = StepModel(model)
-    update_s = []
-    for batch in batches:
-        started = time.perf_counter()
-        loss = step_loss(trainable(batch), batch.targets, batch.steps)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimizer.step()
-        update_s.append(time.perf_counter() - started)
+    update_s = [timed_update(model, optimizer, batch) for batch in batches]
     timed_steps, timed_s = sum(steps[warmup:]), sum(update_s[warmup:])
     return {"preset": preset, "row": row, "parameters_m": round(sum(p.numel() for p in model.parameters()) / 1e6, 2),
             "batch_steps": steps[warmup:], "timed_updates": timed, "update_s": [round(s, 3) for s in update_s[warmup:]],
@@ -110,8 +117,7 @@ def measure_full_recipes(quick: bool) -> dict:
     from hapfi_ros.model.hapfi import HAPFI
     from hapfi_ros.model.tokenizer import train_tokenizer
     from hapfi_ros.training.dataset import cache_frames, episode_batches, make_batch
-    from hapfi_ros.training.prediction import StepModel
-    from hapfi_ros.training.trainer import SequenceSource, step_loss
+    from hapfi_ros.training.trainer import SequenceSource
 
     episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
     tokenizer = train_tokenizer(sorted({episode.instruction for episode in episodes}))
@@ -134,20 +140,9 @@ def measure_full_recipes(quick: bool) -> dict:
         recipes[name] = {"model": model, "optimizer": model.configure_optimizer(5e-4), "batches": build,
                          "bf16": bf16, "seconds": [], "cache_s": cache}
 
-    def update(recipe: dict, batch) -> float:
-        started = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=recipe["bf16"]):
-            logits = StepModel(recipe["model"])(batch)
-        loss = step_loss({k: v.float() for k, v in logits.items()}, batch.targets, batch.steps)
-        recipe["optimizer"].zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(recipe["model"].parameters(), 1.0)
-        recipe["optimizer"].step()
-        return time.perf_counter() - started
-
     for index in range(rounds + 1):  # round-robin; round 0 is warm-up
         for recipe in recipes.values():
-            seconds = update(recipe, recipe["batches"][index])
+            seconds = timed_update(recipe["model"], recipe["optimizer"], recipe["batches"][index], recipe["bf16"])
             if index:
                 recipe["seconds"].append(seconds)
     steps = sum(batch.steps for batch in recipes["before"]["batches"][1:])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import torch
@@ -73,10 +74,8 @@ class RGBEncoder(nn.Module):
 
     def forward(self, rgb: Tensor) -> Tensor:
         # rgb (N, 3, S, S) in [0, 1] -> (N, P, Dv); normalised to [-1, 1] as ViT checkpoints expect
-        if self.frozen:
-            with torch.no_grad():
-                return patch_tokens(self.vit, rgb * 2.0 - 1.0)
-        return patch_tokens(self.vit, rgb * 2.0 - 1.0)
+        with torch.no_grad() if self.frozen else contextlib.nullcontext():
+            return patch_tokens(self.vit, rgb * 2.0 - 1.0)
 
 
 class BoxEncoder(nn.Module):

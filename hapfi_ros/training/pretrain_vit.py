@@ -22,13 +22,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm import tqdm
-from transformers import ViTModel
 
 from hapfi_ros.alfred.render import LABEL_GRID, RENDER_VERSION
 from hapfi_ros.alfred.synth import load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
 from hapfi_ros.model.config import preset_config
-from hapfi_ros.model.encoders import patch_tokens, vit_config
+from hapfi_ros.model.encoders import RGBEncoder
 from hapfi_ros.model.inputs import image_tensor
 from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.training.dataset import in_holdout
@@ -101,18 +100,18 @@ def render_frames(episodes: list[Episode], image_size: int, failure_rate: float,
 
 
 class FramePretrainer(nn.Module):
-    """The RGB ViT of HAPFI with one pretraining head per label (heads are dropped after pretraining)."""
+    """HAPFI's RGB encoder with one pretraining head per label (heads are dropped after pretraining)."""
 
-    def __init__(self, vit: ViTModel):
+    def __init__(self, encoder: RGBEncoder):
         super().__init__()
-        self.vit = vit
-        width, classes = vit.config.hidden_size, len(OBJECTS)
+        self.encoder = encoder
+        width, classes = encoder.vit.config.hidden_size, len(OBJECTS)
         self.patch_head = nn.Linear(width, classes)
         self.heads = nn.ModuleDict({"in_view": nn.Linear(width, classes), "place": nn.Linear(width, classes),
                                     "held": nn.Linear(width, classes), "states": nn.Linear(width, 2)})
 
     def forward(self, rgb: Tensor) -> dict[str, Tensor]:
-        tokens = patch_tokens(self.vit, rgb * 2.0 - 1.0)                   # (N, P, D), as RGBEncoder
+        tokens = self.encoder(rgb)                                         # (N, P, D), as HAPFI encodes O_k
         pooled = tokens.mean(1)                                            # (N, D), as HAPFI pools V
         return {"patch_classes": self.patch_head(tokens), **{name: head(pooled) for name, head in self.heads.items()}}
 
@@ -168,7 +167,7 @@ def pretrain_vit(options: PretrainOptions) -> dict:
     pretrain_log.jsonl, labels.json (hold-out accuracies) and the options used."""
     torch.manual_seed(options.seed)
     overrides = json.loads(options.overrides) if options.overrides else {}
-    config = preset_config("small", "full", **overrides)
+    config = preset_config("small", "full", **{**overrides, "dropout": 0.0})  # dropout only slows this CPU down
     episodes = load_episodes(options.alfred_dir, "train", "location")
     if not episodes:
         raise InvalidInput(f"no train episodes in {options.alfred_dir}")
@@ -190,9 +189,8 @@ def pretrain_vit(options: PretrainOptions) -> dict:
     holdout_frames = render_frames(held_out, config.image_size, options.failure_rate, options.seed + 1,
                                    options.progress, "render hold-out")
     render_s = time.time() - started
-    vit = ViTModel(vit_config(config, config.rgb_layers, config.rgb_heads, config.rgb_mlp, config.image_size,
-                              config.patch_size, 3, dropout=0.0), add_pooling_layer=False)
-    model = FramePretrainer(vit)
+    model = FramePretrainer(RGBEncoder(config))
+    vit = model.encoder.vit
     optimizer = torch.optim.AdamW(model.parameters(), lr=options.lr, weight_decay=0.01)
     updates = options.epochs * -(-len(train_frames) // options.batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, options.lr, total_steps=updates, pct_start=0.05)

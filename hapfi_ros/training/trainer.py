@@ -43,6 +43,8 @@ from hapfi_ros.training.metrics import Scorer
 from hapfi_ros.training.prediction import StepModel, predict_sequences
 from hapfi_ros.vocab import OBJECTS
 
+#: Render seed of the train hold-out: every run, and the checkpoint it would replace, sees the same frames.
+HOLDOUT_SEED = 12345
 #: A run that does not replace the checkpoint in its folder logs here (train_log.jsonl stays the checkpoint's).
 NOT_KEPT_LOG, NOT_KEPT_PLOT = "train_log.not_kept.jsonl", "training.not_kept.png"
 
@@ -222,10 +224,10 @@ def score_replaced(out: Path, holdout_episodes: Sequence[Episode], rendered: boo
     except InvalidInput as error:
         print(f"not comparing with {out}: {error}")
         return None
-    source = SequenceSource(holdout_episodes, rendered, shipped.config.image_size, failure_rate)
     if shipped.config.uses_vision and not rendered:
         return None
-    return validate(shipped, tokenizer, source, seed=12345, device=device)
+    source = SequenceSource(holdout_episodes, rendered, shipped.config.image_size, failure_rate)
+    return validate(shipped, tokenizer, source, seed=HOLDOUT_SEED, device=device)
 
 
 def save_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer, epoch: int, best: float) -> None:
@@ -336,7 +338,7 @@ def train(options: TrainOptions) -> dict:
     train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
                                   cache_model, cache_seed=options.seed, progress=progress)
     holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.holdout_failure_rate,
-                                    cache_model, cache_seed=12345, progress=progress)
+                                    cache_model, cache_seed=HOLDOUT_SEED, progress=progress)
     batches_per_epoch = sum(1 for _ in episode_batches(len(train_episodes), train_source.steps,
                                                        options.batch_steps, None))
     total_updates = max(1, batches_per_epoch * options.epochs)
@@ -390,7 +392,7 @@ def train(options: TrainOptions) -> dict:
             bar.set_postfix(loss=f"{loss_sum / max(seen / world, 1):.3f}")
         elapsed = time.time() - started
         if is_main():
-            holdout = validate(model, tokenizer, holdout_source, seed=12345, device=device)
+            holdout = validate(model, tokenizer, holdout_source, seed=HOLDOUT_SEED, device=device)
             record = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen / world, 1),
                       "samples_per_s": seen / elapsed, "epoch_s": elapsed, "holdout": holdout}
             with (kept_log if kept else other_log).open("a") as log:
