@@ -59,10 +59,11 @@ VISUAL_ROWS := hapfi-lang-synth hapfi-current hapfi-rgb-history hapfi-full
 evaluate: setup $(foreach seed,$(PROTOCOL_SEEDS),$(PROTOCOL)/seed$(seed)) $(PROTOCOL)/size112
 	mkdir -p $(RESULTS)
 	for target in location object; do \
-	  for planner in film oracle-template; do \
-	    $(HAPFI) evaluate --planner $$planner --navigate-target $$target --alfred-dir $(VALID) --json \
-	      | tee $(RESULTS)/$$planner-$$target.txt | tail -1 > $(RESULTS)/$$planner-$$target.json; \
-	  done; done
+	  for planner in film oracle-template; do for alignment in history index; do \
+	    $(HAPFI) evaluate --planner $$planner --alignment $$alignment --navigate-target $$target \
+	      --alfred-dir $(VALID) --json | tee $(RESULTS)/$$planner-$$alignment-$$target.txt \
+	      | tail -1 > $(RESULTS)/$$planner-$$alignment-$$target.json; \
+	  done; done; done
 	for model in hapfi-lang hapfi-lang-object; do \
 	  $(HAPFI) evaluate --checkpoint models/$$model --alfred-dir $(VALID) --json --plot $(RESULTS)/$$model.png \
 	    | tee $(RESULTS)/$$model.txt | tail -1 > $(RESULTS)/$$model.json; done

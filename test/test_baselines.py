@@ -17,10 +17,13 @@ from hapfi_ros.training.baselines import (
     TaskArguments,
     add_target,
     align_by_index,
+    align_with_history,
     decode_arguments,
     film_interactions,
     insert_navigation,
+    next_after_history,
     template_plan,
+    template_position,
 )
 from hapfi_ros.training.instruction_classifier import InstructionClassifier, episode_labels, train_classifier
 from hapfi_ros.training.metrics import evaluate_planner
@@ -57,7 +60,42 @@ def valid_seen(valid_seen_tar) -> dict[str, list]:
 def test_templates_reproduce_alfred_where_the_data_agrees(valid_seen, task_type: str) -> None:
     episode = valid_seen[EXACT[task_type]]["object"]
     assert episode.task_type == task_type
-    assert OracleTemplatePlanner().predict_episode(episode) == episode.subgoals
+    for alignment in ("history", "index"):
+        assert OracleTemplatePlanner(alignment).predict_episode(episode) == episode.subgoals
+
+
+def test_history_alignment_costs_a_deviation_one_step_and_index_alignment_every_later_one() -> None:
+    """The data takes the apple out of the fridge without the Navigate that FILM's rule inserts: that
+    step is wrong under history alignment, and every later step under index alignment."""
+    arguments = TaskArguments("pick_cool_then_place_in_recep", "Apple", "CounterTop")
+    fridge = [SubGoal("OpenObject", "Fridge"), SubGoal("PutObject", "Apple", "Fridge"),
+              SubGoal("CloseObject", "Fridge")]
+    truth = [SubGoal("Navigate", "Apple"), SubGoal("PickupObject", "Apple"), SubGoal("Navigate", "Fridge"), *fridge,
+             SubGoal("OpenObject", "Fridge"), SubGoal("PickupObject", "Apple"), SubGoal("CloseObject", "Fridge"),
+             SubGoal("Navigate", "CounterTop"), SubGoal("PutObject", "Apple", "CounterTop"), SubGoal("Stop")]
+    by_history = align_with_history(film_interactions(arguments), truth)
+    by_index = align_by_index(template_plan(arguments), len(truth))
+    assert [index for index, (guess, right) in enumerate(zip(by_history, truth, strict=True)) if guess != right] == [7]
+    assert by_history[7] == SubGoal("Navigate", "Apple")
+    assert [index for index, (guess, right) in enumerate(zip(by_index, truth, strict=True)) if guess != right] \
+        == list(range(7, len(truth)))   # the Stop too: the plan is one step longer
+
+
+def test_template_position_matches_in_order_and_takes_a_same_action_stand_in() -> None:
+    interactions = film_interactions(TaskArguments("pick_two_obj_and_place", "Mug", "Shelf"))
+    pickup, put = SubGoal("PickupObject", "Mug"), SubGoal("PutObject", "Mug", "Shelf")
+    assert template_position(interactions, []) == 0
+    assert template_position(interactions, [SubGoal("Navigate", "Mug"), pickup]) == 1
+    assert template_position(interactions, [pickup, put, pickup]) == 3
+    assert template_position(interactions, [SubGoal("PickupObject", "Cup")]) == 1   # a stand-in for the Mug
+    assert template_position(interactions, [SubGoal("SliceObject", "Mug")]) == 0    # not in the template
+    assert next_after_history(interactions, [pickup, put, pickup, put]) == SubGoal("Stop")
+    assert next_after_history(interactions, [pickup]) == SubGoal("Navigate", "Shelf")
+    # Under ``location`` the Navigate names the place: the interaction follows it whatever it names.
+    assert next_after_history(interactions, [SubGoal("Navigate", "CounterTop")]) == pickup
+    # The agent is still where the last Navigate took it: a Put there needs no new Navigate.
+    at_shelf = [SubGoal("Navigate", "Shelf"), SubGoal("PickupObject", "Mug")]
+    assert next_after_history(interactions, at_shelf) == put
 
 
 @pytest.mark.parametrize("case", sorted(SAME_INTERACTIONS))
@@ -166,7 +204,13 @@ def test_cli_evaluate_json_last_line(capsys, tiny_classifier) -> None:
     assert result["planner"] == "oracle-template" and result["navigate_target"] == "object"
     assert result["steps"] > 0 and 0.0 <= result["total"] <= 100.0
     assert set(result["per_step_kind"]) == {"first_navigate", "later_navigate", "interaction", "stop", "recovery"}
-    assert any(line.startswith("oracle-template |") for line in out)
+    assert any(line.startswith("oracle-template (history-aligned) |") for line in out)
+    assert result["alignment"] == "history"
+    assert cli.main(["evaluate", "--planner", "oracle-template", "--alignment", "index", "--alfred-dir",
+                     str(FIXTURE_ALFRED), "--split", "train", "--navigate-target", "object", "--json"]) == 0
+    indexed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert indexed["alignment"] == "index" and indexed["steps"] == result["steps"]
+    assert indexed["total"] <= result["total"]
     assert cli.main(["evaluate", "--planner", "film", "--classifier", str(folder), "--alfred-dir",
                      str(FIXTURE_ALFRED), "--split", "train", "--limit", "3", "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -180,6 +224,9 @@ def test_cli_errors_are_one_line(capsys, tmp_path) -> None:
     assert cli.main(["evaluate", "--planner", "film", "--classifier", str(tmp_path), "--alfred-dir",
                      str(FIXTURE_ALFRED)]) == 2
     assert "train-baseline" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--checkpoint", "models/hapfi-lang", "--alignment", "index", "--alfred-dir",
+                     str(FIXTURE_ALFRED)]) == 2
+    assert "--alignment applies to the template planners" in capsys.readouterr().err
 
 
 def test_cli_train_baseline(capsys, tmp_path) -> None:

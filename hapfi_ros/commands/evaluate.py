@@ -12,7 +12,7 @@ from tqdm import tqdm
 from hapfi_ros.alfred.trajectories import NAVIGATE_TARGETS, load_episodes
 from hapfi_ros.commands.common import add_navigate_arg, print_json_last
 from hapfi_ros.subgoal import InvalidInput
-from hapfi_ros.training.baselines import PLANNERS, make_template_planner
+from hapfi_ros.training.baselines import ALIGNMENTS, PLANNERS, make_template_planner
 from hapfi_ros.training.metrics import RECOVERY, STEP_KINDS, EpisodePlanner, Scorer, evaluate_planner, format_table
 
 if TYPE_CHECKING:
@@ -46,6 +46,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
     evaluate.add_argument("--classifier", help="instruction classifier folder for --planner film "
                                                "(default: the shipped models/film-classifier)")
+    evaluate.add_argument("--alignment", choices=ALIGNMENTS,
+                          help="template planners: history (default) gives step n the true history S_<n and "
+                               "predicts the template's next sub-goal from where that history stands, as HAPFI is "
+                               "scored; index compares step n with the plan's n-th sub-goal, so one deviation "
+                               "shifts every later step")
     evaluate.add_argument("--limit", type=int, help="score only the first N episodes (or bags)")
     evaluate.add_argument("--ablate", choices=("frames",),
                           help="frames: every bag's frames and detections are taken from the next bag (the "
@@ -61,6 +66,8 @@ def make_planner(args: argparse.Namespace) -> tuple[EpisodePlanner, dict]:
     """The planner the arguments ask for, and what identifies it in the results."""
     if args.classifier and args.planner != "film":
         raise InvalidInput("--classifier applies to --planner film only")
+    if args.alignment and not args.planner:
+        raise InvalidInput("--alignment applies to the template planners (--planner) only")
     if args.checkpoint:
         from hapfi_ros.training.prediction import CheckpointPlanner
 
@@ -77,8 +84,9 @@ def make_planner(args: argparse.Namespace) -> tuple[EpisodePlanner, dict]:
     if args.bags:
         raise InvalidInput("template planners need ALFRED json (--alfred-dir); episode bags take --checkpoint")
     args.navigate_target = args.navigate_target or NAVIGATE_TARGETS[0]
-    planner = make_template_planner(args.planner, args.classifier)
-    identity: dict = {"planner": args.planner}
+    alignment = args.alignment or ALIGNMENTS[0]
+    planner = make_template_planner(args.planner, args.classifier, alignment)
+    identity: dict = {"planner": args.planner, "alignment": alignment}
     if args.planner == "film":
         identity["classifier"] = str(planner.classifier_folder)
     return planner, identity
@@ -158,7 +166,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         scorer = evaluate_planner(planner, episodes[:args.limit])
         split = args.split
     summary = scorer.summary(split)
-    name = identity.get("planner") or identity["checkpoint"]
+    name = identity["checkpoint"] if args.checkpoint else f"{identity['planner']} ({identity['alignment']}-aligned)"
     print(f"{name} on {split} ({summary['episodes']} episodes, {summary['steps']} steps), "
           f"navigate target: {args.navigate_target}")
     print(format_table([(name, summary)]))

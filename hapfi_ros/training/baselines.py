@@ -13,8 +13,16 @@ down elsewhere than the sink) the templates are kept, and those steps count as e
 FILM has no Navigate steps: ``Navigate <target>`` is inserted before each interaction whose
 target (a Put's receptacle, else its object) is not where the last navigation went. That is
 the ``object`` navigation convention; under ``location`` a template planner cannot know where
-things lie, so its Navigate steps mostly miss. A template planner ignores the history: its
-prediction for step n is the n-th sub-goal of its plan, Stop past the end.
+things lie, so its Navigate steps mostly miss.
+
+Two ways to score a template planner under teacher forcing (``ALIGNMENTS``):
+
+- ``history`` (the default, and how HAPFI is scored): at step n the planner is given the true
+  history S_<n, finds its place in its template (``template_position``) and predicts the next
+  sub-goal by FILM's Navigate rule (``next_after_history``). One deviation of the data from the
+  template costs that step only.
+- ``index``: the prediction for step n is the n-th sub-goal of its plan, Stop past the end; the
+  history is ignored, so one deviation shifts every later step.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ BASIN = {"Sink": "SinkBasin", "Bathtub": "BathtubBasin"}
 #: Receptacles that FILM opens before a Put and closes after it.
 OPEN_TO_PUT = ("Fridge", "Cabinet", "Microwave", "Drawer", "Safe")
 PLANNERS = ("film", "oracle-template")
+ALIGNMENTS = ("history", "index")
 SHIPPED_CLASSIFIER = "film-classifier"
 
 
@@ -133,16 +142,74 @@ def align_by_index(plan: list[SubGoal], steps: int) -> list[SubGoal]:
     return [plan[index] if index < len(plan) else SubGoal("Stop") for index in range(steps)]
 
 
+def template_position(interactions: list[SubGoal], history: list[SubGoal]) -> int:
+    """How many of the template's ``interactions`` the ``history`` has done.
+
+    Each interaction of the history advances the position past the first template step at or after it
+    that equals it; one that the template does not contain counts as the template's next step where
+    the action is the same (the data's argument differs, e.g. ButterKnife for Knife), else it is skipped.
+    """
+    position = 0
+    for done in history:
+        if done.action in ("Navigate", "Stop"):
+            continue
+        match = next((index for index in range(position, len(interactions)) if interactions[index] == done), None)
+        if match is not None:
+            position = match + 1
+        elif position < len(interactions) and interactions[position].action == done.action:
+            position += 1
+    return position
+
+
+def next_after_history(interactions: list[SubGoal], history: list[SubGoal]) -> SubGoal:
+    """A template planner's next sub-goal given the true history.
+
+    The template's next interaction, after ``Navigate <its target>`` where the agent is elsewhere
+    (FILM's rule): the agent is at its last Navigate's destination and at the target of every
+    interaction since. Right after a Navigate, the interaction itself (under ``location`` the Navigate
+    names a place, not the object). Stop once the template is done.
+    """
+    position = template_position(interactions, history)
+    if position == len(interactions):
+        return SubGoal("Stop")
+    upcoming = interactions[position]
+    target = interaction_target(upcoming)
+    if not history:
+        return SubGoal("Navigate", target)
+    if history[-1].action == "Navigate":
+        return upcoming
+    here: set[str] = set()
+    for done in reversed(history):
+        if done.action == "Navigate":
+            here.add(done.object)
+            break
+        here.add(interaction_target(done))
+    return upcoming if target in here else SubGoal("Navigate", target)
+
+
+def align_with_history(interactions: list[SubGoal], truth: list[SubGoal]) -> list[SubGoal]:
+    """One prediction per step, each from the true history before it (teacher forcing)."""
+    return [next_after_history(interactions, truth[:index]) for index in range(len(truth))]
+
+
 class OracleTemplatePlanner:
     """FILM's templates fed ALFRED's ground-truth task type and arguments."""
 
     name = "oracle-template"
 
+    def __init__(self, alignment: str = ALIGNMENTS[0]) -> None:
+        if alignment not in ALIGNMENTS:
+            raise InvalidInput(f"unknown alignment {alignment!r}; expected one of {ALIGNMENTS}")
+        self.alignment = alignment
+
     def arguments(self, episode: Episode) -> TaskArguments:
         return TaskArguments.from_pddl_params(episode.task_type, episode.pddl_params)
 
     def predict_episode(self, episode: Episode) -> list[SubGoal]:
-        return align_by_index(template_plan(self.arguments(episode)), len(episode.steps))
+        arguments = self.arguments(episode)
+        if self.alignment == "index":
+            return align_by_index(template_plan(arguments), len(episode.steps))
+        return align_with_history(film_interactions(arguments), episode.subgoals)
 
 
 class FilmPlanner(OracleTemplatePlanner):
@@ -150,7 +217,8 @@ class FilmPlanner(OracleTemplatePlanner):
 
     name = "film"
 
-    def __init__(self, classifier_folder: str | Path | None = None) -> None:
+    def __init__(self, classifier_folder: str | Path | None = None, alignment: str = ALIGNMENTS[0]) -> None:
+        super().__init__(alignment)
         from hapfi_ros.paths import find_shipped_model
         from hapfi_ros.training.instruction_classifier import InstructionClassifier
 
@@ -183,10 +251,11 @@ def decode_arguments(probabilities: dict[str, dict[str, float]]) -> TaskArgument
     return TaskArguments(task_type, object_target, parent, mrecep, sliced)
 
 
-def make_template_planner(name: str, classifier_folder: str | Path | None = None) -> OracleTemplatePlanner:
-    """The planner called ``name`` (one of PLANNERS)."""
+def make_template_planner(name: str, classifier_folder: str | Path | None = None,
+                          alignment: str = ALIGNMENTS[0]) -> OracleTemplatePlanner:
+    """The planner called ``name`` (one of PLANNERS), scored with ``alignment`` (one of ALIGNMENTS)."""
     if name == "film":
-        return FilmPlanner(classifier_folder)
+        return FilmPlanner(classifier_folder, alignment)
     if name == "oracle-template":
-        return OracleTemplatePlanner()
+        return OracleTemplatePlanner(alignment)
     raise InvalidInput(f"unknown planner {name!r}; expected one of {PLANNERS}")
