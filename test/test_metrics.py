@@ -106,3 +106,16 @@ def test_evaluate_planner_uses_the_planner_per_episode() -> None:
 
     summary = evaluate_planner(AlwaysStop(), [episode], progress=False).summary("valid_seen")
     assert summary["actions"] == 20.0 and summary["per_step_kind"]["stop"]["errors"] == 0
+
+
+def test_top_confusions_count_each_wrong_field_most_frequent_first() -> None:
+    scorer = Scorer()
+    expert = [SubGoal("Navigate", "Fridge"), SubGoal("PickupObject", "Apple"), SubGoal("PickupObject", "Apple"),
+              SubGoal("Stop")]
+    predicted = [SubGoal("Navigate", "Microwave"), SubGoal("PickupObject", "Tomato"), SubGoal("Navigate", "Tomato"),
+                 SubGoal("Stop")]
+    scorer.add_episode("e", "pick_and_place_simple", predicted, expert)
+    confusions = scorer.summary("s")["top_confusions"]
+    assert confusions["objects"] == [["Apple", "Tomato", 2], ["Fridge", "Microwave", 1]]
+    assert confusions["actions"] == [["PickupObject", "Navigate", 1]]
+    assert confusions["receptacles"] == []

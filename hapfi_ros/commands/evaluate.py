@@ -176,6 +176,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
     print(format_table(sorted(summary["per_task_type"].items()), title="task type"))
     print("\nper step kind:")
     print(step_kind_table(summary))
+    print("\nmost frequent confusions (expert -> predicted: steps):")
+    for field, confusions in summary["top_confusions"].items():
+        print(f"  {field:<11} " + ("; ".join(f"{expert} -> {predicted}: {steps}"
+                                             for expert, predicted, steps in confusions) or "none"))
     if args.plot:
         scorer.confusion_plot(args.plot)
         print(f"plot written to {args.plot}")

@@ -8,7 +8,7 @@ the truth by ``(episode, step)``, never by order.
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -24,6 +24,8 @@ STEP_KINDS = ("first_navigate", "later_navigate", "interaction", "stop")
 #: ``per_step_kind`` also counts the recovery steps (which are of one of the kinds too).
 RECOVERY = "recovery"
 FIELDS = ("actions", "objects", "receptacles")
+#: How many of each field's most frequent (expert, predicted) confusions the summary lists.
+TOP_CONFUSIONS = 5
 
 
 def step_kind(expert: Sequence[SubGoal], index: int) -> str:
@@ -141,6 +143,7 @@ class Scorer:
             per_kind[kind] = {"steps": len(subset), "errors": wrong,
                               "total": _percent(len(subset) - wrong, len(subset))}
         result["per_step_kind"] = per_kind
+        result["top_confusions"] = top_confusions(records)
         recovery = [record for record in records if record.recovery]
         if recovery:
             scores = _field_scores(recovery)
@@ -185,6 +188,20 @@ class Scorer:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         figure.savefig(path, dpi=100)
         plt.close(figure)
+
+
+def top_confusions(records: Sequence[StepRecord], count: int = TOP_CONFUSIONS) -> dict[str, list[list]]:
+    """Per field, the most frequent wrong answers as ``[expert, predicted, steps]``, most frequent first."""
+    pairs: dict[str, Counter] = {name: Counter() for name in FIELDS}
+    for record in records:
+        expert_parts = (record.expert.action, record.expert.object, record.expert.receptacle)
+        predicted_parts = (record.predicted.action, record.predicted.object, record.predicted.receptacle)
+        for name, right, expert, predicted in zip(FIELDS, record.correct(), expert_parts, predicted_parts,
+                                                  strict=True):
+            if not right:
+                pairs[name][(expert, predicted)] += 1
+    return {name: [[expert, predicted, steps] for (expert, predicted), steps in counter.most_common(count)]
+            for name, counter in pairs.items()}
 
 
 def _exact_by_episode(records: Iterable[StepRecord]) -> dict[str, bool]:
