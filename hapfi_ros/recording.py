@@ -15,12 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.topics import EPISODE, EXPERT_SUBGOAL, SUBGOAL
 from hapfi_ros.training.metrics import Scorer, StepRecord
 
-EPISODE_TOPIC = "alfred/episode"
-SUBGOAL_TOPIC = "hapfi/subgoal"
-EXPERT_TOPIC = "alfred/expert_subgoal"
-PLAN_TOPICS = (EPISODE_TOPIC, SUBGOAL_TOPIC, EXPERT_TOPIC)
+PLAN_TOPICS = (EPISODE, SUBGOAL, EXPERT_SUBGOAL)
 
 
 def _step_key(data: dict[str, Any], topic: str) -> tuple[str, int]:
@@ -49,14 +47,14 @@ class PlanPairer:
             raise InvalidInput(f"{topic} message is not valid JSON: {error}") from None
         if not isinstance(data, dict):
             raise InvalidInput(f"{topic} message must be a JSON object, got {text!r:.80}")
-        if topic == EPISODE_TOPIC:
+        if topic == EPISODE:
             if not isinstance(data.get("episode"), str):
-                raise InvalidInput(f"{EPISODE_TOPIC} message without an 'episode' id: {text!r:.120}")
+                raise InvalidInput(f"{EPISODE} message without an 'episode' id: {text!r:.120}")
             self.task_types[data["episode"]] = str(data.get("task_type", "unknown"))
             return
         key = _step_key(data, topic)
         subgoal = SubGoal.from_dict(data)
-        if topic == EXPERT_TOPIC:
+        if topic == EXPERT_SUBGOAL:
             self.experts[key] = (subgoal, bool(data.get("recovery", False)))
         elif key in self.plans:
             self.duplicate_plans += 1

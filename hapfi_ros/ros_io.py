@@ -98,12 +98,13 @@ def _load_json(text: str, limit: int, what: str) -> Any:
 
 @dataclass(frozen=True)
 class Detections:
-    """One detections message: boxes in pixel coordinates of a ``width`` x ``height`` image."""
+    """One detections message: boxes in pixel coordinates of a ``width`` x ``height`` image (None: of the
+    image it pairs with, as for ``vision_msgs``, which carries no image size)."""
 
     stamp_ns: int
     frame_id: str
-    width: int
-    height: int
+    width: int | None
+    height: int | None
     boxes: tuple[dict[str, Any], ...]
 
     def as_list(self) -> list[dict[str, Any]]:
@@ -157,15 +158,17 @@ def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections
 
 @dataclass(frozen=True)
 class ExecutedReport:
-    """A ``hapfi/executed`` report: the sub-goal the robot finished, whether it thinks it worked, when."""
+    """A ``hapfi/executed`` report: the sub-goal the robot finished, whether it thinks it worked, when, and
+    (when the robot says) the number of the step it completes."""
 
     subgoal: SubGoal
     success: bool
     stamp_ns: int
+    step: int | None = None
 
 
 def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
-    """Parse ``{"action", "object", "receptacle", "success", "stamp"}``."""
+    """Parse ``{"action", "object", "receptacle", "success", "stamp"}`` and the optional ``"step"``."""
     data = _load_json(text, limit, "executed report")
     if not isinstance(data, dict):
         raise InvalidInput("executed report must be a JSON object {action, object, receptacle, success, stamp}")
@@ -173,7 +176,10 @@ def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
     success = data.get("success", True)
     if not isinstance(success, bool):
         raise InvalidInput(f"executed report success must be true or false, got {success!r:.80}")
-    return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"))
+    step = data.get("step")
+    if step is not None and (not isinstance(step, int) or isinstance(step, bool) or step < 0):
+        raise InvalidInput(f"executed report step must be a non-negative integer, got {step!r:.80}")
+    return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"), step)
 
 
 def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> str:

@@ -19,7 +19,7 @@ instruction is out of order: counted (``out_of_order``), never used (late detect
 images still waiting for them). An executed report stamped at or before the previous report of the
 episode is a duplicate (or out of order) and is rejected, so one report never advances the episode
 twice. Times are passed in (``now_ns``, a monotonic clock) so the object is
-deterministic; it is not thread-safe (the node holds a lock around it).
+deterministic; it is not thread-safe (the planning session calls it from the node's one thread).
 """
 
 from __future__ import annotations
@@ -106,14 +106,17 @@ class StepAssembler:
         self._request = _Request(0, None, None, now_ns)
         return self._answer_from_buffer()
 
-    def request_next(self, at_or_after_ns: int | None, now_ns: int) -> list[StepReady]:
-        """The previous sub-goal is done (at ``at_or_after_ns`` when known): ask for the next step.
+    def request_next(self, at_or_after_ns: int | None, now_ns: int, step: int | None = None) -> list[StepReady]:
+        """The previous sub-goal is done (at ``at_or_after_ns`` when known): ask for the next step, or for
+        ``step`` when given (later than the current one: reports were lost).
 
         A request still open is answered first from the newest frame (stale), or dropped and
         counted in ``superseded`` when there is none, so that no step is answered twice.
         """
         if self.episode < 0:
             raise InvalidInput("executed report before any instruction; publish the instruction first")
+        if step is not None and step <= self.step:
+            raise InvalidInput(f"step {step} asked for, but step {self.step} is already planned or open")
         if at_or_after_ns is not None:
             if self._last_report_ns is not None and at_or_after_ns <= self._last_report_ns:
                 raise InvalidInput(f"executed report stamped {at_or_after_ns} ns is not newer than the previous "
@@ -127,7 +130,7 @@ class StepAssembler:
                 self._request = None
             else:
                 answered.append(self._answer(fallback, stale=True))
-        self.step += 1
+        self.step = self.step + 1 if step is None else step
         self._request = _Request(self.step, at_or_after_ns, self._last_used_ns, now_ns)
         return answered + self._answer_from_buffer()
 

@@ -89,6 +89,14 @@ RECEPTACLE_INDEX: dict[str, int] = {name: i for i, name in enumerate(RECEPTACLES
 CANONICAL_NAME: dict[str, str] = {name.lower(): name for name in OBJECTS}
 
 
+def class_id_of_label(label: object) -> int | None:
+    """OBJECT_INDEX of a detector label (canonical or lower-case spelling); None if unknown or 'empty'."""
+    if not isinstance(label, str):
+        return None
+    name = label if label in OBJECT_INDEX else CANONICAL_NAME.get(label.lower())
+    return None if name is None or name == EMPTY else OBJECT_INDEX[name]
+
+
 def vocabulary() -> dict[str, list[str]]:
     """The vocabularies as saved beside a checkpoint (``vocab.json``)."""
     return {"actions": list(ACTIONS), "objects": list(OBJECTS), "receptacles": list(RECEPTACLES)}

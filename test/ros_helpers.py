@@ -22,10 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from hapfi_ros.topics import CAMERA, DETECTIONS, DIAGNOSTICS, EPISODE, EXECUTED, INSTRUCTION, SUBGOAL
+
 BIN = Path(sys.executable).parent
 PLANNER, PLAYER, HAPFI = BIN / "planner", BIN / "alfred_player", BIN / "hapfi"
-REMAPS = ["-r", "instruction:=task/instruction", "-r", "camera/image_raw:=rgb/image",
-          "-r", "detections:=rgb/detections"]
+REMAPS = ["-r", f"{INSTRUCTION}:=task/instruction", "-r", f"{CAMERA}:=rgb/image",
+          "-r", f"{DETECTIONS}:=rgb/detections"]
 #: The player logs each step at debug level; tests that wait for "step 1: planned" turn it on.
 STEP_LOGS = ["--log-level", "alfred_player:=debug"]
 #: Ten domains per test run, spread by pid so that runs of several engineers at once do not meet.
@@ -137,23 +139,23 @@ class Robot:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.String = String
-        self.instruction_pub = self.node.create_publisher(String, "instruction", LATCHED)
-        self.episode_pub = self.node.create_publisher(String, "alfred/episode", LATCHED)
-        self.image_pub = self.node.create_publisher(Image, "camera/image_raw", RELIABLE)
-        self.detections_pub = self.node.create_publisher(String, "detections", RELIABLE)
-        self.executed_pub = self.node.create_publisher(String, "hapfi/executed", EVERY_MESSAGE)
+        self.instruction_pub = self.node.create_publisher(String, INSTRUCTION, LATCHED)
+        self.episode_pub = self.node.create_publisher(String, EPISODE, LATCHED)
+        self.image_pub = self.node.create_publisher(Image, CAMERA, RELIABLE)
+        self.detections_pub = self.node.create_publisher(String, DETECTIONS, RELIABLE)
+        self.executed_pub = self.node.create_publisher(String, EXECUTED, EVERY_MESSAGE)
         self.replies: list[dict[str, Any]] = []
         self.diagnostics: list[dict[str, str]] = []
-        self.node.create_subscription(String, "hapfi/subgoal", lambda msg: self.replies.append(json.loads(msg.data)),
+        self.node.create_subscription(String, SUBGOAL, lambda msg: self.replies.append(json.loads(msg.data)),
                                       EVERY_MESSAGE)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda msg: self.diagnostics.extend(
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS, lambda msg: self.diagnostics.extend(
             {value.key: value.value for value in status.values} for status in msg.status), RELIABLE)
 
     def wait_for_planner(self, timeout: float = 30) -> None:
         """Until a planner subscribes to every input and publishes sub-goals (discovery done)."""
         publishers = (self.instruction_pub, self.image_pub, self.detections_pub, self.executed_pub)
         self.wait_until(lambda: all(pub.get_subscription_count() for pub in publishers)
-                        and self.node.count_publishers("/hapfi/subgoal") > 0, timeout, "planner discovered")
+                        and self.node.count_publishers(f"/{SUBGOAL}") > 0, timeout, "planner discovered")
 
     def text(self, publisher, text: str) -> None:
         publisher.publish(self.String(data=text))

@@ -20,6 +20,7 @@ from hapfi_ros.alfred.bags import read_episode_bag, write_episode_bag
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.model.checkpoint import save_checkpoint
+from hapfi_ros.topics import DIAGNOSTICS, EPISODE, EXECUTED, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
 
 from .ros_helpers import (
     DOMAINS,
@@ -86,13 +87,13 @@ def test_replay_records_every_plan_beside_the_truth(planner, bags, tmp_path):
     assert "Recovery Total" in result.stdout and f"recorded {steps} steps" in result.stdout
     assert "l=2" in planner["log"].read_text()  # history_length from the YAML file
     messages = read_bag(record)
-    assert {topic for topic, _, _ in messages} == {"alfred/episode", "hapfi/subgoal", "alfred/expert_subgoal"}
+    assert {topic for topic, _, _ in messages} == {EPISODE, SUBGOAL, EXPERT_SUBGOAL}
     for bag in sorted(bags["replay"].iterdir()):
         episode = read_episode_bag(bag)
         plans = [json.loads(text) for topic, _, text in messages
-                 if topic == "hapfi/subgoal" and json.loads(text)["episode"] == episode.episode_id]
+                 if topic == SUBGOAL and json.loads(text)["episode"] == episode.episode_id]
         experts = [json.loads(text) for topic, _, text in messages
-                   if topic == "alfred/expert_subgoal" and json.loads(text)["episode"] == episode.episode_id]
+                   if topic == EXPERT_SUBGOAL and json.loads(text)["episode"] == episode.episode_id]
         assert [plan["step"] for plan in plans] == [step.step for step in episode.steps]
         for plan, expert, step in zip(plans, experts, episode.steps, strict=True):
             assert plan["stamp"] == {"sec": step.stamp_ns // 10**9, "nanosec": step.stamp_ns % 10**9}
@@ -127,11 +128,11 @@ def test_bad_input_is_counted_and_a_qos_mismatch_is_logged(planner):
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         diagnostics: list[dict[str, str]] = []
-        node.create_subscription(DiagnosticArray, "/diagnostics", lambda msg: diagnostics.extend(
+        node.create_subscription(DiagnosticArray, DIAGNOSTICS, lambda msg: diagnostics.extend(
             {value.key: value.value for value in status.values} for status in msg.status), 10)
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         detections = node.create_publisher(String, "rgb/detections", reliable)
-        executed = node.create_publisher(String, "hapfi/executed", reliable)
+        executed = node.create_publisher(String, EXECUTED, reliable)
         images = node.create_publisher(Image, "rgb/image", reliable)
         node.create_publisher(Image, "rgb/image", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
         end = time.monotonic() + 20
@@ -164,9 +165,9 @@ def test_sigterm_mid_episode_leaves_a_valid_bag_with_every_step_so_far(planner, 
     output = log.read_text()
     assert "stopped by SIGTERM" in output and "Traceback" not in output
     messages = read_bag(record)
-    plans = [json.loads(text)["step"] for topic, _, text in messages if topic == "hapfi/subgoal"]
-    experts = [json.loads(text)["step"] for topic, _, text in messages if topic == "alfred/expert_subgoal"]
-    assert [topic for topic, _, _ in messages[:1]] == ["alfred/episode"]
+    plans = [json.loads(text)["step"] for topic, _, text in messages if topic == SUBGOAL]
+    experts = [json.loads(text)["step"] for topic, _, text in messages if topic == EXPERT_SUBGOAL]
+    assert [topic for topic, _, _ in messages[:1]] == [EPISODE]
     assert plans == experts == list(range(len(plans))) and 2 <= len(plans) < total
     assert f"recorded {len(plans)} steps" in output
 
@@ -178,7 +179,7 @@ def test_player_without_a_planner_times_out_with_a_valid_bag(bags, tmp_path):
                         "--record", str(record), "--timeout", "1")
     assert result.returncode == 2 and "no planner" in result.stderr and "Traceback" not in result.stderr
     assert time.monotonic() - started < 30
-    assert [topic for topic, _, _ in read_bag(record)] == ["alfred/episode"]
+    assert [topic for topic, _, _ in read_bag(record)] == [EPISODE]
 
 
 def test_missing_or_corrupt_inputs_fail_with_a_clear_message(tmp_path):
@@ -202,15 +203,15 @@ def test_plan_pairer_pairs_by_episode_and_step_not_by_order():
     from hapfi_ros.subgoal import InvalidInput, SubGoal
 
     pairer = PlanPairer()
-    pairer.add("alfred/episode", json.dumps({"episode": "e:0", "task_type": "pick_and_place_simple"}))
+    pairer.add(EPISODE, json.dumps({"episode": "e:0", "task_type": "pick_and_place_simple"}))
     apple = SubGoal("PickupObject", "Apple")
-    pairer.add("hapfi/subgoal", apple.to_json(episode="e:0", step=1))
-    pairer.add("hapfi/subgoal", SubGoal("Stop").to_json(episode="e:0", step=1))  # a second answer: ignored
-    pairer.add("hapfi/subgoal", SubGoal("Stop").to_json(episode="e:0", step=0))
-    pairer.add("alfred/expert_subgoal", SubGoal("Navigate", "CounterTop").to_json(episode="e:0", step=0))
-    pairer.add("alfred/expert_subgoal", apple.to_json(episode="e:0", step=1, recovery=True))
-    pairer.add("alfred/expert_subgoal", SubGoal("Stop").to_json(episode="e:0", step=2))
-    pairer.add("instruction", "not JSON, not a plan topic")
+    pairer.add(SUBGOAL, apple.to_json(episode="e:0", step=1))
+    pairer.add(SUBGOAL, SubGoal("Stop").to_json(episode="e:0", step=1))  # a second answer: ignored
+    pairer.add(SUBGOAL, SubGoal("Stop").to_json(episode="e:0", step=0))
+    pairer.add(EXPERT_SUBGOAL, SubGoal("Navigate", "CounterTop").to_json(episode="e:0", step=0))
+    pairer.add(EXPERT_SUBGOAL, apple.to_json(episode="e:0", step=1, recovery=True))
+    pairer.add(EXPERT_SUBGOAL, SubGoal("Stop").to_json(episode="e:0", step=2))
+    pairer.add(INSTRUCTION, "not JSON, not a plan topic")
     records = pairer.records()
     assert [(record.step, record.predicted == record.expert, record.recovery) for record in records] == [
         (0, False, False), (1, True, True)]
@@ -218,7 +219,7 @@ def test_plan_pairer_pairs_by_episode_and_step_not_by_order():
     assert (pairer.duplicate_plans, pairer.unanswered_steps, pairer.unpaired_plans) == (1, 1, 0)
     summary = pairer.scorer().summary("recorded")
     assert (summary["steps"], summary["total"], summary["recovery_total"]) == (2, 50.0, 100.0)
-    for topic, text in (("hapfi/subgoal", "{oops"), ("hapfi/subgoal", '{"action": "Stop"}'),
-                        ("alfred/episode", "[]")):
+    for topic, text in ((SUBGOAL, "{oops"), (SUBGOAL, '{"action": "Stop"}'),
+                        (EPISODE, "[]")):
         with pytest.raises(InvalidInput):
             pairer.add(topic, text)

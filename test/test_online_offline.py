@@ -16,6 +16,7 @@ import torch
 
 from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
+from hapfi_ros.topics import SUBGOAL
 from hapfi_ros.training.dataset import from_synthetic, make_batch
 from hapfi_ros.training.prediction import CheckpointPlanner, batch_logits, decode
 
@@ -58,7 +59,7 @@ def test_planner_over_dds_predicts_what_evaluate_predicts(tmp_path) -> None:
         planner.wait(timeout=15)
     online = {}
     for topic, _, text in read_bag(record):
-        if topic == "hapfi/subgoal":
+        if topic == SUBGOAL:
             plan = json.loads(text)
             online[(plan["episode"], plan["step"])] = plan
     offline = offline_predictions(checkpoint, bags)

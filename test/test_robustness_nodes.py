@@ -20,6 +20,7 @@ from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.ros_io import parse_detections
+from hapfi_ros.topics import CAMERA, EPISODE, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
 
 from .conftest import FIXTURE_ALFRED
 from .ros_helpers import (
@@ -289,8 +290,8 @@ def test_sigterm_to_the_planner_during_a_recording_leaves_every_step_so_far(tmp_
     assert "no answer from the planner" in output and "Traceback" not in output
     assert "Traceback" not in planner_log.read_text()
     messages = read_bag(record)
-    plans = [json.loads(text)["step"] for topic, _, text in messages if topic == "hapfi/subgoal"]
-    experts = [json.loads(text)["step"] for topic, _, text in messages if topic == "alfred/expert_subgoal"]
+    plans = [json.loads(text)["step"] for topic, _, text in messages if topic == SUBGOAL]
+    experts = [json.loads(text)["step"] for topic, _, text in messages if topic == EXPERT_SUBGOAL]
     assert plans == experts == list(range(len(plans))) and 2 <= len(plans) < episode_bags["steps"]
     assert f"recorded {len(plans)} steps" in output
 
@@ -306,9 +307,9 @@ def test_ctrl_c_to_the_player_during_a_recording_leaves_every_step_so_far(planne
     output = log.read_text()
     assert "stopped by SIGINT" in output and "Traceback" not in output
     messages = read_bag(record)
-    plans = [json.loads(text)["step"] for topic, _, text in messages if topic == "hapfi/subgoal"]
-    experts = [json.loads(text)["step"] for topic, _, text in messages if topic == "alfred/expert_subgoal"]
-    assert messages[0][0] == "alfred/episode" and plans == experts == list(range(len(plans))) and len(plans) >= 2
+    plans = [json.loads(text)["step"] for topic, _, text in messages if topic == SUBGOAL]
+    experts = [json.loads(text)["step"] for topic, _, text in messages if topic == EXPERT_SUBGOAL]
+    assert messages[0][0] == EPISODE and plans == experts == list(range(len(plans))) and len(plans) >= 2
 
 
 def test_damaged_bags_fail_with_a_clear_message_and_exit_code_2(tmp_path, episode_bags):
@@ -324,9 +325,9 @@ def test_damaged_bags_fail_with_a_clear_message_and_exit_code_2(tmp_path, episod
     partial = tmp_path / "partial"
     episode = read_episode_bag(long_bag)
     with BagWriter(partial) as writer:  # an episode bag without detections or expert sub-goals
-        writer.write_string("alfred/episode", json.dumps(episode.metadata), 1)
-        writer.write_string("instruction", episode.instruction, 2)
-        writer.write_image("camera/image_raw", episode.steps[0].image, 3)
+        writer.write_string(EPISODE, json.dumps(episode.metadata), 1)
+        writer.write_string(INSTRUCTION, episode.instruction, 2)
+        writer.write_image(CAMERA, episode.steps[0].image, 3)
     no_bags = tmp_path / "no_bags"
     (no_bags / "notes").mkdir(parents=True)
     cases = [([str(PLAYER), "--episode", str(truncated), "--timeout", "1"], f"cannot open bag {truncated}"),

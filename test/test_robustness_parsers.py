@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hapfi_ros.model.inputs import box_mask, class_id_of_label
+from hapfi_ros.model.inputs import box_mask
 from hapfi_ros.ros_io import (
     ENCODINGS,
     MAX_DETECTIONS_BYTES,
@@ -32,7 +32,7 @@ from hapfi_ros.ros_io import (
 )
 from hapfi_ros.step_assembler import StepAssembler
 from hapfi_ros.subgoal import InvalidInput, SubGoal
-from hapfi_ros.vocab import ACTIONS, OBJECTS
+from hapfi_ros.vocab import ACTIONS, OBJECTS, class_id_of_label
 
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 MS = 1_000_000

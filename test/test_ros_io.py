@@ -115,13 +115,18 @@ def test_executed_report_round_trip():
     subgoal = SubGoal("PutObject", "Apple", "Fridge")
     text = subgoal.to_json(success=False, stamp=ns_to_stamp(7_000_000_123), episode="trial_T1:0", step=2)
     report = parse_executed(text)
-    assert report == ExecutedReport(subgoal, False, 7_000_000_123)
+    assert report == ExecutedReport(subgoal, False, 7_000_000_123, step=2)
+    assert parse_executed(subgoal.to_json(stamp=ns_to_stamp(1))).step is None  # the step is optional
 
 
 @pytest.mark.parametrize("data, message", [
     ({"action": "Fly", "stamp": {"sec": 1, "nanosec": 0}}, "unknown action"),
     ({"action": "Stop", "success": "yes", "stamp": {"sec": 1, "nanosec": 0}}, "true or false"),
     ({"action": "Stop"}, "stamp"),
+    ({"action": "Stop", "stamp": {"sec": 1}, "step": -1}, "step must be a non-negative integer"),
+    ({"action": "Stop", "stamp": {"sec": 1}, "step": "3"}, "step must be"),
+    ({"action": "Stop", "stamp": {"sec": 1}, "step": True}, "step must be"),
+    ({"action": "Stop", "stamp": {"sec": 1}, "step": 2.0}, "step must be"),
 ])
 def test_bad_executed_reports_are_rejected(data, message):
     with pytest.raises(InvalidInput, match=message):

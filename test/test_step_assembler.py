@@ -148,3 +148,12 @@ def test_executed_before_any_instruction_is_rejected():
         make().request_next(0, 0)
     with pytest.raises(InvalidInput):
         StepAssembler(-1, TIMEOUT)
+
+
+def test_a_named_step_skips_ahead_but_never_back():
+    assembler = make(needs_image=False)
+    assembler.reset(0)
+    [ready] = assembler.request_next(1, 0, step=4)
+    assert (ready.step, assembler.step) == (4, 4)
+    with pytest.raises(InvalidInput, match="step 4 is already planned"):
+        assembler.request_next(2, 0, step=4)

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from hapfi_ros.subgoal import InvalidInput
-from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, OBJECT_INDEX
+from hapfi_ros.vocab import class_id_of_label
 
 
 def image_tensor(rgb: np.ndarray, size: int) -> torch.Tensor:
@@ -21,14 +21,6 @@ def image_tensor(rgb: np.ndarray, size: int) -> torch.Tensor:
     if rgb.shape[:2] != (size, size):
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
-
-
-def class_id_of_label(label: object) -> int | None:
-    """OBJECT_INDEX of a detector label (canonical or lower-case spelling); None if unknown or 'empty'."""
-    if not isinstance(label, str):
-        return None
-    name = label if label in OBJECT_INDEX else CANONICAL_NAME.get(label.lower())
-    return None if name is None or name == EMPTY else OBJECT_INDEX[name]
 
 
 def box_mask(detections: Sequence[Mapping], width: int, height: int, size: int,

@@ -31,9 +31,10 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
-from hapfi_ros.recording import EPISODE_TOPIC, EXPERT_TOPIC, SUBGOAL_TOPIC, PlanPairer
+from hapfi_ros.recording import PlanPairer
 from hapfi_ros.ros_io import ns_to_stamp
 from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.topics import CAMERA, DETECTIONS, EPISODE, EXECUTED, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
 from hapfi_ros.training.metrics import format_table
 
 NODE_NAME = "alfred_player"
@@ -72,12 +73,12 @@ class AlfredPlayer(Node):
 
     def __init__(self, record: Path | None, stop_signals: list[int]) -> None:
         super().__init__(NODE_NAME)
-        self.episode_pub = self.create_publisher(String, EPISODE_TOPIC, LATCHED)
-        self.instruction_pub = self.create_publisher(String, "instruction", LATCHED)
-        self.image_pub = self.create_publisher(Image, "camera/image_raw", CAMERA_PUBLISHER)
-        self.detections_pub = self.create_publisher(String, "detections", RELIABLE)
-        self.executed_pub = self.create_publisher(String, "hapfi/executed", EVERY_MESSAGE)
-        self.create_subscription(String, SUBGOAL_TOPIC, self.on_subgoal, EVERY_MESSAGE)
+        self.episode_pub = self.create_publisher(String, EPISODE, LATCHED)
+        self.instruction_pub = self.create_publisher(String, INSTRUCTION, LATCHED)
+        self.image_pub = self.create_publisher(Image, CAMERA, CAMERA_PUBLISHER)
+        self.detections_pub = self.create_publisher(String, DETECTIONS, RELIABLE)
+        self.executed_pub = self.create_publisher(String, EXECUTED, EVERY_MESSAGE)
+        self.create_subscription(String, SUBGOAL, self.on_subgoal, EVERY_MESSAGE)
         self.answers: list[str] = []
         #: Signals received (appended by the handlers main installs); checked at every spin.
         self.stop_signals = stop_signals
@@ -110,11 +111,11 @@ class AlfredPlayer(Node):
         """Wait until a planner subscribes to the instruction and publishes sub-goals."""
         end = time.monotonic() + timeout_s
         while not (self.instruction_pub.get_subscription_count() and self.count_publishers(
-                self.resolve_topic_name(SUBGOAL_TOPIC))):
+                self.resolve_topic_name(SUBGOAL))):
             if time.monotonic() > end:
                 raise PlayerError(
-                    f"no planner on {self.resolve_topic_name('instruction')} / "
-                    f"{self.resolve_topic_name(SUBGOAL_TOPIC)} after {timeout_s:g} s: start it with "
+                    f"no planner on {self.resolve_topic_name(INSTRUCTION)} / "
+                    f"{self.resolve_topic_name(SUBGOAL)} after {timeout_s:g} s: start it with "
                     "`ros2 run hapfi_ros planner` on the same ROS_DOMAIN_ID (and the same topic remaps)")
             self.spin_once(executor)
 
@@ -162,7 +163,7 @@ class AlfredPlayer(Node):
         reports = executed_reports(episode)
         episode_id = episode.metadata["episode"]
         metadata_text = json.dumps(episode.metadata)
-        self.record(EPISODE_TOPIC, metadata_text)
+        self.record(EPISODE, metadata_text)
         self.wait_for_planner(executor, timeout_s)
         self.answers.clear()
         self.episode_pub.publish(String(data=metadata_text))
@@ -181,8 +182,8 @@ class AlfredPlayer(Node):
                 # next frame at once, so that the planner works while this step is recorded.
                 self.executed_pub.publish(String(data=json.dumps(reports[index][1])))
                 publishers[index + 1]()
-            self.record(SUBGOAL_TOPIC, json.dumps(planned))
-            self.record(EXPERT_TOPIC, json.dumps(expert_message(episode, step)))
+            self.record(SUBGOAL, json.dumps(planned))
+            self.record(EXPERT_SUBGOAL, json.dumps(expert_message(episode, step)))
             matched += planned.get("action") == step.expert.action
             # Debug, not info: an rclpy log call that prints costs about 5 ms (it inspects the caller's source).
             logger.debug(

@@ -16,11 +16,10 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
@@ -33,10 +32,9 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from hapfi_ros.model.inputs import class_id_of_label
 from hapfi_ros.nodes.qos import EVERY_MESSAGE, LATCHED, RELIABLE, camera_subscription, instruction_subscription
+from hapfi_ros.planning_session import TRIGGERS, PlanningSession
 from hapfi_ros.ros_io import (
-    ns_to_stamp,
     parse_detections,
     parse_episode,
     parse_executed,
@@ -44,12 +42,11 @@ from hapfi_ros.ros_io import (
     rgb_from_image_msg,
     stamp_to_ns,
 )
-from hapfi_ros.step_assembler import StepAssembler, StepReady
 from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.topics import CAMERA, DETECTIONS, DIAGNOSTICS, EPISODE, EXECUTED, INSTRUCTION, SUBGOAL
 
 RCLError = rclpy_implementation.RCLError
 NODE_NAME = "hapfi_planner"
-TRIGGERS = ("executed", "frame")
 RELIABILITIES = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
 DURABILITIES = {"transient_local": DurabilityPolicy.TRANSIENT_LOCAL, "volatile": DurabilityPolicy.VOLATILE}
 #: (name, default, description); defaults match config/planner.yaml.
@@ -67,8 +64,6 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
 )
 POLL_PERIOD_S = 0.05
 DIAGNOSTICS_PERIOD_S = 1.0
-WARN_THROTTLE_S = 5.0
-LATENCY_WINDOW = 500
 
 
 class StartupError(Exception):
@@ -92,48 +87,33 @@ class PlannerNode(Node):
         except ParameterException as error:
             raise StartupError(f"{error}; see config/planner.yaml for each parameter's type") from None
         value = {name: self.get_parameter(name).value for name, _, _ in PARAMETERS}
-        self.trigger = _choice("trigger", value["trigger"], TRIGGERS)
+        trigger = _choice("trigger", value["trigger"], TRIGGERS)
         image_reliability = RELIABILITIES[_choice("image_reliability", value["image_reliability"], RELIABILITIES)]
         instruction_durability = DURABILITIES[
             _choice("instruction_durability", value["instruction_durability"], DURABILITIES)]
         if value["sync_slop_s"] < 0 or value["frame_timeout_s"] <= 0 or value["history_length"] < 0:
             raise StartupError("sync_slop_s must be >= 0, frame_timeout_s > 0 and history_length >= 0")
-        self.planner, config = self._load_planner(value)
-        self.assembler = StepAssembler(
-            int(value["sync_slop_s"] * 1e9), int(value["frame_timeout_s"] * 1e9),
-            # Planning on frames needs frames, also for a row that does not look at them.
-            needs_image=config.uses_vision or self.trigger == "frame", needs_detections=config.uses_boxes,
-            pick_newest=self.trigger == "frame")
-        self.instruction: str | None = None
-        self.episode_message: dict[str, Any] = {}
-        self.episode_id: str | None = None
-        self.steps_planned = 0
-        self.inputs_rejected = 0
-        self.reports_failed = 0
-        self.unknown_labels = 0
-        self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self.last_warning: dict[str, float] = {}
+        planner, config = self._load_planner(value)
+        self.session = PlanningSession(
+            planner, uses_vision=config.uses_vision, uses_boxes=config.uses_boxes, trigger=trigger,
+            sync_slop_s=value["sync_slop_s"], frame_timeout_s=value["frame_timeout_s"],
+            logger=self.get_logger(), resolve=self.resolve_topic_name)
 
-        self.subgoal_pub = self.create_publisher(String, "hapfi/subgoal", EVERY_MESSAGE,
-                                                 event_callbacks=self._publisher_events("hapfi/subgoal"))
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", RELIABLE)
-        self.create_subscription(Image, "camera/image_raw", self.on_image, camera_subscription(image_reliability),
-                                 event_callbacks=self._subscription_events("camera/image_raw", "image_reliability"))
-        self.create_subscription(String, "detections", self.on_detections, RELIABLE,
-                                 event_callbacks=self._subscription_events("detections"))
-        self.create_subscription(String, "instruction", self.on_instruction,
-                                 instruction_subscription(instruction_durability),
-                                 event_callbacks=self._subscription_events("instruction", "instruction_durability"))
-        self.create_subscription(String, "hapfi/executed", self.on_executed, EVERY_MESSAGE,
-                                 event_callbacks=self._subscription_events("hapfi/executed"))
-        self.create_subscription(String, "alfred/episode", self.on_episode, LATCHED,
-                                 event_callbacks=self._subscription_events("alfred/episode"))
-        self.create_timer(POLL_PERIOD_S, self.on_poll)
+        self.subgoal_pub = self.create_publisher(String, SUBGOAL, EVERY_MESSAGE,
+                                                 event_callbacks=self._publisher_events(SUBGOAL))
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, RELIABLE)
+        self._subscribe(Image, CAMERA, camera_subscription(image_reliability), self.on_image, "image_reliability")
+        self._subscribe(String, DETECTIONS, RELIABLE, self.on_detections)
+        self._subscribe(String, INSTRUCTION, instruction_subscription(instruction_durability), self.on_instruction,
+                        "instruction_durability")
+        self._subscribe(String, EXECUTED, EVERY_MESSAGE, self.on_executed)
+        self._subscribe(String, EPISODE, LATCHED, self.on_episode)
+        self.create_timer(POLL_PERIOD_S, lambda: self._publish(self.session.poll(time.monotonic_ns())))
         self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
         self.get_logger().info(
             f"planning with {self.checkpoint} ({config.row} row, l={self.planner_history_length}) on "
-            f"{value['device']}, trigger {self.trigger}; waiting for an instruction on "
-            f"{self.resolve_topic_name('instruction')}")
+            f"{value['device']}, trigger {trigger}; waiting for an instruction on "
+            f"{self.resolve_topic_name(INSTRUCTION)}")
 
     def _load_planner(self, value: dict[str, Any]):
         from hapfi_ros.history import StreamingPlanner
@@ -153,7 +133,8 @@ class PlannerNode(Node):
         return planner, model.config
 
     # -- QoS events ---------------------------------------------------------------------------------
-    def _subscription_events(self, topic: str, parameter: str | None = None) -> SubscriptionEventCallbacks:
+    def _subscribe(self, msg_type, topic: str, qos, callback, parameter: str | None = None) -> None:
+        """A subscription that logs an incompatible QoS (naming the parameter that fixes it)."""
         hint = f" (set the {parameter} parameter to match the publisher)" if parameter else ""
 
         def incompatible(info) -> None:
@@ -162,7 +143,8 @@ class PlannerNode(Node):
                 f"subscription cannot use (policy id {info.last_policy_kind}, {info.total_count} so far); "
                 f"no messages will arrive{hint}")
 
-        return SubscriptionEventCallbacks(incompatible_qos=incompatible)
+        self.create_subscription(msg_type, topic, callback, qos,
+                                 event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible))
 
     def _publisher_events(self, topic: str) -> PublisherEventCallbacks:
         def incompatible(info) -> None:
@@ -172,160 +154,49 @@ class PlannerNode(Node):
 
         return PublisherEventCallbacks(incompatible_qos=incompatible)
 
-    # -- subscriptions (parse, pair, plan the steps that became ready) -------------------------------
-    def _warn(self, key: str, text: str, error: bool = False) -> None:
-        """Log at most once per WARN_THROTTLE_S for each key.
-
-        Throttled here rather than with rclpy's ``throttle_duration_sec``: rclpy inspects the caller's
-        source for every call, throttled or not (about 5 ms with torch loaded), too slow for a hot path.
-        """
-        now = time.monotonic()
-        if now - self.last_warning.get(key, -WARN_THROTTLE_S) >= WARN_THROTTLE_S:
-            self.last_warning[key] = now
-            (self.get_logger().error if error else self.get_logger().warning)(text)
-
-    def _reject(self, topic: str, error: Exception) -> None:
-        """Count a bad message and warn (throttled per topic)."""
-        self.inputs_rejected += 1
-        self._warn(topic, f"rejected a message on {self.resolve_topic_name(topic)}: {error}")
-
-    def _run(self, ready: list[StepReady]) -> None:
-        """Plan each answered step; a step that fails is counted and logged, never kills the node."""
-        started_ns = time.monotonic_ns()
-        for item in ready:
-            try:
-                self._plan(item, started_ns)
-            except Exception as error:  # noqa: BLE001 - a bad step must not stop the planner
-                self.inputs_rejected += 1
-                self._warn("step failed", f"step {item.step} failed: {error}", error=True)
+    # -- subscriptions: parse, hand to the session, publish what it answers ----------------------------
+    def _parsed(self, topic: str, parse: Callable[[Any], Any], data: Any) -> Any | None:
+        """``parse(data)``, or None when the message is bad (the session counts it and warns)."""
+        try:
+            return parse(data)
+        except InvalidInput as error:
+            self.session.reject(topic, error, time.monotonic_ns())
+            return None
 
     def on_image(self, msg: Image) -> None:
-        try:
-            rgb = rgb_from_image_msg(msg)
-        except InvalidInput as error:
-            self._reject("camera/image_raw", error)
-            return
-        self._run(self.assembler.add_image(stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec), rgb))
+        now_ns = time.monotonic_ns()
+        if (rgb := self._parsed(CAMERA, rgb_from_image_msg, msg)) is not None:
+            stamp_ns = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+            self._publish(self.session.on_image(stamp_ns, rgb, now_ns))
 
     def on_detections(self, msg: String) -> None:
-        try:
-            detections = parse_detections(msg.data)
-        except InvalidInput as error:
-            self._reject("detections", error)
-            return
-        self.unknown_labels += sum(class_id_of_label(box["label"]) is None for box in detections.boxes)
-        self._run(self.assembler.add_detections(detections))
+        now_ns = time.monotonic_ns()
+        if (detections := self._parsed(DETECTIONS, parse_detections, msg.data)) is not None:
+            self._publish(self.session.on_detections(detections, now_ns))
 
     def on_instruction(self, msg: String) -> None:
-        try:
-            instruction = parse_instruction(msg.data)
-            self.planner.reset(instruction)
-        except InvalidInput as error:
-            self._reject("instruction", error)
-            return
-        self.instruction = instruction
-        self.episode_id = self._matching_episode_id()
-        self.get_logger().info(f"new instruction: {instruction!r:.120}")
-        self._run(self.assembler.reset(time.monotonic_ns()))
-
-    def on_episode(self, msg: String) -> None:
-        try:
-            episode = parse_episode(msg.data)
-        except InvalidInput as error:
-            self._reject("alfred/episode", error)
-            return
-        self.episode_message = episode
-        if self.instruction is not None:
-            self.episode_id = self._matching_episode_id()
-
-    def _matching_episode_id(self) -> str | None:
-        """The alfred/episode id when that message is about the current instruction (or says nothing of it)."""
-        said = self.episode_message.get("instruction")
-        if not self.episode_message or (isinstance(said, str) and said.strip() != self.instruction):
-            return None
-        return self.episode_message["episode"]
+        now_ns = time.monotonic_ns()
+        if (instruction := self._parsed(INSTRUCTION, parse_instruction, msg.data)) is not None:
+            self._publish(self.session.on_instruction(instruction, now_ns))
 
     def on_executed(self, msg: String) -> None:
-        try:
-            report = parse_executed(msg.data)
-        except InvalidInput as error:
-            self._reject("hapfi/executed", error)
-            return
-        if self.trigger == "frame":
-            self._warn("executed ignored", "ignoring hapfi/executed: trigger is 'frame'")
-            return
-        try:
-            ready = self.assembler.request_next(report.stamp_ns, time.monotonic_ns())
-        except InvalidInput as error:
-            self._reject("hapfi/executed", error)
-            return
-        self.reports_failed += not report.success
-        # A step still open is answered (stale) before the report joins the sub-goal history.
-        self._run([item for item in ready if item.step != self.assembler.step])
-        self.planner.executed(report.subgoal)
-        self._run([item for item in ready if item.step == self.assembler.step])
+        now_ns = time.monotonic_ns()
+        if (report := self._parsed(EXECUTED, parse_executed, msg.data)) is not None:
+            self._publish(self.session.on_executed(report, now_ns))
 
-    def on_poll(self) -> None:
-        self._run(self.assembler.poll(time.monotonic_ns()))
+    def on_episode(self, msg: String) -> None:
+        if (episode := self._parsed(EPISODE, parse_episode, msg.data)) is not None:
+            self.session.on_episode(episode)
 
-    # -- planning ----------------------------------------------------------------------------------
-    def _plan(self, ready: StepReady, started_ns: int) -> None:
-        """Run HAPFI on the step's frame and publish the sub-goal.
-
-        ``latency_ms``: from the callback that answered the step to the publish; ``inference_ms``: HAPFI's
-        own step (frame encoding to logits), so that ``latency_ms - inference_ms`` is the node's own cost.
-        """
-        frame = ready.frame
-        rgb = detections = width = height = None
-        if frame is not None:
-            rgb = np.ascontiguousarray(frame.rgb)
-            height, width = rgb.shape[:2]
-            if frame.detections is not None:
-                detections = frame.detections.as_list()
-                width, height = frame.detections.width, frame.detections.height
-            elif self.assembler.needs_detections:
-                detections = []
-        inference_started_ns = time.monotonic_ns()
-        prediction = self.planner.step(rgb=rgb, detections=detections, width=width, height=height)
-        finished_ns = time.monotonic_ns()
-        inference_ms, latency_ms = (finished_ns - inference_started_ns) / 1e6, (finished_ns - started_ns) / 1e6
-        extra: dict[str, Any] = {} if self.episode_id is None else {"episode": self.episode_id}
-        extra["step"] = ready.step
-        reply = prediction.subgoal.to_dict(**extra)
-        reply["scores"] = {key: round(float(score), 4) for key, score in prediction.scores.items()}
-        if frame is not None:
-            reply["stamp"] = ns_to_stamp(frame.stamp_ns)
-        reply["latency_ms"] = round(latency_ms, 2)
-        reply["inference_ms"] = round(inference_ms, 2)
-        if ready.stale:
-            reply["stale_frame"] = True
-            self._warn("stale frame", f"step {ready.step}: no suitable frame in time, planned from the newest "
-                       "(counted in /diagnostics stale_frame_steps)")
-        self.subgoal_pub.publish(String(data=json.dumps(reply)))
-        self.steps_planned += 1
-        self.latencies_ms.append(latency_ms)
-        if self.trigger == "frame":
-            self.planner.executed(prediction.subgoal)
-            # The newest buffered frame may answer the next step at once; otherwise the next frame will.
-            self._run(self.assembler.request_next(None, time.monotonic_ns()))
+    def _publish(self, replies: list[dict[str, Any]]) -> None:
+        for reply in replies:
+            self.subgoal_pub.publish(String(data=json.dumps(reply)))
 
     def publish_diagnostics(self) -> None:
-        assembler = self.assembler
-        values = {
-            "steps_planned": self.steps_planned, "frames_received": assembler.frames_received,
-            "frames_dropped": assembler.frames_dropped, "duplicate_frames": assembler.duplicates,
-            "out_of_order_frames": assembler.out_of_order, "unknown_labels": self.unknown_labels,
-            "stale_frame_steps": assembler.stale_steps, "superseded_requests": assembler.superseded,
-            "inputs_rejected": self.inputs_rejected, "failed_reports": self.reports_failed,
-            "episode": self.episode_id or "", "step": assembler.step, "waiting_for_frame": assembler.waiting,
-        }
-        latencies = np.array(self.latencies_ms) if self.latencies_ms else None
-        values["latency_p50_ms"] = round(float(np.percentile(latencies, 50)), 2) if latencies is not None else ""
-        values["latency_p99_ms"] = round(float(np.percentile(latencies, 99)), 2) if latencies is not None else ""
+        values = self.session.diagnostics()
         status = DiagnosticStatus(
-            level=DiagnosticStatus.WARN if values["inputs_rejected"] or values["stale_frame_steps"]
-            else DiagnosticStatus.OK,
-            name=f"{self.get_name()}: planning", hardware_id="hapfi",
+            level=DiagnosticStatus.WARN if self.session.degraded else DiagnosticStatus.OK,
+            name=f"{self.get_fully_qualified_name()}: planning", hardware_id="hapfi",
             message=f"{values['steps_planned']} steps planned",
             values=[KeyValue(key=key, value=str(value)) for key, value in values.items()])
         array = DiagnosticArray(status=[status])

@@ -1,0 +1,16 @@
+"""The topic names of DESIGN §3, shared by the nodes, the plan recorder, the launch file and the tests.
+
+All are relative, so ``--ros-args -r <name>:=...`` remaps them and ``-r __ns:=/robot1`` puts a whole
+robot's set in its namespace; only ``/diagnostics`` is absolute, as ROS diagnostics aggregators expect.
+"""
+
+CAMERA = "camera/image_raw"
+DETECTIONS = "detections"
+INSTRUCTION = "instruction"
+EXECUTED = "hapfi/executed"
+SUBGOAL = "hapfi/subgoal"
+#: Episode metadata (player and bags only).
+EPISODE = "alfred/episode"
+#: The expert's sub-goal of each step, in episode bags and recorded plan bags.
+EXPERT_SUBGOAL = "alfred/expert_subgoal"
+DIAGNOSTICS = "/diagnostics"
