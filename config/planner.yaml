@@ -1,6 +1,7 @@
 # Defaults of the hapfi_planner node (ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml).
 hapfi_planner:
   ros__parameters:
+    autostart: true              # configure and activate at start-up; false: wait for `ros2 lifecycle set`
     checkpoint: ""               # checkpoint folder; "" = the shipped models/hapfi-full
     device: "cpu"                # torch device: cpu, cuda, cuda:0, ...
     history_length: 0            # l, the number of past steps averaged; 0 = the checkpoint's own

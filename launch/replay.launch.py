@@ -1,9 +1,10 @@
 """Replay ALFRED episode bags through the planner: ``ros2 launch hapfi_ros replay.launch.py episode:=<bag>``.
 
 Starts ``hapfi_planner`` with config/planner.yaml and ``alfred_player`` on ``episode`` (a bag, a folder
-of bags or a bag name under the installed bags/), recording to ``record`` when given. Kept minimal
-on purpose: ``launch`` is not installable on the pip-only machines this package is tested on, so this
-file is not exercised by the test suite; ``hapfi demo`` does the same thing without launch.
+of bags or a bag name under the installed bags/), recording to ``record`` when given, and shuts down
+when the player is done. ``managed:=true`` starts the planner unconfigured (``autostart: false``) and
+has launch drive its lifecycle, configure and then activate, as a lifecycle manager would; by default
+the planner configures and activates itself.
 """
 
 from pathlib import Path
@@ -12,9 +13,12 @@ from ament_index_python.packages import get_package_share_directory
 from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
 from launch.conditions import IfCondition, UnlessCondition
 from launch.event_handlers import OnProcessExit
-from launch.events import Shutdown
+from launch.events import Shutdown, matches_action
 from launch.substitutions import LaunchConfiguration, PythonExpression
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
+from launch_ros.event_handlers import OnStateTransition
+from launch_ros.events.lifecycle import ChangeState
+from lifecycle_msgs.msg import Transition
 
 from launch import LaunchDescription
 
@@ -22,9 +26,21 @@ from launch import LaunchDescription
 def generate_launch_description() -> LaunchDescription:
     share = Path(get_package_share_directory("hapfi_ros"))
     episode, record = LaunchConfiguration("episode"), LaunchConfiguration("record")
+    managed = LaunchConfiguration("managed")
     parameters = [str(share / "config" / "planner.yaml"), {"checkpoint": LaunchConfiguration("checkpoint")}]
     planner = Node(package="hapfi_ros", executable="planner", name="hapfi_planner", output="screen",
-                   parameters=parameters)
+                   parameters=parameters, condition=UnlessCondition(managed))
+    managed_planner = LifecycleNode(package="hapfi_ros", executable="planner", name="hapfi_planner", namespace="",
+                                    output="screen", parameters=[*parameters, {"autostart": False}],
+                                    condition=IfCondition(managed))
+
+    def transition(transition_id: int) -> EmitEvent:
+        return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(managed_planner),
+                                           transition_id=transition_id), condition=IfCondition(managed))
+
+    activate_when_configured = RegisterEventHandler(OnStateTransition(
+        target_lifecycle_node=managed_planner, goal_state="inactive",
+        entities=[transition(Transition.TRANSITION_ACTIVATE)]), condition=IfCondition(managed))
     has_record = PythonExpression(["'", record, "' != ''"])
     players = [
         Node(package="hapfi_ros", executable="alfred_player", output="screen", condition=IfCondition(has_record),
@@ -38,5 +54,8 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("episode", default_value=str(share / "bags"), description="episode bag(s) to replay"),
         DeclareLaunchArgument("record", default_value="", description="plan bag folder to write (empty: none)"),
         DeclareLaunchArgument("checkpoint", default_value="", description="model folder (empty: shipped model)"),
-        planner, *players, *stop_when_done,
+        DeclareLaunchArgument("managed", default_value="false",
+                              description="true: launch drives the planner's lifecycle (configure, activate)"),
+        planner, managed_planner, activate_when_configured, transition(Transition.TRANSITION_CONFIGURE),
+        *players, *stop_when_done,
     ])

@@ -345,16 +345,18 @@ def test_damaged_bags_fail_with_a_clear_message_and_exit_code_2(tmp_path, episod
         assert "Traceback" not in stderr + stdout, command
 
 
-def test_bad_checkpoints_stop_the_planner_before_it_spins(tmp_path, checkpoint, monkeypatch):
-    """Missing file, config not matching the weights, wrong tensor shapes: the node's constructor refuses
-    (main() turns that into one line and exit code 2, see test_nodes.py), so it never spins."""
+def test_bad_checkpoints_fail_configure_and_the_planner_stays_unconfigured(tmp_path, checkpoint, monkeypatch):
+    """Missing file, config not matching the weights, wrong tensor shapes: loading refuses with the folder
+    and the reason, so the configure transition fails and nothing subscribes (main() with autostart then
+    exits with code 2, see test_nodes.py)."""
     import shutil
 
     import rclpy
+    from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.signals import SignalHandlerOptions
     from safetensors.torch import load_file, save_file
 
-    from hapfi_ros.nodes.planner import PlannerNode, StartupError
+    from hapfi_ros.nodes.planner import PlannerNode, StartupError, load_planner
 
     def broken(name: str):
         folder = tmp_path / name
@@ -371,16 +373,20 @@ def test_bad_checkpoints_stop_the_planner_before_it_spins(tmp_path, checkpoint, 
     name = next(key for key, tensor in tensors.items() if key.startswith("heads.") and tensor.ndim == 2)
     tensors[name] = tensors[name][:, :-1].contiguous()
     save_file(tensors, reshaped / "model.safetensors")
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
     for folder, message in ((missing, "missing vocab.json"), (mismatched, "unexpected tensor"),
                             (reshaped, "wrong shape")):
-        rclpy.init(args=["planner", "--ros-args", "-p", f"checkpoint:={folder}"], domain_id=next(DOMAINS),
-                   signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            with pytest.raises(StartupError) as error:
-                PlannerNode()
-        finally:
-            rclpy.shutdown()
+        with pytest.raises(StartupError) as error:
+            load_planner(str(folder), "cpu", 0, 0.0)
         text = str(error.value)
         assert message in text and str(folder) in text and "checkpoint:=<folder>" in text, text
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
+    rclpy.init(args=["planner", "--ros-args", "-p", f"checkpoint:={reshaped}"], domain_id=next(DOMAINS),
+               signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = PlannerNode()
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert node.session is None and node.get_subscriptions_info_by_topic(f"/{INSTRUCTION}") == []
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()

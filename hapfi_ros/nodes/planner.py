@@ -1,18 +1,27 @@
 # Copyright 2025 hapfi_ros developers. MIT License.
-"""The ``hapfi_planner`` node: camera + detections + instruction + executed reports -> next sub-goal.
+"""The ``hapfi_planner`` lifecycle node: camera + detections + instruction + executed reports -> next sub-goal.
 
-A thin rclpy shell around plain objects: :class:`~hapfi_ros.step_assembler.StepAssembler` decides
-which frame answers which step (DESIGN §2), :class:`~hapfi_ros.history.StreamingPlanner` runs HAPFI.
-Everything runs on the single-threaded executor: a callback parses and pairs its message and, when
-that answers a step, plans it at once. No second Python thread competes for the GIL (a worker thread
-did, and under a flood of frames the two starved each other). While a step is planned, DDS keeps the
-newest camera frames (depth 2) and every executed report (keep all); nothing queues in Python.
+Wiring only: :class:`~hapfi_ros.planning_session.PlanningSession` holds the protocol (which frame answers
+which step, HAPFI, the reply, the counters). The lifecycle (``ros2 lifecycle set /hapfi_planner ...``):
+
+- unconfigured: parameters only, up in about a second (torch is imported by ``configure``);
+- ``configure``: imports the model code, loads and checks the checkpoint, builds the session; a bad
+  checkpoint fails the transition, with the reason in the log;
+- ``activate`` opens the subscriptions, publishers and timers; ``deactivate`` closes them (planning
+  stops, the model stays loaded); ``cleanup`` frees the model.
+
+With ``autostart`` (the default) the node configures and activates itself. Everything runs on the
+single-threaded executor: a callback parses its message and hands it to the session, which plans a step
+it completes at once. No second Python thread competes for the GIL (a worker thread did, and under a
+flood of frames the two starved each other). While a step is planned, DDS keeps the newest camera
+frames (depth 2) and every executed report (keep all); nothing queues in Python.
 
     ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml -p checkpoint:=models/hapfi-full
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import sys
 import time
@@ -27,7 +36,7 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -51,6 +60,7 @@ RELIABILITIES = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": Relia
 DURABILITIES = {"transient_local": DurabilityPolicy.TRANSIENT_LOCAL, "volatile": DurabilityPolicy.VOLATILE}
 #: (name, default, description); defaults match config/planner.yaml.
 PARAMETERS: tuple[tuple[str, Any, str], ...] = (
+    ("autostart", True, "configure and activate at start-up; false: wait for ros2 lifecycle set"),
     ("checkpoint", "", "HAPFI checkpoint folder; empty = the shipped models/hapfi-full"),
     ("device", "cpu", "torch device: cpu, cuda, cuda:0, ..."),
     ("history_length", 0, "l, the number of past steps averaged; 0 = the checkpoint's own"),
@@ -67,7 +77,7 @@ DIAGNOSTICS_PERIOD_S = 1.0
 
 
 class StartupError(Exception):
-    """The node cannot start (bad parameter, missing checkpoint); the message says what to do."""
+    """The planner cannot be configured (bad parameter, missing checkpoint); the message says what to do."""
 
 
 def _choice(name: str, value: str, choices) -> str:
@@ -76,63 +86,114 @@ def _choice(name: str, value: str, choices) -> str:
     return value
 
 
-class PlannerNode(Node):
-    """Subscribes to the robot's inputs, publishes ``hapfi/subgoal`` and ``/diagnostics``."""
+def load_planner(checkpoint: str, device: str, history_length: int, score_threshold: float):
+    """(streaming planner, model config, folder) of a checkpoint folder ('' = the shipped default)."""
+    from hapfi_ros.history import StreamingPlanner
+    from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
+    from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
+
+    try:
+        folder = Path(checkpoint) if checkpoint else find_shipped_model(DEFAULT_MODEL)
+        model, tokenizer, _ = load_checkpoint(folder, device)
+        planner = StreamingPlanner(model, tokenizer, history_length=history_length or None, device=device,
+                                   score_threshold=score_threshold)
+    except (CheckpointError, InvalidInput, FileNotFoundError, NotADirectoryError, RuntimeError) as error:
+        raise StartupError(f"cannot load the checkpoint: {error}; pass one with "
+                           "--ros-args -p checkpoint:=<folder>") from None
+    return planner, model.config, folder
+
+
+class PlannerNode(LifecycleNode):
+    """Subscribes to the robot's inputs while active, publishes ``hapfi/subgoal`` and ``/diagnostics``."""
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
+        self.session: PlanningSession | None = None
+        #: What activate opened, with the method that closes each: deactivate closes them.
+        self._opened: list[tuple[Callable[[Any], Any], Any]] = []
         try:
             for name, default, description in PARAMETERS:
                 self.declare_parameter(name, default, ParameterDescriptor(description=description))
         except ParameterException as error:
             raise StartupError(f"{error}; see config/planner.yaml for each parameter's type") from None
-        value = {name: self.get_parameter(name).value for name, _, _ in PARAMETERS}
-        trigger = _choice("trigger", value["trigger"], TRIGGERS)
-        image_reliability = RELIABILITIES[_choice("image_reliability", value["image_reliability"], RELIABILITIES)]
-        instruction_durability = DURABILITIES[
-            _choice("instruction_durability", value["instruction_durability"], DURABILITIES)]
-        if value["sync_slop_s"] < 0 or value["frame_timeout_s"] <= 0 or value["history_length"] < 0:
-            raise StartupError("sync_slop_s must be >= 0, frame_timeout_s > 0 and history_length >= 0")
-        planner, config = self._load_planner(value)
-        self.session = PlanningSession(
-            planner, uses_vision=config.uses_vision, uses_boxes=config.uses_boxes, trigger=trigger,
-            sync_slop_s=value["sync_slop_s"], frame_timeout_s=value["frame_timeout_s"],
-            logger=self.get_logger(), resolve=self.resolve_topic_name)
 
+    def _value(self, name: str) -> Any:
+        return self.get_parameter(name).value
+
+    def start(self) -> bool:
+        """``autostart``: configure, then activate; False when a transition failed (the log says why)."""
+        return (self.trigger_configure() == TransitionCallbackReturn.SUCCESS
+                and self.trigger_activate() == TransitionCallbackReturn.SUCCESS)
+
+    # -- lifecycle -----------------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            trigger = _choice("trigger", self._value("trigger"), TRIGGERS)
+            planner, config, folder = load_planner(self._value("checkpoint"), self._value("device"),
+                                                   self._value("history_length"), self._value("score_threshold"))
+            self.session = PlanningSession(
+                planner, uses_vision=config.uses_vision, uses_boxes=config.uses_boxes, trigger=trigger,
+                sync_slop_s=self._value("sync_slop_s"), frame_timeout_s=self._value("frame_timeout_s"),
+                logger=self.get_logger(), resolve=self.resolve_topic_name)
+        except Exception as error:  # noqa: BLE001 - rclpy would swallow it: the log must say why
+            self.get_logger().error(f"configure failed: {error}")
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(f"configured: {folder} ({config.row} row, l={planner.history_length}) on "
+                               f"{self._value('device')}, trigger {trigger}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            image_reliability = RELIABILITIES[_choice("image_reliability", self._value("image_reliability"),
+                                                      RELIABILITIES)]
+            instruction_durability = DURABILITIES[
+                _choice("instruction_durability", self._value("instruction_durability"), DURABILITIES)]
+        except StartupError as error:
+            self.get_logger().error(f"activate failed: {error}")
+            return TransitionCallbackReturn.FAILURE
         self.subgoal_pub = self.create_publisher(String, SUBGOAL, EVERY_MESSAGE,
                                                  event_callbacks=self._publisher_events(SUBGOAL))
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, RELIABLE)
+        self._opened += [(self.destroy_publisher, self.subgoal_pub), (self.destroy_publisher, self.diagnostics_pub)]
         self._subscribe(Image, CAMERA, camera_subscription(image_reliability), self.on_image, "image_reliability")
         self._subscribe(String, DETECTIONS, RELIABLE, self.on_detections)
         self._subscribe(String, INSTRUCTION, instruction_subscription(instruction_durability), self.on_instruction,
                         "instruction_durability")
         self._subscribe(String, EXECUTED, EVERY_MESSAGE, self.on_executed)
         self._subscribe(String, EPISODE, LATCHED, self.on_episode)
-        self.create_timer(POLL_PERIOD_S, lambda: self._publish(self.session.poll(time.monotonic_ns())))
-        self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
-        self.get_logger().info(
-            f"planning with {self.checkpoint} ({config.row} row, l={self.planner_history_length}) on "
-            f"{value['device']}, trigger {trigger}; waiting for an instruction on "
-            f"{self.resolve_topic_name(INSTRUCTION)}")
+        for period_s, callback in ((POLL_PERIOD_S, self.on_poll), (DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)):
+            self._opened.append((self.destroy_timer, self.create_timer(period_s, callback)))
+        self.get_logger().info(f"active: waiting for an instruction on {self.resolve_topic_name(INSTRUCTION)}")
+        return super().on_activate(state)
 
-    def _load_planner(self, value: dict[str, Any]):
-        from hapfi_ros.history import StreamingPlanner
-        from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
-        from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._close()
+        return super().on_deactivate(state)
 
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.session = None
+        gc.collect()  # the model's tensors go now, not at some later collection
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._close()
+        return self.on_cleanup(state)
+
+    def _LifecycleNodeMixin__change_state(self, transition_id: int) -> TransitionCallbackReturn:
+        """A transition the current state does not have fails (rclcpp's answer); rclpy (Jazzy) raises
+        RCLError out of the change_state service instead, which ends the node."""
         try:
-            folder = Path(value["checkpoint"]) if value["checkpoint"] else find_shipped_model(DEFAULT_MODEL)
-            model, tokenizer, _ = load_checkpoint(folder, value["device"])
-            planner = StreamingPlanner(model, tokenizer, history_length=value["history_length"] or None,
-                                       device=value["device"], score_threshold=value["score_threshold"])
-        except (CheckpointError, InvalidInput, FileNotFoundError, NotADirectoryError, RuntimeError) as error:
-            raise StartupError(f"cannot load the checkpoint: {error}; pass one with "
-                               f"--ros-args -p checkpoint:=<folder>") from None
-        self.checkpoint = folder
-        self.planner_history_length = value["history_length"] or model.config.history_length
-        return planner, model.config
+            return super()._LifecycleNodeMixin__change_state(transition_id)
+        except RCLError as error:
+            self.get_logger().warning(f"lifecycle transition {transition_id} refused: {error}")
+            return TransitionCallbackReturn.FAILURE
 
-    # -- QoS events ---------------------------------------------------------------------------------
+    def _close(self) -> None:
+        for close, entity in self._opened:
+            close(entity)
+        self._opened.clear()
+
+    # -- subscriptions: parse, hand to the session, publish what it answers ----------------------------
     def _subscribe(self, msg_type, topic: str, qos, callback, parameter: str | None = None) -> None:
         """A subscription that logs an incompatible QoS (naming the parameter that fixes it)."""
         hint = f" (set the {parameter} parameter to match the publisher)" if parameter else ""
@@ -143,8 +204,9 @@ class PlannerNode(Node):
                 f"subscription cannot use (policy id {info.last_policy_kind}, {info.total_count} so far); "
                 f"no messages will arrive{hint}")
 
-        self.create_subscription(msg_type, topic, callback, qos,
-                                 event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible))
+        subscription = self.create_subscription(
+            msg_type, topic, callback, qos, event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible))
+        self._opened.append((self.destroy_subscription, subscription))
 
     def _publisher_events(self, topic: str) -> PublisherEventCallbacks:
         def incompatible(info) -> None:
@@ -154,7 +216,6 @@ class PlannerNode(Node):
 
         return PublisherEventCallbacks(incompatible_qos=incompatible)
 
-    # -- subscriptions: parse, hand to the session, publish what it answers ----------------------------
     def _parsed(self, topic: str, parse: Callable[[Any], Any], data: Any) -> Any | None:
         """``parse(data)``, or None when the message is bad (the session counts it and warns)."""
         try:
@@ -188,6 +249,9 @@ class PlannerNode(Node):
         if (episode := self._parsed(EPISODE, parse_episode, msg.data)) is not None:
             self.session.on_episode(episode)
 
+    def on_poll(self) -> None:
+        self._publish(self.session.poll(time.monotonic_ns()))
+
     def _publish(self, replies: list[dict[str, Any]]) -> None:
         for reply in replies:
             self.subgoal_pub.publish(String(data=json.dumps(reply)))
@@ -209,6 +273,8 @@ def main(args: list[str] | None = None) -> int:
     node = None
     try:
         node = PlannerNode()
+        if node.get_parameter("autostart").value and not node.start():
+            return 2
         rclpy.spin(node)
     except StartupError as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
