@@ -16,8 +16,12 @@ PROTOCOL := .cache/protocol-r$(RENDER_VERSION)
 PROTOCOL_SEEDS := 11 12 13
 RESULTS := .cache/results
 HAPFI := $(VENV)/bin/hapfi
+## The real ROS 2 tools for the pip-only machines (ros2 CLI, launch, vision_msgs): `make ros-tools`, then
+## `source .ros-ws/setup.bash`. The tests that use them skip with a reason where the folder is missing.
+ROS_TOOLS ?= ../shared/ros
+export HAPFI_ROS_TOOLS := $(abspath $(ROS_TOOLS))
 
-.PHONY: setup demo test lint colcon-check bench evaluate
+.PHONY: setup demo test lint colcon-check ros-tools bench evaluate
 .DEFAULT_GOAL := demo
 
 $(STAMP): requirements.txt setup.py
@@ -38,7 +42,13 @@ lint: setup
 colcon-check: setup
 	bash test/colcon_check.sh
 
-test: setup
+## .venv + .ros-ws/: the ros2 command, launch, vision_msgs and this checkout's package (fast when nothing changed).
+ros-tools: setup
+	bash test/ros_tools.sh
+
+## ros-tools only where $(ROS_TOOLS) exists: without it the tests of the ros2 CLI and launch skip.
+test: setup $(if $(wildcard $(ROS_TOOLS)/wheels),ros-tools)
+	@[ -d $(ROS_TOOLS)/wheels ] || echo "make test: $(ROS_TOOLS) not found: the ros2 CLI and launch tests skip"
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 	bash test/colcon_check.sh

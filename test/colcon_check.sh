@@ -2,17 +2,13 @@
 # Builds this package alone with colcon in a temporary workspace and checks the ament layout
 # that `ros2 run hapfi_ros <entry point>` relies on, then runs the installed `hapfi --help`.
 set -euo pipefail
-here="$(cd "$(dirname "$0")/.." && pwd)"
-venv="$here/.venv"
+# shellcheck source=test/ros_lib.sh
+source "$(dirname "$0")/ros_lib.sh"
 ws="$(mktemp -d)"
 trap 'rm -rf "$ws"' EXIT
-mkdir -p "$ws/src/hapfi_ros"
-# Only this package: colcon would otherwise also find the ROS packages inside .venv/share.
-tar -C "$here" --exclude=./.venv --exclude=./.git --exclude=./.cache --exclude=./runs --exclude=./.hypothesis --exclude=./build --exclude=./install --exclude=./log \
-    --exclude='*.egg-info' --exclude=__pycache__ -cf - . | tar -C "$ws/src/hapfi_ros" -xf -
+stage_package "$ws/src/hapfi_ros"
+colcon_build "$ws" "$ws/colcon.out" --base-paths src
 cd "$ws"
-PATH="$venv/bin:$PATH" colcon --log-base "$ws/log" build --base-paths src --event-handlers console_cohesion- \
-    > "$ws/colcon.out" 2>&1 || { cat "$ws/colcon.out"; echo "colcon build failed"; exit 1; }
 status=0
 for path in lib/hapfi_ros/hapfi lib/hapfi_ros/planner lib/hapfi_ros/alfred_player \
             share/ament_index/resource_index/packages/hapfi_ros share/hapfi_ros/package.xml \

@@ -23,3 +23,12 @@ def train_tar() -> Path:
     if not TRAIN_TAR.exists():
         pytest.skip(f"real ALFRED data not found at {SHARED_ALFRED} (CI has it beside the checkout)")
     return TRAIN_TAR
+
+
+@pytest.fixture(scope="session")
+def ros_tools() -> Path:
+    """``.ros-ws/setup.bash`` with the real ROS 2 tools, up to date (``make ros-tools``); skips without
+    ``../shared/ros``. Run commands with it through ``test/ros_shell.py``."""
+    from .ros_shell import ensure_ros_tools
+
+    return ensure_ros_tools()

@@ -1,0 +1,198 @@
+"""The package through the real ROS 2 command line and launch system, run as a user runs them.
+
+Every command runs in a new bash that sources ``.ros-ws/setup.bash`` (``make ros-tools`` builds it from
+``../shared/ros``; the venv is not activated there): ``ros2 pkg``, ``ros2 run hapfi_ros planner`` with the
+shipped parameter file, ``ros2 param get/set``, ``ros2 topic echo``, ``ros2 launch hapfi_ros
+replay.launch.py`` replaying and recording a bundled bag that ``hapfi score`` then scores, and the
+``ros2 lifecycle`` helpers of ``test/ros_shell.py``. Skipped with a reason without ``../shared/ros``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+import yaml
+
+from .ros_helpers import DOMAINS, Robot, wait_for_text
+from .ros_shell import (
+    NODE_TIMEOUT_S,
+    REPO,
+    ROS_WS,
+    lifecycle_get,
+    lifecycle_set,
+    run_sourced,
+    shell_env,
+    start_sourced,
+    stop_group,
+)
+
+#: The shortest bundled episode (5 steps), given by name: the player finds it in the installed bags/.
+EPISODE = "trial_T20190906_190942_706186_0"
+PARAMS_FILE = "config/planner.yaml"
+
+
+def test_setup_bash_gives_ros2_and_this_checkouts_package(ros_tools, tmp_path):
+    env = shell_env(tmp_path, next(DOMAINS))
+    executables = run_sourced(["ros2", "pkg", "executables", "hapfi_ros"], env)
+    assert executables.returncode == 0, executables.stdout
+    assert {"hapfi_ros planner", "hapfi_ros alfred_player", "hapfi_ros hapfi"} <= set(
+        executables.stdout.splitlines()), executables.stdout
+    prefix = run_sourced(["ros2", "pkg", "prefix", "hapfi_ros"], env)
+    assert prefix.stdout.strip() == str(ROS_WS / "install" / "hapfi_ros"), prefix.stdout
+    # Outside the checkout, so that the source tree is not what Python finds first.
+    where = run_sourced(["bash", "-c", "command -v ros2 && python -c 'import hapfi_ros; print(hapfi_ros.__file__)'"],
+                        env, cwd=tmp_path)
+    assert where.returncode == 0, where.stdout
+    ros2, module = where.stdout.split()
+    assert ros2 == str(REPO / ".venv" / "bin" / "ros2")
+    assert module.startswith(str(ROS_WS / "install" / "hapfi_ros")), where.stdout
+
+
+def test_setup_bash_gives_vision_msgs(ros_tools, tmp_path):
+    env = shell_env(tmp_path, next(DOMAINS))
+    show = run_sourced(["ros2", "interface", "show", "vision_msgs/msg/Detection2DArray"], env)
+    assert show.returncode == 0 and "Detection2D[] detections" in show.stdout, show.stdout
+    code = ("from vision_msgs.msg import Detection2D, Detection2DArray; "
+            "array = Detection2DArray(detections=[Detection2D()]); "
+            "array.detections[0].bbox.center.position.x = 12.5; print(array.detections[0].bbox.center.position.x)")
+    imported = run_sourced(["python", "-c", code], env, cwd=tmp_path)
+    assert imported.returncode == 0 and imported.stdout.split()[-1] == "12.5", imported.stdout
+
+
+@pytest.fixture(scope="module")
+def planner(ros_tools, tmp_path_factory):
+    """``ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml`` (the shipped model), in
+    the checkout, on its own domain."""
+    tmp_path = tmp_path_factory.mktemp("ros2_run")
+    domain = next(DOMAINS)
+    env = shell_env(tmp_path, domain)
+    log = tmp_path / "planner.log"
+    process = start_sourced(["ros2", "run", "hapfi_ros", "planner", "--ros-args", "--params-file", PARAMS_FILE],
+                            env, log)
+    try:
+        wait_for_text(log, "waiting for an instruction", 120, process)
+        yield {"env": env, "domain": domain, "log": log}
+    finally:
+        returncode = stop_group(process)
+    assert returncode == 0, log.read_text()
+    assert "Traceback" not in log.read_text(), log.read_text()
+
+
+def ros2_param(planner, *args: str) -> str:
+    result = run_sourced(["ros2", "param", args[0], "--no-daemon", "--timeout", str(NODE_TIMEOUT_S),
+                          "/hapfi_planner", *args[1:]], planner["env"])
+    assert result.returncode == 0, result.stdout
+    return result.stdout.strip()
+
+
+def test_ros2_run_planner_with_the_params_file(planner):
+    # The shipped model is found through the ament index of the workspace.
+    assert str(ROS_WS / "install" / "hapfi_ros" / "share" / "hapfi_ros" / "models" / "hapfi-full") in \
+        planner["log"].read_text()
+    assert ros2_param(planner, "get", "history_length") == "Integer value is: 0"  # as config/planner.yaml says
+    assert ros2_param(planner, "get", "trigger") == "String value is: executed"
+
+
+def test_ros2_param_set_a_runtime_parameter(planner):
+    assert ros2_param(planner, "set", "score_threshold", "0.25") == "Set parameter successful"
+    try:
+        assert ros2_param(planner, "get", "score_threshold") == "Double value is: 0.25"
+    finally:
+        assert ros2_param(planner, "set", "score_threshold", "0.0") == "Set parameter successful"
+
+
+def test_ros2_topic_echo_shows_the_planned_subgoal(planner, tmp_path):
+    log = tmp_path / "echo.log"
+    echo = start_sourced(["ros2", "topic", "echo", "--no-daemon", "--spin-time", "5", "--full-length",
+                          "hapfi/subgoal", "--once"], planner["env"], log)
+    robot = Robot(planner["domain"])
+    try:
+        robot.wait_for_planner(60)
+        # The robot's own subscription and the echo's.
+        robot.wait_until(lambda: robot.node.count_subscribers("/hapfi/subgoal") >= 2 or echo.poll() is not None,
+                         60, "ros2 topic echo subscribed")
+        assert echo.poll() is None, log.read_text()
+        robot.text(robot.instruction_pub, "Put a washed apple in the fridge.")
+        rgb = np.zeros((300, 300, 3), dtype=np.uint8)
+        robot.wait_until(lambda: robot.replies, 60, "sub-goal 0", resend=lambda: robot.frame(1_000_000_000, rgb))
+        echo.wait(timeout=30)
+    finally:
+        robot.close()
+        stop_group(echo)
+    assert echo.returncode == 0, log.read_text()
+    message = yaml.safe_load(log.read_text().split("\n---")[0])
+    echoed = json.loads(message["data"])
+    assert echoed == robot.replies[0]
+    assert echoed["step"] == 0 and {"action", "object", "receptacle", "scores"} <= set(echoed)
+
+
+def table_row(text: str, name: str = "hapfi_planner") -> list[float]:
+    """The numbers of the score table's row ``name`` (Actions, Objects, Receptacles, Total, Plan exact)."""
+    row = re.search(rf"^.*{name}\s*\|(.*)$", text, re.MULTILINE)
+    assert row, text
+    return [float(cell) for cell in row.group(1).split("|")]
+
+
+def test_ros2_launch_replays_and_records_an_episode_that_hapfi_score_scores(ros_tools, tmp_path):
+    env = shell_env(tmp_path, next(DOMAINS))
+    plans, log = tmp_path / "plans", tmp_path / "launch.log"
+    launch = start_sourced(["ros2", "launch", "hapfi_ros", "replay.launch.py", f"episode:={EPISODE}",
+                            f"record:={plans}"], env, log)
+    try:
+        returncode = launch.wait(timeout=180)
+    finally:
+        stop_group(launch)
+    output = log.read_text()
+    assert returncode == 0, output
+    assert "Traceback" not in output and "process has died" not in output, output
+    metadata = yaml.safe_load((REPO / "bags" / EPISODE / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    steps = next(topic["message_count"] for topic in metadata["topics_with_message_count"]
+                 if topic["topic_metadata"]["name"] == "alfred/expert_subgoal")
+    assert f"recorded {steps} steps to {plans}" in output, output
+
+    score = run_sourced(["hapfi", "score", plans, "--json"], env, cwd=tmp_path)
+    assert score.returncode == 0, score.stdout
+    summary = json.loads(score.stdout.splitlines()[-1])
+    assert (summary["steps"], summary["episodes"], summary["unanswered_steps"], summary["unpaired_plans"]) == \
+        (steps, 1, 0, 0), summary
+    # The recording scores what the player measured live.
+    live = table_row(output)
+    assert live == [round(summary[key], 2) for key in ("actions", "objects", "receptacles", "total", "plan_exact")]
+    assert table_row(score.stdout) == live
+
+
+LIFECYCLE_PROBE = """
+import rclpy
+from rclpy.lifecycle import LifecycleNode
+
+rclpy.init()
+node = LifecycleNode("hapfi_lifecycle_probe")
+node.get_logger().info("probe up")
+try:
+    rclpy.spin(node)
+except KeyboardInterrupt:
+    pass
+"""
+
+
+def test_lifecycle_helpers_drive_a_lifecycle_node(ros_tools, tmp_path):
+    """The helpers the planner's own lifecycle tests use, on a bare rclpy LifecycleNode."""
+    env = shell_env(tmp_path, next(DOMAINS))
+    script, log = tmp_path / "probe.py", tmp_path / "probe.log"
+    script.write_text(LIFECYCLE_PROBE)
+    probe = start_sourced(["python", script], env, log, cwd=tmp_path)
+    node = "/hapfi_lifecycle_probe"
+    try:
+        wait_for_text(log, "probe up", 60, probe)
+        assert lifecycle_get(env, node) == "unconfigured"
+        for transition, state in (("configure", "inactive"), ("activate", "active")):
+            result = lifecycle_set(env, transition, node)
+            assert result.returncode == 0 and "Transitioning successful" in result.stdout, result.stdout
+            assert lifecycle_get(env, node) == state
+        refused = lifecycle_set(env, "configure", node)  # not a transition out of active
+        assert refused.returncode != 0 and "Unknown transition requested" in refused.stdout, refused.stdout
+    finally:
+        stop_group(probe)
