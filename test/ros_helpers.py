@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from hapfi_ros.nodes.messages import image_message, set_stamp
 from hapfi_ros.topics import CAMERA, DETECTIONS, DIAGNOSTICS, EPISODE, EXECUTED, INSTRUCTION, SUBGOAL
 
 BIN = Path(sys.executable).parent
@@ -92,21 +93,6 @@ def rss_mib(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     raise ValueError(f"no VmRSS for process {pid}")
-
-
-def image_message(rgb: np.ndarray, stamp_ns: int, encoding: str = "rgb8"):
-    """A sensor_msgs/Image of an (H, W, C) uint8 array."""
-    from sensor_msgs.msg import Image
-
-    height, width = rgb.shape[:2]
-    message = Image(height=height, width=width, encoding=encoding, step=rgb[0].size,
-                    data=np.ascontiguousarray(rgb, dtype=np.uint8).tobytes())
-    set_stamp(message, stamp_ns)
-    return message
-
-
-def set_stamp(message: Any, stamp_ns: int) -> None:
-    message.header.stamp.sec, message.header.stamp.nanosec = divmod(int(stamp_ns), NS_PER_S)
 
 
 def stamp_json(stamp_ns: int) -> dict[str, int]:

@@ -25,6 +25,7 @@ pytestmark = pytest.mark.skipif(not PLANNER.exists(), reason="entry points missi
                                                                "--no-deps --no-build-isolation -e .")
 NODE = "/hapfi_planner"
 RGB = np.random.default_rng(3).integers(0, 256, (40, 40, 3), dtype=np.uint8)
+PICKUP = {"action": "PickupObject", "object": "Apple", "receptacle": "empty"}
 
 
 @pytest.fixture(scope="module")
@@ -95,13 +96,28 @@ def test_lifecycle_configure_activate_deactivate_cleanup(tmp_path, checkpoint):
         # A bad checkpoint fails configure, with the reason in the log; the node stays unconfigured.
         assert not transition(robot, "configure") and state(robot) == "unconfigured"
         wait_for_text(log, "cannot load the checkpoint", 10, process)
-        assert set_parameter(robot, "checkpoint", str(checkpoint)).successful
+        assert set_parameter(robot, "checkpoint", str(checkpoint)).successful  # unconfigured: allowed
+        assert "one of executed, frame" in set_parameter(robot, "trigger", "sometimes").reason
         assert transition(robot, "configure") and state(robot) == "inactive"
         assert "l=2" in log.read_text() and robot.instruction_pub.get_subscription_count() == 0
+        refused = set_parameter(robot, "checkpoint", "/elsewhere")
+        assert not refused.successful and "read by configure and the planner is configured" in refused.reason
+        assert set_parameter(robot, "image_reliability", "reliable").successful  # read by activate: not active yet
         assert transition(robot, "activate") and state(robot) == "active"
+        assert "read by activate" in set_parameter(robot, "image_reliability", "best_effort").reason
+        assert "read-only" in set_parameter(robot, "autostart", True).reason
+        assert "out of range" in set_parameter(robot, "frame_timeout_s", 0.0).reason
         robot.wait_for_planner()
         robot.text(robot.instruction_pub, "Put a washed apple in the fridge.")
         robot.wait_until(lambda: robot.replies, 20, "step 0", resend=lambda: robot.frame(1 * NS_PER_S, RGB))
+        # frame_timeout_s changes at run time: step 1 has no frame; it waits 100 s, then, set to 0.3 s, no longer.
+        assert set_parameter(robot, "frame_timeout_s", 100.0).successful
+        robot.report(PICKUP, int(1.5 * NS_PER_S))
+        robot.spin(3)
+        assert len(robot.replies) == 1
+        assert set_parameter(robot, "frame_timeout_s", 0.3).successful
+        robot.wait_until(lambda: len(robot.replies) == 2, 10, "step 1, stale")
+        assert (robot.replies[1]["step"], robot.replies[1]["stale_frame"]) == (1, True)
         # Deactivated, the planner neither hears nor answers.
         assert transition(robot, "deactivate") and state(robot) == "inactive"
         robot.wait_until(lambda: robot.instruction_pub.get_subscription_count() == 0, 10, "subscriptions closed")
@@ -123,3 +139,12 @@ def test_lifecycle_configure_activate_deactivate_cleanup(tmp_path, checkpoint):
     text = log.read_text()
     assert returncode == 0 and "Traceback" not in text, text
     assert text.count("waiting for an instruction on /" + INSTRUCTION) == 2
+
+
+def test_a_bad_value_at_start_up_stops_the_planner_with_the_reason(tmp_path):
+    env = ros_env(tmp_path, next(DOMAINS))
+    for override, reason in (("trigger:=sometimes", "trigger must be one of executed, frame"),
+                             ("score_threshold:=2.0", "out of range")):
+        result = subprocess.run([str(PLANNER), "--ros-args", "-p", override], env=env, capture_output=True,
+                                text=True, timeout=60)
+        assert result.returncode == 2 and reason in result.stderr and "Traceback" not in result.stderr, result.stderr

@@ -356,7 +356,8 @@ def test_bad_checkpoints_fail_configure_and_the_planner_stays_unconfigured(tmp_p
     from rclpy.signals import SignalHandlerOptions
     from safetensors.torch import load_file, save_file
 
-    from hapfi_ros.nodes.planner import PlannerNode, StartupError, load_planner
+    from hapfi_ros.nodes.planner import PlannerNode
+    from hapfi_ros.nodes.planner_config import StartupError, load_planner
 
     def broken(name: str):
         folder = tmp_path / name
@@ -381,8 +382,8 @@ def test_bad_checkpoints_fail_configure_and_the_planner_stays_unconfigured(tmp_p
         assert message in text and str(folder) in text and "checkpoint:=<folder>" in text, text
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
-    rclpy.init(args=["planner", "--ros-args", "-p", f"checkpoint:={reshaped}"], domain_id=next(DOMAINS),
-               signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=["planner", "--ros-args", "-p", f"checkpoint:={reshaped}", "-p", "autostart:=false"],
+               domain_id=next(DOMAINS), signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = PlannerNode()
         assert node.trigger_configure() == TransitionCallbackReturn.FAILURE

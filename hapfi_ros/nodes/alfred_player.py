@@ -30,6 +30,7 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
+from hapfi_ros.nodes.messages import image_message
 from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
 from hapfi_ros.recording import PlanPairer
 from hapfi_ros.ros_io import ns_to_stamp
@@ -120,13 +121,8 @@ class AlfredPlayer(Node):
             self.spin_once(executor)
 
     def publish_frame(self, stamp_ns: int, rgb: np.ndarray, detections: dict[str, Any]) -> None:
-        stamp = ns_to_stamp(stamp_ns)
-        image = Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", step=rgb.shape[1] * 3,
-                      data=np.ascontiguousarray(rgb, dtype=np.uint8).tobytes())
-        image.header.stamp.sec, image.header.stamp.nanosec = stamp["sec"], stamp["nanosec"]
-        image.header.frame_id = detections.get("frame_id", "camera")
-        self.image_pub.publish(image)
-        self.detections_pub.publish(String(data=json.dumps({**detections, "stamp": stamp})))
+        self.image_pub.publish(image_message(rgb, stamp_ns, frame_id=detections.get("frame_id", "camera")))
+        self.detections_pub.publish(String(data=json.dumps({**detections, "stamp": ns_to_stamp(stamp_ns)})))
 
     def wait_for_answer(self, executor: SingleThreadedExecutor, episode_id: str, step: int, publish,
                         timeout_s: float, published: bool = False) -> dict[str, Any]:

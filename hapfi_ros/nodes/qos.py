@@ -1,7 +1,11 @@
-"""The QoS profiles of the planner's topics, shared by the nodes, the tests and the benchmarks."""
+"""The QoS profiles of the planner's topics, shared by the nodes, the tests and the benchmarks, and the
+event callbacks that log an incompatible QoS (the most common reason a ROS user sees nothing arrive)."""
 
 from __future__ import annotations
 
+from typing import Any
+
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 
@@ -26,3 +30,25 @@ CAMERA_PUBLISHER = camera_subscription(ReliabilityPolicy.RELIABLE)
 #: a burst faster than inference (the 400-report flood test). The DDS resource limits bound the queue, and
 #: a keep-all writer blocks when they are reached.
 EVERY_MESSAGE = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def subscription_events(logger: Any, topic: str, parameter: str | None = None) -> SubscriptionEventCallbacks:
+    """Log an error when a publisher of ``topic`` (the full name) offers a QoS this subscription cannot use,
+    naming the ``parameter`` that fixes it."""
+    hint = f" (set the {parameter} parameter to match the publisher)" if parameter else ""
+
+    def incompatible(info) -> None:
+        logger.error(f"incompatible QoS on {topic}: a publisher offers a QoS this subscription cannot use "
+                     f"(policy id {info.last_policy_kind}, {info.total_count} so far); no messages will arrive{hint}")
+
+    return SubscriptionEventCallbacks(incompatible_qos=incompatible)
+
+
+def publisher_events(logger: Any, topic: str) -> PublisherEventCallbacks:
+    """Log an error when a subscriber of ``topic`` (the full name) asks for a QoS this publisher does not offer."""
+
+    def incompatible(info) -> None:
+        logger.error(f"incompatible QoS on {topic}: a subscriber requests a QoS this reliable publisher does not "
+                     f"offer (policy id {info.last_policy_kind}); it hears nothing")
+
+    return PublisherEventCallbacks(incompatible_qos=incompatible)

@@ -1,0 +1,147 @@
+"""The ``hapfi_planner`` configuration: its parameters, and what ``configure`` and ``activate`` make of them.
+
+Each parameter has a type and default, allowed values, and a time when the node reads it, which
+decides when it may change (``ros2 param set`` is refused, with the reason, at other times):
+
+- ``startup``: read once at start-up (read-only);
+- ``configure``: read by the ``configure`` transition (the model and the session are built from them):
+  set while unconfigured; once configured, ``deactivate`` / ``cleanup``, set, ``configure`` again;
+- ``activate``: read by ``activate`` (the subscriptions and their QoS): set while not active;
+- ``runtime``: applied to the running session at once.
+
+Ranges are ``IntegerRange`` / ``FloatingPointRange`` in the descriptors (rclpy enforces them); choices
+are in each descriptor's ``additional_constraints`` and checked by :func:`check`. Defaults match
+config/planner.yaml.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from hapfi_ros.nodes.qos import camera_subscription, instruction_subscription
+from hapfi_ros.planning_session import TRIGGERS, PlanningSession
+from hapfi_ros.subgoal import InvalidInput
+
+STARTUP, CONFIGURE, ACTIVATE, RUNTIME = "startup", "configure", "activate", "runtime"
+WHEN = {STARTUP: "read at start-up (read-only)", CONFIGURE: "read by configure: set it while unconfigured",
+        ACTIVATE: "read by activate: set it while not active", RUNTIME: "applied at once, in any state"}
+RELIABILITIES = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
+DURABILITIES = {"transient_local": DurabilityPolicy.TRANSIENT_LOCAL, "volatile": DurabilityPolicy.VOLATILE}
+
+
+@dataclass(frozen=True)
+class PlannerParameter:
+    """One parameter: its default (which gives its type), what it means, when it is read, what it allows."""
+
+    name: str
+    default: Any
+    description: str
+    read: str = CONFIGURE
+    choices: tuple[str, ...] = ()
+    #: Inclusive (lowest, highest) for numbers.
+    bounds: tuple[float, float] | None = None
+
+    def descriptor(self) -> ParameterDescriptor:
+        """What ``ros2 param describe`` shows: the description, when it is read, the choices or the range."""
+        constraints = WHEN[self.read] + (f"; one of: {', '.join(self.choices)}" if self.choices else "")
+        descriptor = ParameterDescriptor(description=self.description, additional_constraints=constraints,
+                                         read_only=self.read == STARTUP)
+        if self.bounds is not None and isinstance(self.default, int):
+            descriptor.integer_range = [IntegerRange(from_value=self.bounds[0], to_value=self.bounds[1], step=1)]
+        elif self.bounds is not None:
+            descriptor.floating_point_range = [FloatingPointRange(from_value=self.bounds[0], to_value=self.bounds[1])]
+        return descriptor
+
+
+PARAMETERS: tuple[PlannerParameter, ...] = (
+    PlannerParameter("autostart", True, "configure and activate at start-up; false: wait for ros2 lifecycle set",
+                     STARTUP),
+    PlannerParameter("checkpoint", "", "HAPFI checkpoint folder; empty = the shipped models/hapfi-full"),
+    PlannerParameter("device", "cpu", "torch device: cpu, cuda, cuda:0, ..."),
+    PlannerParameter("history_length", 0, "l, the number of past steps averaged; 0 = the checkpoint's own",
+                     bounds=(0, 10_000)),
+    PlannerParameter("trigger", "executed", "executed: plan after each hapfi/executed report; frame: on every "
+                     "new frame", choices=TRIGGERS),
+    PlannerParameter("sync_slop_s", 0.02, "image and detections pair when their stamps differ by at most this (s)",
+                     RUNTIME, bounds=(0.0, 10.0)),
+    PlannerParameter("frame_timeout_s", 2.0, "wait this long for a suitable frame, then plan from the newest "
+                     "(stale_frame)", RUNTIME, bounds=(0.001, 3600.0)),
+    PlannerParameter("score_threshold", 0.0, "detections scored below this are ignored (0: every box, as in "
+                     "training)", RUNTIME, bounds=(0.0, 1.0)),
+    PlannerParameter("image_reliability", "best_effort", "camera QoS reliability (must suit the camera driver)",
+                     ACTIVATE, choices=tuple(RELIABILITIES)),
+    PlannerParameter("instruction_durability", "transient_local", "instruction QoS durability (volatile hears "
+                     "plain publishers such as ros2 topic pub)", ACTIVATE, choices=tuple(DURABILITIES)),
+)
+BY_NAME = {parameter.name: parameter for parameter in PARAMETERS}
+
+
+def _refusal(spec: PlannerParameter, value: Any, configured: bool, active: bool) -> str | None:
+    if spec.choices and value not in spec.choices:
+        return f"{spec.name} must be one of {', '.join(spec.choices)}, got {value!r}"
+    if spec.read == CONFIGURE and configured:
+        return (f"{spec.name} is read by configure and the planner is configured: deactivate, cleanup, set it, "
+                "configure (ros2 lifecycle set <node> cleanup ...)")
+    if spec.read == ACTIVATE and active:
+        return f"{spec.name} is read by activate and the planner is active: deactivate, set it, activate"
+    return None
+
+
+def check(parameters: list[Parameter], configured: bool, active: bool) -> SetParametersResult:
+    """The node's on-set callback: refuse a value outside the choices, or a parameter that cannot change in
+    this state, saying why. Types and ranges are rclpy's to check; rclpy's own (``use_sim_time``) pass."""
+    for parameter in parameters:
+        spec = BY_NAME.get(parameter.name)
+        reason = None if spec is None else _refusal(spec, parameter.value, configured, active)
+        if reason is not None:
+            return SetParametersResult(successful=False, reason=reason)
+    return SetParametersResult(successful=True)
+
+
+class StartupError(Exception):
+    """The planner cannot start or be configured (bad parameter, bad checkpoint); the message says what to do."""
+
+
+def load_planner(checkpoint: str, device: str, history_length: int, score_threshold: float):
+    """(streaming planner, model config, folder) of a checkpoint folder ('' = the shipped default).
+
+    Imports the model code (torch) on the first call: the unconfigured node has not loaded it.
+    """
+    from hapfi_ros.history import StreamingPlanner
+    from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
+    from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
+
+    try:
+        folder = Path(checkpoint) if checkpoint else find_shipped_model(DEFAULT_MODEL)
+        model, tokenizer, _ = load_checkpoint(folder, device)
+        planner = StreamingPlanner(model, tokenizer, history_length=history_length or None, device=device,
+                                   score_threshold=score_threshold)
+    except (CheckpointError, InvalidInput, FileNotFoundError, NotADirectoryError, RuntimeError) as error:
+        raise StartupError(f"cannot load the checkpoint: {error}; pass one with "
+                           "--ros-args -p checkpoint:=<folder>") from None
+    return planner, model.config, folder
+
+
+def build_session(value: Callable[[str], Any], logger: Any,
+                  resolve: Callable[[str], str]) -> tuple[PlanningSession, str]:
+    """What ``configure`` builds from the parameters (``value(name)``): the session, and a line for the log."""
+    planner, config, folder = load_planner(value("checkpoint"), value("device"), value("history_length"),
+                                           value("score_threshold"))
+    session = PlanningSession(planner, uses_vision=config.uses_vision, uses_boxes=config.uses_boxes,
+                              trigger=value("trigger"), sync_slop_s=value("sync_slop_s"),
+                              frame_timeout_s=value("frame_timeout_s"), logger=logger, resolve=resolve)
+    return session, (f"{folder} ({config.row} row, l={planner.history_length}) on {value('device')}, "
+                     f"trigger {value('trigger')}")
+
+
+def subscription_qos(value: Callable[[str], Any]) -> tuple[QoSProfile, QoSProfile]:
+    """What ``activate`` subscribes with, from the parameters: the camera's and the instruction's QoS."""
+    return (camera_subscription(RELIABILITIES[value("image_reliability")]),
+            instruction_subscription(DURABILITIES[value("instruction_durability")]))
