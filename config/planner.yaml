@@ -1,5 +1,6 @@
-# Defaults of the hapfi_planner node (ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml).
-hapfi_planner:
+# Defaults of the hapfi_planner node (ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml),
+# in any namespace (a plain `hapfi_planner:` key would not reach /robot1/hapfi_planner).
+/**/hapfi_planner:
   ros__parameters:
     autostart: true              # configure and activate at start-up; false: wait for `ros2 lifecycle set`
     checkpoint: ""               # checkpoint folder; "" = the shipped models/hapfi-full

@@ -68,7 +68,7 @@ def planner_params(path: Path, checkpoint: Path, **parameters: Any) -> Path:
     """A planner parameter YAML file with ``checkpoint`` and the given parameters."""
     values = {"checkpoint": str(checkpoint), **parameters}
     lines = [f"    {name}: {json.dumps(value)}" for name, value in values.items()]
-    path.write_text("hapfi_planner:\n  ros__parameters:\n" + "\n".join(lines) + "\n")
+    path.write_text("/**/hapfi_planner:\n  ros__parameters:\n" + "\n".join(lines) + "\n")
     return path
 
 
