@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hapfi_ros.commands.evaluate",
     "hapfi_ros.commands.baseline",
     "hapfi_ros.commands.synth",
+    "hapfi_ros.commands.rollout",
     "hapfi_ros.demo",
 )
 

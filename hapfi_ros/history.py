@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as functional
 from tokenizers import Tokenizer
 from torch import Tensor
 
@@ -151,29 +152,68 @@ class StreamingPlanner:
         Only the current frame is encoded (only what the row uses); afterwards its embedding joins
         the history buffer as part of O_<n+1.
         """
-        if self._instruction is None:
-            raise InvalidInput("no instruction yet: call reset(instruction) before step()")
-        config = self.model.config
-        instruction, instruction_mask = self._instruction
-        current = subgoal_ids = subgoal_mask = history = history_count = None
-        with torch.inference_mode():
-            if config.uses_vision:
-                current = self.model.encode_frames(*self._frame_inputs(rgb, detections, width, height))
-            if config.uses_subgoals:
-                # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
-                # token encode_texts keeps: a step costs the same however long the episode has run.
-                recent = self.buffer.subgoals[-(config.max_subgoal_tokens - 2):]
-                subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
-                    self.tokenizer, [history_string(recent)], config.max_subgoal_tokens, keep="end"))
-                subgoal_ids, subgoal_mask = subgoal_ids.to(self.device), subgoal_mask.to(self.device)
-            if config.uses_visual_history:
-                mean, count = self.buffer.frame_mean()
-                history = (torch.zeros_like(current) if mean is None else mean[None].to(current.dtype))
-                history_count = torch.tensor([count], device=self.device)
-            logits, _ = self.model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
-                                   history_count, instruction_embedding=instruction)
-        prediction = Prediction.from_logits(logits)
+        return step_together([self], [Frame(rgb, detections, width, height)])[0]
+
+
+@dataclass
+class Frame:
+    """The current frame of one episode for ``step_together``: image and detections, as ``StreamingPlanner.step``."""
+
+    rgb: np.ndarray | None = None
+    detections: Sequence[Mapping] | None = None
+    width: int | None = None
+    height: int | None = None
+
+
+def _stack_padded(tensors: Sequence[Tensor]) -> Tensor:
+    """(1, T_i, ...) tensors -> (B, max T_i, ...), zero (False) padded at the end of dim 1."""
+    length = max(tensor.shape[1] for tensor in tensors)
+    return torch.cat([functional.pad(tensor, [0, 0] * (tensor.dim() - 2) + [0, length - tensor.shape[1]])
+                      for tensor in tensors])
+
+
+def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Frame]) -> list[Prediction]:
+    """One step of several episodes in one batched forward: ``planners[i].step(frames[i])`` for every i.
+
+    The planners must share one model; each keeps its own instruction and history. Padding changes no
+    output, so each prediction is what its planner alone would give (up to float rounding).
+    """
+    if not planners or len(planners) != len(frames):
+        raise InvalidInput(f"step_together needs one frame per planner, got {len(planners)} planners and "
+                           f"{len(frames)} frames")
+    first = planners[0]
+    model, config, device = first.model, first.model.config, first.device
+    if any(planner.model is not model for planner in planners):
+        raise InvalidInput("planners stepped together must share one model")
+    if any(planner._instruction is None for planner in planners):
+        raise InvalidInput("no instruction yet: call reset(instruction) before step()")
+    current = subgoal_ids = subgoal_mask = history = history_count = None
+    with torch.inference_mode():
+        if config.uses_vision:
+            inputs = [planner._frame_inputs(frame.rgb, frame.detections, frame.width, frame.height)
+                      for planner, frame in zip(planners, frames, strict=True)]
+            rgb = torch.cat([rgb for rgb, _ in inputs]) if config.uses_rgb else None
+            boxes = torch.cat([boxes for _, boxes in inputs]) if config.uses_boxes else None
+            current = model.encode_frames(rgb, boxes)
+        if config.uses_subgoals:
+            # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
+            # token encode_texts keeps: a step costs the same however long the episode has run.
+            texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):]) for planner in planners]
+            subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
+                first.tokenizer, texts, config.max_subgoal_tokens, keep="end"))
+            subgoal_ids, subgoal_mask = subgoal_ids.to(device), subgoal_mask.to(device)
         if config.uses_visual_history:
-            self.buffer.add_frame(current[0])
-        self._steps += 1
-        return prediction
+            means = [planner.buffer.frame_mean() for planner in planners]
+            history = torch.stack([torch.zeros_like(current[row]) if mean is None else mean.to(current.dtype)
+                                   for row, (mean, _) in enumerate(means)])
+            history_count = torch.tensor([count for _, count in means], device=device)
+        instruction = _stack_padded([planner._instruction[0] for planner in planners])
+        instruction_mask = _stack_padded([planner._instruction[1] for planner in planners])
+        logits, _ = model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
+                          history_count, instruction_embedding=instruction)
+    predictions = [Prediction.from_logits(logits, row) for row in range(len(planners))]
+    for row, planner in enumerate(planners):
+        if config.uses_visual_history:
+            planner.buffer.add_frame(current[row])
+        planner._steps += 1
+    return predictions

@@ -23,7 +23,16 @@ from typing import Any
 
 import numpy as np
 
-from hapfi_ros.alfred.render import RENDER_VERSION, detect, frame_labels, place_view, render_view, stable_hash
+from hapfi_ros.alfred.render import (
+    RENDER_VERSION,
+    Drawn,
+    PlaceView,
+    detect,
+    frame_labels,
+    place_view,
+    render_view,
+    stable_hash,
+)
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
 from hapfi_ros.ros_io import ns_to_stamp
@@ -106,8 +115,8 @@ def load_scene_objects(path: str | Path | None = None) -> dict[str, list[str]]:
     return {str(plan): [str(name) for name in names] for plan, names in data.items()}
 
 
-def _plan_failures(episode: Episode, rng: np.random.Generator, failure_rate: float,
-                   receptacles: list[str]) -> dict[int, str]:
+def plan_failures(episode: Episode, rng: np.random.Generator, failure_rate: float,
+                  receptacles: list[str]) -> dict[int, str]:
     """Which plan steps fail and how (at most two per episode)."""
     if not 0.0 <= failure_rate <= 1.0:
         raise InvalidInput(f"failure rate must be between 0 and 1, got {failure_rate}")
@@ -127,44 +136,73 @@ def _plan_failures(episode: Episode, rng: np.random.Generator, failure_rate: flo
     return dict(candidates[int(i)] for i in sorted(chosen))
 
 
-def _wrong_place(state: WorldState, intended: str, rng: np.random.Generator) -> str:
+def episode_rng(episode: Episode, seed: int) -> np.random.Generator:
+    """The random stream of one episode's world, failures and frames: the same for (episode, seed) everywhere."""
+    return np.random.default_rng([seed, stable_hash(episode.episode_id)])
+
+
+def wrong_place(state: WorldState, intended: str, rng: np.random.Generator) -> str:
+    """Where a wrong navigation ends: a receptacle of the room other than ``intended`` and the current place."""
     others = [name for name in state.receptacles if name not in (intended, state.place)]
     return others[int(rng.integers(len(others)))]
+
+
+@dataclass
+class FrameRenderer:
+    """Draws the world states of one episode: one camera layout per place, detector noise per frame."""
+
+    episode_key: int
+    #: The room's receptacles (``WorldState.receptacles`` of the initial state).
+    receptacles: list[str]
+    #: Classes of the floor plan, the detector's false positives.
+    scene_labels: list[str]
+    size: int
+    views: dict[str, PlaceView] = field(default_factory=dict)
+
+    @classmethod
+    def for_episode(cls, episode: Episode, seed: int, size: int, receptacles: list[str],
+                    scene: list[str]) -> FrameRenderer:
+        """The renderer of ``episode`` at ``seed``: size x size frames of a room with these receptacles."""
+        if size < 16:
+            raise InvalidInput(f"image size must be at least 16 pixels, got {size}")
+        return cls(stable_hash(seed, episode.episode_id), receptacles,
+                   sorted(name for name in set(scene) if name in OBJECT_INDEX), size)
+
+    def render(self, state: WorldState, stamp_ns: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, dict, list[Drawn]]:
+        """The frame of ``state``, its detections message (what a bag holds) and the things drawn."""
+        view = self.views.get(state.place)
+        if view is None:
+            view = self.views[state.place] = place_view(self.episode_key, state.place, self.receptacles)
+        image, drawn = render_view(state, view, self.size, rng)
+        detections = detect(drawn, self.size, rng, self.scene_labels)
+        return image, detections_message(stamp_ns, (self.size, self.size), detections), drawn
 
 
 def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: float = 0.0,
                    scene_objects: dict[str, list[str]] | None = None) -> SyntheticEpisode:
     """Render one episode: deterministic for (episode, seed, size, failure_rate)."""
-    if size < 16:
-        raise InvalidInput(f"image size must be at least 16 pixels, got {size}")
     scene_objects = load_scene_objects() if scene_objects is None else scene_objects
     scene = scene_objects.get(episode.floor_plan, [])
-    episode_key = stable_hash(seed, episode.episode_id)
-    rng = np.random.default_rng([seed, stable_hash(episode.episode_id)])
+    rng = episode_rng(episode, seed)
     state, builder = initial_world(episode, scene, rng)
-    receptacles = state.receptacles
-    failures = _plan_failures(episode, rng, failure_rate, receptacles)
-    scene_labels = sorted(name for name in set(scene) if name in OBJECT_INDEX)
+    renderer = FrameRenderer.for_episode(episode, seed, size, state.receptacles, scene)
+    failures = plan_failures(episode, rng, failure_rate, state.receptacles)
     plan: list[tuple[int, SubGoal, bool, str | None]] = []
     for index, step in enumerate(episode.steps):
         plan.append((index, step.subgoal, False, failures.get(index)))
         if index in failures:
             plan.append((index, step.subgoal, True, None))
-    views: dict[str, Any] = {}
     steps: list[EpisodeStep] = []
     injected = []
     for number, (index, subgoal, recovery, failure) in enumerate(plan):
-        view = views.get(state.place)
-        if view is None:
-            view = views[state.place] = place_view(episode_key, state.place, receptacles)
-        image, drawn = render_view(state, view, size, rng)
         stamp = step_stamp(number)
-        detections = detections_message(stamp, (size, size), detect(drawn, size, rng, scene_labels))
+        image, detections, drawn = renderer.render(state, stamp, rng)
         steps.append(EpisodeStep(number, stamp, image, detections, subgoal, recovery,
                                  frame_labels(state, drawn, size)))
         after = builder.apply(state, index, subgoal)
         if failure == WRONG_NAVIGATION:
-            shown = _wrong_place(state, subgoal.object, rng)
+            shown = wrong_place(state, subgoal.object, rng)
             after.location = after.place = shown
             injected.append({"step": number, "kind": failure, "intended": subgoal.object, "shown": shown})
         elif failure == DROP:

@@ -10,7 +10,7 @@ import json
 import tarfile
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -210,6 +210,15 @@ def navigate_to_object(steps: list[tuple]) -> list[tuple]:
                 rewritten[index] = ("Navigate", target, *step[2:])
                 break
     return rewritten
+
+
+def with_location_targets(episode: Episode) -> Episode:
+    """The episode under the ``location`` convention (each Navigate to its GotoLocation destination)."""
+    if episode.navigate_target == "location":
+        return episode
+    steps = tuple(replace(step, subgoal=SubGoal("Navigate", step.location)) if step.subgoal.action == "Navigate"
+                  else step for step in episode.steps)
+    return replace(episode, navigate_target="location", steps=steps)
 
 
 def episodes_from_trajectory(traj: dict, name: str, split: str, navigate_target: str = "location",

@@ -16,7 +16,7 @@ state, so early frames already show objects that are only used later.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +34,8 @@ STANDALONE: tuple[str, ...] = ("FloorLamp",)
 #: Objects that slice into pieces, and how many pieces a slice leaves.
 SLICEABLE: tuple[str, ...] = ("Apple", "Bread", "Lettuce", "Potato", "Tomato")
 SLICE_PIECES = 3
+#: What opens and closes: ALFRED's openable classes and the laptop (its plans close laptops).
+OPENS: tuple[str, ...] = (*OPENABLE, "Laptop")
 #: Fixtures that belong to a receptacle and are always drawn with it.
 FIXTURES: dict[str, str] = {"SinkBasin": "Faucet", "BathtubBasin": "Faucet"}
 
@@ -87,6 +89,16 @@ class WorldState:
             container = self.container_of(container)
         return container
 
+    def resting_places(self, name: str) -> list[tuple[str, str]]:
+        """(container, fixed receptacle it rests on) of every ``name`` not in hand, in ``contents`` order."""
+        found = []
+        for receptacle, objects in self.contents.items():
+            if name in objects:
+                top = receptacle if is_fixed_receptacle(receptacle) else self.top_container(receptacle)
+                if top is not None:
+                    found.append((receptacle, top))
+        return found
+
     def at_place(self, name: str) -> str | None:
         """The container of one ``name`` lying at the current place (directly or in a movable receptacle)."""
         stack = [self.place]
@@ -106,7 +118,11 @@ class WorldState:
 
 
 class WorldBuilder:
-    """Simulates one episode's plan; ``spawn`` records the objects the plan needs at its start."""
+    """Simulates one episode's plan; ``spawn`` records the objects the plan needs at its start.
+
+    ``initial_world`` runs the plan twice: a probe from an empty room (``prepare`` first), whose spawns
+    make the initial state, then the real pass after ``probed``. A subclass may infer more (``executable_world``).
+    """
 
     def __init__(self, episode: Episode, scene: list[str], rng: np.random.Generator) -> None:
         self.episode = episode
@@ -125,13 +141,32 @@ class WorldBuilder:
                 if is_fixed_receptacle(later.location):
                     return later.location
                 break
-        surfaces = [s for s in SURFACES if s in self.scene] or ["CounterTop"]
+        return self.any_surface()
+
+    def any_surface(self, exclude: Collection[str] = ()) -> str:
+        """A surface of the floor plan drawn at random (none of ``exclude`` where there are others)."""
+        surfaces = [s for s in SURFACES if s in self.scene and s not in exclude] or ["CounterTop"]
         return surfaces[int(self.rng.integers(len(surfaces)))]
+
+    def prepare(self, probe: WorldState) -> None:
+        """Before the probe: nothing here (a subclass may spawn what it knows lies somewhere from the start)."""
+
+    def initially_open(self) -> set[str]:
+        """What is open at the start: nothing."""
+        return set()
+
+    def probed(self) -> None:
+        """The probe is over: the spawns it recorded are the initial state."""
+        self.initial = {}
 
     def spawn(self, state: WorldState, receptacle: str, name: str) -> None:
         """Put ``name`` on ``receptacle`` now and in the initial state (it was there from the start)."""
         state.contents.setdefault(receptacle, []).append(name)
         self.initial.setdefault(receptacle, []).append(name)
+
+    def locate(self, state: WorldState, step_index: int, name: str) -> str | None:
+        """The fixed receptacle a ``name`` (else a piece of it) lies on; None where none lies anywhere."""
+        return next((c for c in (state.top_container(n) for n in (name, sliced_name(name))) if c is not None), None)
 
     def arrive(self, state: WorldState, step_index: int, location: str) -> None:
         """The agent now stands at ``location``; find the receptacle it faces there."""
@@ -141,7 +176,7 @@ class WorldBuilder:
             state.contents.setdefault(location, [])
             return
         candidates = (location, sliced_name(location))
-        found = next((c for c in (state.top_container(n) for n in candidates) if c is not None), None)
+        found = self.locate(state, step_index, location)
         if found is None and state.held not in candidates:
             found = self.support_for(step_index, location)
             self.spawn(state, found, location)
@@ -256,17 +291,20 @@ SMALL_OBJECTS: frozenset[str] = frozenset((
 ))
 
 
-def initial_world(episode: Episode, scene: list[str], rng: np.random.Generator) -> tuple[WorldState, WorldBuilder]:
-    """The state before the first sub-goal, and the builder that steps it along the plan.
+def initial_world(episode: Episode, scene: list[str], rng: np.random.Generator,
+                  builder: WorldBuilder | None = None) -> tuple[WorldState, WorldBuilder]:
+    """The state before the first sub-goal, and the builder that steps it along the plan (a
+    ``WorldBuilder`` of this episode, scene and rng unless another is given).
 
     The agent starts in front of a receptacle of the room drawn at random (not the first target).
     """
-    builder = WorldBuilder(episode, scene, rng)
+    builder = WorldBuilder(episode, scene, rng) if builder is None else builder
     places = {step.location for step in episode.steps if is_fixed_receptacle(step.location)}
     places |= {step.subgoal.receptacle for step in episode.steps if is_fixed_receptacle(step.subgoal.receptacle)}
     receptacles = sorted(set(scene_receptacles(scene)) | places)
     probe = WorldState(location=receptacles[0], place=receptacles[0],
                        contents={name: [] for name in receptacles})
+    builder.prepare(probe)
     for index, step in enumerate(episode.steps):
         probe = builder.apply(probe, index, step.subgoal)
     contents = {name: list(builder.initial.get(name, [])) for name in receptacles}
@@ -277,8 +315,8 @@ def initial_world(episode: Episode, scene: list[str], rng: np.random.Generator) 
     used |= {sliced_name(name) for name in used}
     add_distractors(contents, scene, used, rng, partners)
     start = receptacles[int(rng.integers(len(receptacles)))]
-    builder.initial = {}
-    state = WorldState(location=start, place=start, contents=contents)
+    builder.probed()
+    state = WorldState(location=start, place=start, contents=contents, opened=builder.initially_open())
     return state, builder
 
 

@@ -211,13 +211,20 @@ def _exact_by_episode(records: Iterable[StepRecord]) -> dict[str, bool]:
     return exact
 
 
-def format_table(rows: Sequence[tuple[str, dict]], title: str = "Planner") -> str:
-    """A text table, one row per ``(name, summary)``: Actions, Objects, Receptacles, Total, Plan exact.
+#: The columns of ``format_table``: (heading, summary key).
+TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("Actions", "actions"), ("Objects", "objects"), ("Receptacles", "receptacles"), ("Total", "total"),
+    ("Plan exact", "plan_exact"))
+
+
+def format_table(rows: Sequence[tuple[str, dict]], title: str = "Planner",
+                 columns: Sequence[tuple[str, str]] = TABLE_COLUMNS) -> str:
+    """A text table, one row per ``(name, summary)``: the ``columns`` (Actions, Objects, Receptacles, Total,
+    Plan exact unless others are given); numbers with two decimals, counts as they are, missing ones ``-``.
 
     A ``Recovery Total`` column is added when any summary has recovery steps.
     """
-    columns = [("Actions", "actions"), ("Objects", "objects"), ("Receptacles", "receptacles"),
-               ("Total", "total"), ("Plan exact", "plan_exact")]
+    columns = list(columns)
     if any("recovery_total" in summary for _, summary in rows):
         columns.append(("Recovery Total", "recovery_total"))
     name_width = max([len(title)] + [len(name) for name, _ in rows])
@@ -227,7 +234,7 @@ def format_table(rows: Sequence[tuple[str, dict]], title: str = "Planner") -> st
         cells = []
         for title, key in columns:
             value = summary.get(key)
-            text = f"{value:.2f}" if isinstance(value, (int, float)) else "-"
+            text = str(value) if isinstance(value, int) else f"{value:.2f}" if isinstance(value, float) else "-"
             cells.append(f"{text:>{max(len(title), 6)}}")
         lines.append(" | ".join([f"{name:<{name_width}}", *cells]))
     return "\n".join(lines)

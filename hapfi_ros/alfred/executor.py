@@ -1,0 +1,319 @@
+"""A symbolic ALFRED executor: any sub-goal applied to the simulated world, one step at a time, closed loop.
+
+The world is ``hapfi synth``'s world model (``world``), its starting places inferred so that ALFRED's own
+plan can be executed (``executable_world``), from the trajectory under the ``location`` convention and the
+random stream of ``hapfi synth`` (``synth.episode_rng``): a seed gives every planner, under either Navigate
+convention, the same room and the same failures. Frames are drawn by synth's renderer with its detector
+noise. Effects are the world model's own (``WorldBuilder.apply``); the executor adds ALFRED's
+preconditions. A sub-goal whose precondition fails changes nothing and reports success false:
+- Navigate X: X is a receptacle of the room (or a standing lamp of the floor plan), the fixture of one
+  (Faucet: its basin), or an object of the room, and the agent goes to where X lies (``location`` and
+  ``object`` conventions alike); with X in hand it stays where it is;
+- PickupObject X: the hand is empty, X can be carried and lies at the current place, not behind a closed door;
+- PutObject X R: X is in hand, R is in front (the place, a receptacle next to it, or a movable receptacle
+  lying at it) and open if it opens;
+- OpenObject / CloseObject X: X opens (ALFRED's openable classes and the laptop) and is in front (as for R);
+- ToggleObjectOn / ToggleObjectOff X: X switches (lamps, faucets, the microwave) and is in front (a faucet:
+  its basin in front);
+- SliceObject X: a knife (Knife or ButterKnife) in hand, X sliceable and in front;
+- Stop ends the episode (``EpisodeRun``).
+Besides the scene it records what ALFRED's environment records for the goal (``goals.Changes``): what lies
+in the microwave when it is switched on is heated, in the basin when its faucet is switched on cleaned, in
+the fridge when it is closed cooled.
+
+Injected failures: ``failure_rate`` is ``hapfi synth``'s (the share of episodes with failures, one or two
+each, drawn by ``synth.plan_failures`` on the expert plan). A failure drawn at the expert's k-th Navigate
+(or k-th PickupObject) strikes the k-th Navigate (PickupObject) that any planner executes with its
+preconditions met, retries included, so it depends on (seed, episode) only. Both are silent (reported as
+success, as a robot that cannot tell would): a wrong navigation ends in front of another receptacle of the
+room (drawn from (seed, episode, failure)); a dropped object stays where it lay.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from hapfi_ros.alfred.executable_world import ExecutableWorldBuilder
+from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, is_pickupable
+from hapfi_ros.alfred.render import stable_hash
+from hapfi_ros.alfred.synth import (
+    DROP,
+    WRONG_NAVIGATION,
+    FrameRenderer,
+    episode_rng,
+    load_scene_objects,
+    plan_failures,
+    step_stamp,
+    wrong_place,
+)
+from hapfi_ros.alfred.trajectories import Episode, with_location_targets
+from hapfi_ros.alfred.world import (
+    FIXTURES,
+    OPENS,
+    SLICE_PIECES,
+    SLICEABLE,
+    STANDALONE,
+    initial_world,
+    is_fixed_receptacle,
+    sliced_name,
+)
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.vocab import EMPTY, OPENABLE
+
+KNIVES: tuple[str, ...] = ("Knife", "ButterKnife")
+#: What switches on and off in ALFRED's plans.
+TOGGLEABLE: tuple[str, ...] = ("DeskLamp", "FloorLamp", "Faucet", "Microwave")
+
+
+@dataclass(frozen=True)
+class Failure:
+    """An injected failure: the ``ordinal``-th executed sub-goal of ``action`` (1-based) fails as ``kind``."""
+
+    kind: str
+    action: str
+    ordinal: int
+
+
+def planned_failures(plan: Episode, failures: dict[int, str]) -> list[Failure]:
+    """``synth.plan_failures``' plan steps as the ordinal of their action among the plan's sub-goals."""
+    planned = []
+    for index, kind in sorted(failures.items()):
+        action = plan.steps[index].subgoal.action
+        planned.append(Failure(kind, action, sum(step.subgoal.action == action for step in plan.steps[:index + 1])))
+    return planned
+
+
+def default_step_limit(episode: Episode) -> int:
+    """Twice the expert plan (Stop included) plus 5 sub-goals."""
+    return 2 * len(episode.steps) + 5
+
+
+@dataclass
+class Result:
+    """What executing one sub-goal did: ``success`` as reported, why a precondition failed, the failure injected."""
+
+    success: bool
+    reason: str = ""
+    failure: dict | None = None
+
+
+class Executor:
+    """The world of one episode at one seed; ``execute`` applies sub-goals, ``render`` draws the current state."""
+
+    def __init__(self, episode: Episode, seed: int = 0, failure_rate: float = 0.0,
+                 scene_objects: dict[str, list[str]] | None = None, size: int = 300) -> None:
+        plan = with_location_targets(episode)
+        self.seed = seed
+        self.episode_id = episode.episode_id
+        self.scene = (load_scene_objects() if scene_objects is None else scene_objects).get(episode.floor_plan, [])
+        self.rng = episode_rng(plan, seed)
+        self.builder = ExecutableWorldBuilder(plan, self.scene, self.rng, Goal.from_episode(plan).start_places(plan))
+        self.state, _ = initial_world(plan, self.scene, self.rng, self.builder)
+        self.renderer = FrameRenderer.for_episode(plan, seed, size, self.state.receptacles, self.scene)
+        self.failures = planned_failures(plan, plan_failures(plan, self.rng, failure_rate, self.state.receptacles))
+        self.changes = Changes()
+        self.executed: Counter[str] = Counter()
+
+    def render(self, stamp_ns: int) -> tuple[np.ndarray, dict]:
+        """The frame of the current state and its detections message, with detector noise."""
+        image, detections, _ = self.renderer.render(self.state, stamp_ns, self.rng)
+        return image, detections
+
+    def _open(self, name: str) -> bool:
+        return name not in OPENABLE or name in self.state.opened
+
+    def _at_hand(self, name: str) -> bool:
+        """One ``name`` lies at the current place, on it or in a movable receptacle there, no closed door between."""
+        container = self.state.at_place(name)
+        return container is not None and self._open(self.state.place) and self._open(container)
+
+    def _in_front(self, name: str) -> bool:
+        return name == self.state.place or FIXTURES.get(self.state.place) == name or self._at_hand(name)
+
+    def destination(self, name: str) -> str | None:
+        """The place the agent faces once it has gone to ``name``; None where ``name`` is not in the room."""
+        state = self.state
+        if is_fixed_receptacle(name) or name in STANDALONE:
+            return name if name in state.contents or name in self.scene else None
+        basins = [basin for basin, fixture in FIXTURES.items() if fixture == name and basin in state.contents]
+        if basins:
+            return basins[0]
+        found = self.builder.place_of(state, name)
+        return state.place if found is None and state.held in (name, sliced_name(name)) else found
+
+    def check(self, subgoal: SubGoal) -> str:
+        """Why ``subgoal`` cannot be done now ("" when its preconditions hold)."""
+        state, action, name, receptacle = self.state, subgoal.action, subgoal.object, subgoal.receptacle
+        if action == "Navigate":
+            return "" if self.destination(name) is not None else f"there is no {name} in this room"
+        if action == "PickupObject":
+            if state.held is not None:
+                return f"the hand holds {state.held}"
+            if not is_pickupable(name):
+                return f"{name} cannot be picked up"
+            return "" if self._at_hand(name) else f"no {name} within reach at {state.place}"
+        if action == "PutObject":
+            if state.held != name:
+                return f"{name} is not in hand"
+            if receptacle == EMPTY:
+                return "PutObject needs a receptacle"
+            if self.builder.faces(state, receptacle) or self._at_hand(receptacle):
+                return "" if self._open(receptacle) else f"{receptacle} is closed"
+            return f"{receptacle} is not in front"
+        if action in ("OpenObject", "CloseObject"):
+            if name not in OPENS:
+                return f"{name} does not open"
+            return "" if self.builder.faces(state, name) or self._at_hand(name) else f"{name} is not in front"
+        if action in ("ToggleObjectOn", "ToggleObjectOff") and name not in TOGGLEABLE:
+            return f"{name} does not switch on or off"
+        if action == "SliceObject":
+            if state.held not in KNIVES:
+                return "slicing needs a knife in hand"
+            if name not in SLICEABLE:
+                return f"{name} cannot be sliced"
+        if action == "Stop":
+            return ""
+        return "" if self._in_front(name) else f"{name} is not in front"
+
+    def execute(self, subgoal: SubGoal) -> Result:
+        """Apply ``subgoal``: unchanged world and success false where a precondition fails, else its effect
+        (or the failure injected into it, reported as success)."""
+        reason = self.check(subgoal)
+        if reason:
+            return Result(False, reason)
+        action = subgoal.action
+        self.executed[action] += 1
+        failure = next((f for f in self.failures if f.action == action and f.ordinal == self.executed[action]), None)
+        if failure is not None and failure.kind == DROP:
+            return Result(True, failure={"kind": DROP, "object": subgoal.object})
+        if action == "Navigate":
+            place = self.destination(subgoal.object)
+            if failure is not None and failure.kind == WRONG_NAVIGATION:
+                intended = place
+                rng = np.random.default_rng([self.seed, stable_hash(self.episode_id, failure.kind, failure.ordinal)])
+                place = wrong_place(self.state, intended, rng)
+                injected = {"kind": WRONG_NAVIGATION, "intended": intended, "shown": place}
+                self.state.location = self.state.place = place
+                return Result(True, failure=injected)
+            self.state.location, self.state.place = subgoal.object, place
+            self.state.contents.setdefault(place, [])
+        else:
+            self._move_marks(subgoal)
+            self.state = self.builder.apply(self.state, 0, subgoal)
+        self._mark(subgoal)
+        return Result(True)
+
+    def _move_marks(self, subgoal: SubGoal) -> None:
+        """Keep ``changes`` aligned with what ``builder.apply`` is about to do to the contents."""
+        state, changes, action, name = self.state, self.changes, subgoal.action, subgoal.object
+        if action == "PutObject":
+            changes.of(state, subgoal.receptacle).append(changes.held)
+            changes.held = set()
+        elif action in ("PickupObject", "SliceObject"):
+            container = state.at_place(name)
+            marks = changes.of(state, container)
+            index = state.contents[container].index(name)
+            if action == "PickupObject":
+                changes.held = marks.pop(index)
+            else:
+                marks[index:index + 1] = [set(marks[index]) for _ in range(SLICE_PIECES)]
+
+    def _mark(self, subgoal: SubGoal) -> None:
+        """What ALFRED's environment records: heated, cleaned, cooled (``goals.Changes``)."""
+        state, action, name = self.state, subgoal.action, subgoal.object
+        if action == "ToggleObjectOn" and name == "Microwave":
+            receptacle, change = "Microwave", HEATED
+        elif action == "ToggleObjectOn" and name == FIXTURES.get(state.place):
+            receptacle, change = state.place, CLEANED
+        elif action == "CloseObject" and name == "Fridge":
+            receptacle, change = "Fridge", COOLED
+        else:
+            return
+        for marks in self.changes.of(state, receptacle):
+            marks.add(change)
+
+
+@dataclass
+class Observation:
+    """What a planner gets at one step: the frame, its detections message (as bags hold it), the instruction."""
+
+    step: int
+    stamp_ns: int
+    image: np.ndarray
+    detections: dict
+    instruction: str
+
+
+class EpisodeRun:
+    """One episode closed loop: ``observation()`` and ``execute(subgoal)`` in turn until ``done``, then ``outcome()``.
+
+    The episode ends at Stop or when ``step_limit`` sub-goals have been given (a failure; default
+    ``default_step_limit``). Frames are drawn when first asked for at a step (planners that read none cost
+    no rendering); a caller that asks at every step sees the same frames for the same sub-goals.
+    """
+
+    def __init__(self, episode: Episode, seed: int = 0, failure_rate: float = 0.0,
+                 scene_objects: dict[str, list[str]] | None = None, size: int = 300,
+                 step_limit: int | None = None) -> None:
+        self.episode = episode
+        self.seed, self.failure_rate, self.size = seed, failure_rate, size
+        self.scene_objects = load_scene_objects() if scene_objects is None else scene_objects
+        self.goal = Goal.from_episode(episode)
+        self.step_limit = default_step_limit(episode) if step_limit is None else step_limit
+        if self.step_limit < 1:
+            raise InvalidInput(f"the step limit must be at least 1, got {self.step_limit}")
+        self.reset()
+
+    def reset(self) -> None:
+        """The episode from its first step, its world as at the start."""
+        self.executor = Executor(self.episode, self.seed, self.failure_rate, self.scene_objects, self.size)
+        self.steps = 0
+        self.stopped = False
+        self.failures: list[dict] = []
+        self.precondition_failures = 0
+        self._observation: Observation | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.stopped or self.steps >= self.step_limit
+
+    def observation(self) -> Observation:
+        """The current step's frame and detections (rendered once per step)."""
+        if self._observation is None:
+            stamp = step_stamp(self.steps)
+            image, detections = self.executor.render(stamp)
+            self._observation = Observation(self.steps, stamp, image, detections, self.episode.instruction)
+        return self._observation
+
+    def execute(self, subgoal: SubGoal) -> dict:
+        """Execute the planner's sub-goal of this step: ``{"step", "success", "done"}`` (and ``"reason"`` where a
+        precondition failed)."""
+        if self.done:
+            raise InvalidInput(f"episode {self.episode.episode_id} is over (call reset() to run it again)")
+        step = self.steps
+        if subgoal.action == "Stop":
+            self.stopped, result = True, Result(True)
+        else:
+            result = self.executor.execute(subgoal)
+        if result.failure is not None:
+            self.failures.append({"step": step, **result.failure})
+        self.precondition_failures += bool(result.reason)
+        self.steps += 1
+        self._observation = None
+        report = {"step": step, "success": result.success, "done": self.done}
+        if result.reason:
+            report["reason"] = result.reason
+        return report
+
+    def outcome(self) -> dict:
+        """The ``alfred/outcome`` JSON: success (every goal condition met at Stop), the goal-condition ratio, steps."""
+        met, total = self.goal.conditions(self.executor.state, self.executor.changes)
+        return {"episode": self.episode.episode_id, "task_type": self.episode.task_type,
+                "success": self.stopped and met == total, "goal_conditions": met / total,
+                "conditions_met": met, "conditions": total, "steps": self.steps,
+                "expert_steps": len(self.episode.steps), "step_limit": self.step_limit, "stopped": self.stopped,
+                "failures_injected": len(self.failures), "failures": list(self.failures),
+                "failures_planned": len(self.executor.failures), "precondition_failures": self.precondition_failures}

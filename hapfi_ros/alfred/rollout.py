@@ -1,0 +1,203 @@
+"""Closed-loop rollouts: a planner drives ``executor.EpisodeRun`` through whole episodes, scored by task success.
+
+Planners (``make_planner``):
+- a HAPFI checkpoint, closed loop: at each step it gets the frame and detections that the executor rendered
+  of the state its own sub-goals led to, and its sub-goal history is what it chose itself (whatever became
+  of it), through ``history.StreamingPlanner`` as on the robot; the episodes of a batch share one forward
+  per step (``history.step_together``). Language-only rows read no frames (none are rendered for them);
+- ``film`` / ``oracle-template``: FILM's template plan (``baselines.template_plan``) of the classifier's
+  / ALFRED's task arguments, executed in order and never re-planned (Stop past its end);
+- ``expert``: ALFRED's plan replayed open loop: it never sees a failure, so it fails with most of them.
+
+Scores (``summarize``, percentages over episodes): success (every goal condition met at Stop), the mean
+goal-condition ratio, steps per episode against the expert plan's, the failures injected (those the
+planner met: a failure strikes the k-th Navigate or PickupObject it executes), and recovery: an episode
+with at least one injected failure is recovered when its task still succeeds (``recovery_rate`` =
+recovered / episodes with failures; ``failures_recovered`` counts the failures in those episodes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from statistics import mean
+from typing import Protocol
+
+from tqdm import tqdm
+
+from hapfi_ros.alfred.executor import EpisodeRun
+from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+
+EXPERT = "expert"
+PLANNERS = ("film", "oracle-template", EXPERT)
+#: Episodes run side by side (one batched forward per step for a checkpoint).
+BATCH_EPISODES = 32
+STOP = SubGoal("Stop")
+
+
+class RolloutPlanner(Protocol):
+    """A planner run closed loop over a batch of episodes."""
+
+    name: str
+    #: Whether it reads the frames (only then are they rendered).
+    uses_frames: bool
+
+    def begin(self, episodes: Sequence[Episode]) -> None:
+        """New batch: episode ``i`` of ``episodes`` is index ``i`` below."""
+
+    def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
+        """The next sub-goal of each episode ``indices[k]``, whose run is ``runs[k]``."""
+
+    def executed(self, index: int, subgoal: SubGoal) -> None:
+        """Episode ``index`` executed ``subgoal`` (whatever its outcome)."""
+
+
+@dataclass
+class PlanReplay:
+    """A fixed plan per episode, executed in order whatever happens (Stop past its end)."""
+
+    name: str
+    plan_of: Callable[[Episode], list[SubGoal]]
+    uses_frames: bool = False
+    plans: list[list[SubGoal]] = field(default_factory=list, repr=False)
+
+    def begin(self, episodes: Sequence[Episode]) -> None:
+        self.plans = [self.plan_of(episode) for episode in episodes]
+
+    def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
+        return [self.plans[index][run.steps] if run.steps < len(self.plans[index]) else STOP
+                for index, run in zip(indices, runs, strict=True)]
+
+    def executed(self, index: int, subgoal: SubGoal) -> None:
+        """A fixed plan does not listen."""
+
+
+class CheckpointRollout:
+    """A HAPFI checkpoint closed loop: one ``StreamingPlanner`` per episode, one batched forward per step."""
+
+    def __init__(self, folder: str, device: str = "cpu", history_length: int | None = None) -> None:
+        from hapfi_ros.model.checkpoint import load_checkpoint
+
+        self.model, self.tokenizer, _ = load_checkpoint(folder, device)
+        self.name = str(folder)
+        self.device = device
+        self.history_length = history_length
+        self.uses_frames = self.model.config.uses_vision
+        self.planners: list = []
+
+    @property
+    def config(self):
+        return self.model.config
+
+    def begin(self, episodes: Sequence[Episode]) -> None:
+        from hapfi_ros.history import StreamingPlanner
+
+        self.planners = [StreamingPlanner(self.model, self.tokenizer, self.history_length, self.device)
+                         for _ in episodes]
+        for planner, episode in zip(self.planners, episodes, strict=True):
+            planner.reset(episode.instruction)
+
+    def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
+        from hapfi_ros.history import Frame, step_together
+
+        frames = []
+        for run in runs:
+            if self.uses_frames:
+                observation = run.observation()
+                message = observation.detections
+                frames.append(Frame(observation.image, message["detections"], message["width"], message["height"]))
+            else:
+                frames.append(Frame())
+        return [prediction.subgoal for prediction in step_together([self.planners[i] for i in indices], frames)]
+
+    def executed(self, index: int, subgoal: SubGoal) -> None:
+        self.planners[index].executed(subgoal)
+
+
+def make_planner(checkpoint: str | None = None, planner: str | None = None, classifier: str | None = None,
+                 device: str = "cpu", history_length: int | None = None) -> RolloutPlanner:
+    """The checkpoint's planner, or the named one of PLANNERS."""
+    if (checkpoint is None) == (planner is None):
+        raise InvalidInput("give a HAPFI checkpoint or one of the planners " + ", ".join(PLANNERS))
+    if checkpoint is not None:
+        return CheckpointRollout(checkpoint, device, history_length)
+    if planner == EXPERT:
+        return PlanReplay(EXPERT, lambda episode: episode.subgoals)
+    from hapfi_ros.training.baselines import PLANNERS as TEMPLATE_PLANNERS
+    from hapfi_ros.training.baselines import make_template_planner, template_plan
+
+    if planner not in TEMPLATE_PLANNERS:
+        raise InvalidInput(f"unknown planner {planner!r}; expected one of {', '.join(PLANNERS)}")
+    templates = make_template_planner(planner, classifier)
+    return PlanReplay(planner, lambda episode: template_plan(templates.arguments(episode)))
+
+
+def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0, failure_rate: float = 0.0,
+            scene_objects: dict[str, list[str]] | None = None, size: int = 300,
+            batch_episodes: int = BATCH_EPISODES, progress: bool = True) -> list[dict]:
+    """Run every episode closed loop to Stop or its step limit; the ``EpisodeRun.outcome`` of each."""
+    if batch_episodes < 1:
+        raise InvalidInput(f"episodes per batch must be at least 1, got {batch_episodes}")
+    outcomes = []
+    with tqdm(total=len(episodes), desc=f"rollout {planner.name}", unit="episode", disable=not progress) as bar:
+        for start in range(0, len(episodes), batch_episodes):
+            chunk = episodes[start:start + batch_episodes]
+            runs = [EpisodeRun(episode, seed, failure_rate, scene_objects, size) for episode in chunk]
+            planner.begin(chunk)
+            active = list(range(len(runs)))
+            while active:
+                subgoals = planner.plan(active, [runs[index] for index in active])
+                for index, subgoal in zip(active, subgoals, strict=True):
+                    runs[index].execute(subgoal)
+                    planner.executed(index, subgoal)
+                active = [index for index in active if not runs[index].done]
+                bar.update(len(subgoals) - len(active))
+            outcomes.extend(run.outcome() for run in runs)
+    return outcomes
+
+
+def _percent(part: float, whole: float) -> float | None:
+    return round(100.0 * part / whole, 2) if whole else None
+
+
+def summarize(outcomes: Sequence[dict]) -> dict:
+    """The rollout's scores (module docstring), overall and per task type."""
+    if not outcomes:
+        raise InvalidInput("no episodes to summarize")
+    with_failures = [o for o in outcomes if o["failures_injected"]]
+    without = [o for o in outcomes if not o["failures_injected"]]
+    recovered = [o for o in with_failures if o["success"]]
+    expert_steps = sum(o["expert_steps"] for o in outcomes)
+    summary = {
+        "episodes": len(outcomes),
+        "success_rate": _percent(sum(o["success"] for o in outcomes), len(outcomes)),
+        "goal_condition_rate": round(100.0 * mean(o["goal_conditions"] for o in outcomes), 2),
+        "steps_per_episode": round(mean(o["steps"] for o in outcomes), 2),
+        "expert_steps_per_episode": round(expert_steps / len(outcomes), 2),
+        "steps_vs_expert": round(sum(o["steps"] for o in outcomes) / expert_steps, 3),
+        "stopped_rate": _percent(sum(o["stopped"] for o in outcomes), len(outcomes)),
+        "precondition_failures": sum(o["precondition_failures"] for o in outcomes),
+        "failures_planned": sum(o["failures_planned"] for o in outcomes),
+        "failures_injected": sum(o["failures_injected"] for o in outcomes),
+        "episodes_with_failures": len(with_failures),
+        "episodes_recovered": len(recovered),
+        "failures_recovered": sum(o["failures_injected"] for o in recovered),
+        "recovery_rate": _percent(len(recovered), len(with_failures)),
+        "success_rate_without_failures": _percent(sum(o["success"] for o in without), len(without)),
+    }
+    by_type: dict[str, list[dict]] = {}
+    for outcome in outcomes:
+        by_type.setdefault(outcome["task_type"], []).append(outcome)
+    summary["per_task_type"] = {
+        task_type: {"episodes": len(group), "success_rate": _percent(sum(o["success"] for o in group), len(group)),
+                    "goal_condition_rate": round(100.0 * mean(o["goal_conditions"] for o in group), 2)}
+        for task_type, group in sorted(by_type.items())}
+    return summary
+
+
+#: The columns of a rollout table (``training.metrics.format_table``): (heading, summary key).
+TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("Success", "success_rate"), ("GC", "goal_condition_rate"), ("Steps", "steps_per_episode"),
+    ("Expert steps", "expert_steps_per_episode"), ("Failures", "failures_injected"),
+    ("Recovered", "episodes_recovered"), ("Recovery %", "recovery_rate"))

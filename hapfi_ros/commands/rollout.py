@@ -1,0 +1,76 @@
+"""``hapfi rollout``: planners run closed loop through simulated ALFRED episodes, scored by task success."""
+
+from __future__ import annotations
+
+import argparse
+
+from hapfi_ros.alfred.rollout import BATCH_EPISODES, PLANNERS, TABLE_COLUMNS, make_planner, rollout, summarize
+from hapfi_ros.alfred.synth import load_scene_objects
+from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
+from hapfi_ros.commands.synth import spread_over_task_types
+from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.training.metrics import format_table
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    command = subparsers.add_parser(
+        "rollout", help="run a planner closed loop through simulated ALFRED episodes (task success)",
+        description="Each episode is executed in the simulated world of hapfi synth (the same seed gives the same "
+                    "rooms, frames and injected failures to every planner): the planner's sub-goals are executed "
+                    "with ALFRED's preconditions, it sees what follows, and the task succeeds when every goal "
+                    "condition of ALFRED's own goal holds at Stop (within twice the expert plan plus 5 steps).")
+    which = command.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", help="HAPFI checkpoint folder (e.g. models/hapfi-full), run closed loop")
+    which.add_argument("--planner", choices=PLANNERS,
+                       help="film / oracle-template: FILM's template plan of the classifier's / the true task "
+                            "arguments, executed without re-planning; expert: ALFRED's plan replayed open loop")
+    add_alfred_args(command)
+    command.add_argument("--failure-rate", type=float, default=0.0,
+                         help="share of episodes with injected failures, as for hapfi synth (default 0)")
+    command.add_argument("--seed", type=int, default=0, help="world, frame and failure seed (default 0)")
+    command.add_argument("--limit", type=int, help="only N episodes, spread over the seven task types")
+    command.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
+    command.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
+    add_navigate_arg(command, default_help="location; the Navigate convention of the expert plan replayed")
+    command.add_argument("--classifier", help="instruction classifier folder for --planner film "
+                                              "(default: the shipped models/film-classifier)")
+    command.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
+    command.add_argument("--history-length", type=int, help="l for a HAPFI checkpoint (default: its own)")
+    command.add_argument("--batch-episodes", type=int, default=BATCH_EPISODES,
+                         help=f"episodes run side by side, one forward per step (default {BATCH_EPISODES})")
+    command.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
+    command.set_defaults(func=run_rollout)
+
+
+def run_rollout(args: argparse.Namespace) -> int:
+    if args.limit is not None and args.limit < 1:
+        raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
+    if args.classifier and args.planner != "film":
+        raise InvalidInput("--classifier applies to --planner film only")
+    if args.navigate_target != "location" and args.planner != "expert":
+        raise InvalidInput("--navigate-target applies to --planner expert only (a checkpoint plans in its own "
+                           "convention, the templates navigate to each interaction's target)")
+    scene_objects = load_scene_objects(args.scene_objects)
+    planner = make_planner(args.checkpoint, args.planner, args.classifier, args.device, args.history_length)
+    episodes = spread_over_task_types(load_episodes(args.alfred_dir, args.split, args.navigate_target), args.limit)
+    if not episodes:
+        raise InvalidInput(f"no episodes with a plan in split {args.split!r} of {args.alfred_dir}")
+    outcomes = rollout(episodes, planner, args.seed, args.failure_rate, scene_objects, args.size,
+                       args.batch_episodes)
+    summary = summarize(outcomes)
+    identity = {"checkpoint": args.checkpoint} if args.checkpoint else {"planner": args.planner}
+    if args.checkpoint:
+        identity["row"] = planner.config.row
+    if args.planner == "expert":
+        identity["navigate_target"] = args.navigate_target
+    print(f"{planner.name} on {args.split}: {summary['episodes']} episodes closed loop, failure rate "
+          f"{args.failure_rate}, seed {args.seed}")
+    print(format_table([(planner.name, summary)], columns=TABLE_COLUMNS))
+    print("\nper task type:")
+    print(format_table(sorted(summary["per_task_type"].items()), title="task type",
+                       columns=TABLE_COLUMNS[:2]))
+    if args.json:
+        print_json_last({**summary, **identity, "split": args.split, "failure_rate": args.failure_rate,
+                         "seed": args.seed, "size": args.size})
+    return 0

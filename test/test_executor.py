@@ -1,0 +1,294 @@
+"""The symbolic executor: ALFRED's preconditions, injected failures, goal conditions, expert plans on real data."""
+
+import random
+from copy import deepcopy
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hapfi_ros.alfred.executor import EpisodeRun, Executor, default_step_limit
+from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal
+from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, load_scene_objects, render_episode
+from hapfi_ros.alfred.trajectories import load_episodes, with_location_targets
+from hapfi_ros.alfred.world import WorldState
+from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.training.baselines import TaskArguments
+from hapfi_ros.vocab import TASK_TYPES
+
+from .conftest import FIXTURE_ALFRED
+
+#: A room for the fixture floor plans with enough receptacles for wrong navigations.
+ROOM = ["CounterTop", "Fridge", "SinkBasin", "Cabinet", "Microwave", "DiningTable", "Drawer", "Desk", "Dresser",
+        "Shelf", "SideTable", "GarbageCan", "Apple", "Egg", "Bowl", "Fork", "Spoon"]
+
+
+@pytest.fixture(scope="module")
+def fixture_episodes():
+    return {episode.task_type: episode for episode in load_episodes(FIXTURE_ALFRED, "train")}
+
+
+@pytest.fixture(scope="module")
+def scenes(fixture_episodes):
+    return {episode.floor_plan: ROOM for episode in fixture_episodes.values()}
+
+
+def sg(action: str, obj: str = "empty", receptacle: str = "empty") -> SubGoal:
+    return SubGoal(action, obj, receptacle)
+
+
+def kitchen(**changes) -> WorldState:
+    state = WorldState(location="CounterTop", place="CounterTop", contents={
+        "CounterTop": ["Apple", "Bowl"], "Bowl": ["Egg"], "Fridge": ["Tomato"], "SinkBasin": [], "Cabinet": [],
+        "Microwave": [], "DiningTable": ["Knife"], "Drawer": []})
+    for name, value in changes.items():
+        setattr(state, name, value)
+    return state
+
+
+@pytest.fixture
+def executor(fixture_episodes, scenes):
+    executor = Executor(fixture_episodes["pick_and_place_simple"], seed=0, scene_objects=scenes)
+    executor.state = kitchen()
+    return executor
+
+
+def refused(executor: Executor, subgoal: SubGoal, reason: str) -> None:
+    before = deepcopy(executor.state)
+    result = executor.execute(subgoal)
+    assert not result.success and reason in result.reason, result
+    assert executor.state == before, "a failed precondition must leave the world unchanged"
+
+
+def test_pickup_needs_an_empty_hand_and_the_object_within_reach(executor) -> None:
+    refused(executor, sg("PickupObject", "Tomato"), "no Tomato within reach")
+    refused(executor, sg("PickupObject", "CounterTop"), "cannot be picked up")
+    assert executor.execute(sg("PickupObject", "Egg")).success  # in the bowl at the place
+    assert executor.state.held == "Egg" and executor.state.contents["Bowl"] == []
+    refused(executor, sg("PickupObject", "Apple"), "the hand holds Egg")
+
+
+def test_closed_doors_hide_and_block(executor) -> None:
+    assert executor.execute(sg("Navigate", "Fridge")).success
+    refused(executor, sg("PickupObject", "Tomato"), "no Tomato within reach")
+    refused(executor, sg("OpenObject", "Microwave"), "Microwave is not in front")
+    refused(executor, sg("OpenObject", "CounterTop"), "does not open")
+    assert executor.execute(sg("OpenObject", "Fridge")).success
+    assert executor.execute(sg("PickupObject", "Tomato")).success
+    assert executor.execute(sg("CloseObject", "Fridge")).success
+    refused(executor, sg("PutObject", "Tomato", "Fridge"), "Fridge is closed")
+
+
+def test_put_needs_the_object_in_hand_and_the_receptacle_in_front(executor) -> None:
+    refused(executor, sg("PutObject", "Apple", "CounterTop"), "Apple is not in hand")
+    assert executor.execute(sg("PickupObject", "Apple")).success
+    refused(executor, sg("PutObject", "Apple", "DiningTable"), "DiningTable is not in front")
+    refused(executor, sg("PutObject", "Apple"), "needs a receptacle")
+    assert executor.execute(sg("PutObject", "Apple", "Bowl")).success  # a movable receptacle at the place
+    assert executor.state.contents["Bowl"] == ["Egg", "Apple"] and executor.state.held is None
+
+
+def test_toggle_and_slice(executor) -> None:
+    refused(executor, sg("ToggleObjectOn", "Faucet"), "Faucet is not in front")
+    refused(executor, sg("ToggleObjectOn", "Apple"), "does not switch")
+    refused(executor, sg("SliceObject", "Apple"), "needs a knife")
+    assert executor.execute(sg("Navigate", "SinkBasin")).success
+    assert executor.execute(sg("ToggleObjectOn", "Faucet")).success  # the basin's fixture
+    assert executor.execute(sg("Navigate", "Knife")).success and executor.state.place == "DiningTable"
+    assert executor.execute(sg("PickupObject", "Knife")).success
+    refused(executor, sg("SliceObject", "Apple"), "Apple is not in front")
+    assert executor.execute(sg("Navigate", "CounterTop")).success
+    refused(executor, sg("SliceObject", "Bowl"), "cannot be sliced")
+    assert executor.execute(sg("SliceObject", "Apple")).success
+    assert executor.state.contents["CounterTop"].count("AppleSliced") == 3
+
+
+def test_navigation_to_receptacles_objects_and_fixtures(executor) -> None:
+    refused(executor, sg("Navigate", "Toilet"), "no Toilet in this room")
+    refused(executor, sg("Navigate", "Pencil"), "no Pencil in this room")
+    assert executor.execute(sg("Navigate", "Egg")).success and executor.state.place == "CounterTop"  # in the bowl
+    assert executor.execute(sg("Navigate", "Faucet")).success and executor.state.place == "SinkBasin"
+    assert executor.execute(sg("Navigate", "Cabinet")).success and executor.state.place == "Cabinet"
+
+
+def test_effects_recorded_for_the_goal(executor) -> None:
+    state = executor.state
+    state.held, state.contents["CounterTop"] = "Apple", ["Bowl"]
+    for subgoal in (sg("Navigate", "Microwave"), sg("OpenObject", "Microwave"), sg("PutObject", "Apple", "Microwave"),
+                    sg("CloseObject", "Microwave"), sg("ToggleObjectOn", "Microwave"), sg("OpenObject", "Microwave"),
+                    sg("PickupObject", "Apple"), sg("Navigate", "SinkBasin"), sg("PutObject", "Apple", "SinkBasin")):
+        assert executor.execute(subgoal).success, subgoal
+    assert executor.changes.of(executor.state, "SinkBasin") == [{HEATED}]
+    assert executor.execute(sg("ToggleObjectOn", "Faucet")).success
+    assert executor.changes.of(executor.state, "SinkBasin") == [{HEATED, CLEANED}]
+
+
+def goal(task_type: str, target: str, parent: str = "empty", toggle: str = "empty", mrecep: str = "empty") -> Goal:
+    whole = target.removesuffix("Sliced")
+    return Goal(TaskArguments(task_type, whole, parent, mrecep, whole != target), toggle)
+
+
+def room(held=None, place="CounterTop", **contents) -> WorldState:
+    base = {"CounterTop": [], "Fridge": [], "SinkBasin": [], "Desk": [], "Microwave": []}
+    return WorldState(location=place, place=place, held=held, contents={**base, **contents})
+
+
+def test_goal_conditions_of_each_task_type() -> None:
+    simple = goal("pick_and_place_simple", "Apple", "Fridge")
+    assert simple.conditions(room(Fridge=["Apple"]), Changes()) == (1, 1)
+    assert simple.conditions(room(held="Apple"), Changes()) == (0, 1)
+    assert simple.conditions(room(Fridge=["AppleSliced"]), Changes()) == (1, 1)  # ALFRED's substring rule
+    sliced = goal("pick_and_place_simple", "AppleSliced", "Fridge")
+    assert sliced.conditions(room(Fridge=["Apple"]), Changes()) == (0, 2)
+    assert sliced.conditions(room(CounterTop=["AppleSliced"]), Changes()) == (1, 2)
+    assert sliced.conditions(room(Fridge=["AppleSliced"]), Changes()) == (2, 2)
+
+    two = goal("pick_two_obj_and_place", "Pencil", "Desk")
+    assert two.conditions(room(Desk=["Pencil"], CounterTop=["Pencil"]), Changes()) == (1, 2)
+    assert two.conditions(room(Desk=["Pencil", "Pen", "Pencil"]), Changes()) == (2, 2)
+
+    look = goal("look_at_obj_in_light", "AlarmClock", toggle="DeskLamp")
+    lit = room(held="AlarmClock", place="Desk", Desk=["DeskLamp"])
+    assert look.conditions(lit, Changes()) == (1, 2)
+    lit.toggled_on.add("DeskLamp")
+    assert look.conditions(lit, Changes()) == (2, 2)
+    lit.place = "CounterTop"  # the lamp on, out of view
+    assert look.conditions(lit, Changes()) == (1, 2)
+
+    for task, change, where in (("pick_clean_then_place_in_recep", CLEANED, "SinkBasin"),
+                                ("pick_heat_then_place_in_recep", HEATED, "Microwave"),
+                                ("pick_cool_then_place_in_recep", COOLED, "Fridge")):
+        changed = goal(task, "Mug", "Desk")
+        state = room(Desk=["Mug"], **{where: ["Mug"]})
+        assert changed.conditions(state, Changes()) == (1, 3)
+        assert changed.conditions(state, Changes({where: [{change}]})) == (2, 3)  # another mug changed
+        assert changed.conditions(state, Changes({"Desk": [{change}]})) == (3, 3)
+
+    movable = goal("pick_and_place_with_movable_recep", "Spoon", "Desk", mrecep="Cup")
+    assert movable.conditions(room(CounterTop=["Cup"], Cup=["Spoon"]), Changes()) == (1, 3)
+    assert movable.conditions(room(Desk=["Cup"], Cup=[]), Changes()) == (1, 3)
+    assert movable.conditions(room(Desk=["Cup"], Cup=["Spoon"]), Changes()) == (3, 3)
+
+
+def test_goal_from_pddl_params(fixture_episodes) -> None:
+    episode = fixture_episodes["pick_heat_then_place_in_recep"]
+    built = Goal.from_episode(episode)
+    params = episode.pddl_params
+    assert built.task.task_type == episode.task_type and built.task.parent_target == params["parent_target"]
+    assert built.object_target == params["object_target"] + ("Sliced" if params["object_sliced"] else "")
+    assert Goal.from_episode(replace(episode, pddl_params={**params, "toggle_target": "desklamp"})).toggle_target \
+        == "DeskLamp"
+    with pytest.raises(InvalidInput, match="needs pddl_params.object_target"):
+        Goal.from_episode(replace(episode, pddl_params={}))
+
+
+def run_plan(episode, subgoals, **kwargs) -> EpisodeRun:
+    run = EpisodeRun(episode, **kwargs)
+    for subgoal in subgoals:
+        if run.done:
+            break
+        run.execute(subgoal)
+    return run
+
+
+def test_expert_plans_of_the_fixtures_succeed_in_both_conventions(fixture_episodes, scenes) -> None:
+    assert sorted(fixture_episodes) == sorted(TASK_TYPES)
+    for convention in ("location", "object"):
+        for episode in load_episodes(FIXTURE_ALFRED, "train", convention):
+            run = run_plan(episode, episode.subgoals, seed=1, scene_objects=scenes)
+            outcome = run.outcome()
+            assert outcome["success"] and outcome["precondition_failures"] == 0, (convention, outcome)
+            assert outcome["goal_conditions"] == 1.0 and outcome["steps"] == len(episode.steps)
+
+
+def test_an_unfinished_or_overlong_episode_fails(fixture_episodes, scenes) -> None:
+    episode = fixture_episodes["pick_cool_then_place_in_recep"]
+    unfinished = run_plan(episode, [*episode.subgoals[:-3], SubGoal("Stop")], scene_objects=scenes).outcome()
+    assert not unfinished["success"] and 0 < unfinished["goal_conditions"] < 1
+    looping = run_plan(episode, [SubGoal("Navigate", "Fridge")] * 100, scene_objects=scenes)
+    assert looping.done and looping.steps == default_step_limit(episode) == 2 * len(episode.steps) + 5
+    assert not looping.outcome()["success"] and not looping.outcome()["stopped"]
+    with pytest.raises(InvalidInput, match="is over"):
+        looping.execute(SubGoal("Stop"))
+
+
+def test_injected_failures_depend_on_seed_and_episode_only(fixture_episodes, scenes) -> None:
+    episodes = list(fixture_episodes.values())
+    planned = {(e.episode_id, seed): EpisodeRun(e, seed, 1.0, scenes).executor.failures
+               for e in episodes for seed in range(6)}
+    assert all(planned.values()), "every episode has failures at rate 1"
+    assert all(len(failures) <= 2 for failures in planned.values())
+    kinds = {failure.kind for failures in planned.values() for failure in failures}
+    assert kinds == {WRONG_NAVIGATION, DROP}
+    objects = {e.episode_id: e for e in load_episodes(FIXTURE_ALFRED, "train", "object")}
+    for (episode_id, seed), failures in planned.items():
+        assert EpisodeRun(objects[episode_id], seed, 1.0, scenes).executor.failures == failures
+    assert not any(EpisodeRun(e, 0, 0.0, scenes).executor.failures for e in episodes)
+
+
+def test_failures_strike_the_kth_execution_whatever_the_planner(fixture_episodes, scenes) -> None:
+    episode = fixture_episodes["pick_and_place_simple"]
+    seed = next(s for s in range(50) if [f.kind for f in EpisodeRun(episode, s, 1.0, scenes).executor.failures]
+                == [WRONG_NAVIGATION])
+    failure = EpisodeRun(episode, seed, 1.0, scenes).executor.failures[0]
+    expert = run_plan(episode, episode.subgoals, seed=seed, failure_rate=1.0, scene_objects=scenes)
+    # a refused sub-goal is not executed, so only the detour's Navigate counts before the expert's
+    detour = [SubGoal("PickupObject", "CounterTop"), SubGoal("Navigate", "Cabinet"), *episode.subgoals]
+    other = run_plan(episode, detour, seed=seed, failure_rate=1.0, scene_objects=scenes)
+    for run, plan in ((expert, episode.subgoals), (other, detour)):
+        [injected] = run.failures
+        navigations = [index for index, subgoal in enumerate(plan) if subgoal.action == "Navigate"]
+        assert injected["kind"] == WRONG_NAVIGATION and injected["step"] == navigations[failure.ordinal - 1]
+        assert injected["shown"] != injected["intended"]
+    assert not expert.outcome()["success"], "the open-loop expert does not see a silent wrong navigation"
+
+
+def test_failures_are_silent_and_retries_recover(fixture_episodes, scenes) -> None:
+    episode = fixture_episodes["pick_and_place_simple"]
+    seed = next(s for s in range(50) if [f.kind for f in EpisodeRun(episode, s, 1.0, scenes).executor.failures]
+                == [DROP])
+    run = EpisodeRun(episode, seed, 1.0, scenes)
+    for subgoal in episode.subgoals:
+        report = run.execute(subgoal)
+        assert report["success"], report
+        if subgoal.action == "PickupObject" and run.failures and run.failures[-1]["step"] == report["step"]:
+            assert run.executor.state.held is None  # dropped, reported done
+            assert run.execute(subgoal)["success"] and run.executor.state.held == subgoal.object
+    outcome = run.outcome()
+    assert outcome["success"] and outcome["failures_injected"] == 1
+
+
+def test_frames_are_rendered_like_synth_bags(fixture_episodes, scenes) -> None:
+    episode = fixture_episodes["pick_two_obj_and_place"]
+    run = EpisodeRun(episode, seed=2, scene_objects=scenes, size=64)
+    observation = run.observation()
+    assert observation is run.observation(), "one frame per step"
+    assert observation.image.shape == (64, 64, 3) and observation.image.dtype == np.uint8
+    bag_step = render_episode(with_location_targets(episode), 2, 64, 0.0, scenes).steps[0]
+    assert set(observation.detections) == set(bag_step.detections)
+    assert observation.detections["width"] == 64 and observation.stamp_ns == bag_step.stamp_ns
+    assert observation.instruction == episode.instruction
+    again = EpisodeRun(episode, seed=2, scene_objects=scenes, size=64)
+    assert np.array_equal(again.observation().image, observation.image)
+    run.execute(episode.subgoals[0])
+    assert run.observation().step == 1
+
+
+def expert_outcomes(episodes, scenes) -> list[dict]:
+    return [run_plan(episode, episode.subgoals, scene_objects=scenes).outcome() for episode in episodes]
+
+
+def test_expert_plans_succeed_on_valid_seen(valid_seen_tar) -> None:
+    scenes = load_scene_objects(valid_seen_tar.parent / "scene_objects.json")
+    outcomes = expert_outcomes(load_episodes(valid_seen_tar, "valid_seen"), scenes)
+    assert len(outcomes) == 820
+    assert sum(o["success"] for o in outcomes) / len(outcomes) >= 0.99
+    assert sum(o["precondition_failures"] == 0 for o in outcomes) / len(outcomes) >= 0.99
+
+
+def test_expert_plans_succeed_on_a_train_sample(train_tar) -> None:
+    scenes = load_scene_objects(train_tar.parent / "scene_objects.json")
+    episodes = random.Random(0).sample(load_episodes(train_tar, "train"), 2000)
+    outcomes = expert_outcomes(episodes, scenes)
+    assert sum(o["success"] for o in outcomes) / len(outcomes) >= 0.99
+    assert sum(o["precondition_failures"] == 0 for o in outcomes) / len(outcomes) >= 0.99
