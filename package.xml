@@ -12,6 +12,10 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <!-- detections_format: vision_msgs (apt install ros-jazzy-vision-msgs); the planner runs without it -->
+  <depend>vision_msgs</depend>
   <exec_depend>python3-pytorch</exec_depend>
   <exec_depend>python3-transformers</exec_depend>
   <exec_depend>python3-tokenizers</exec_depend>

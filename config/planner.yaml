@@ -11,4 +11,7 @@
     frame_timeout_s: 2.0         # wait this long for a suitable frame, then plan from the newest (stale_frame)
     score_threshold: 0.0         # detections scored below this are ignored (the shipped models saw every box)
     image_reliability: "best_effort"       # best_effort or reliable (must be compatible with the camera)
+    detections_format: "json"    # json (std_msgs/String) or vision_msgs (vision_msgs/Detection2DArray)
+    detections_reliability: "reliable"     # reliable or best_effort (must be compatible with the detector)
+    # label_map: ["0=Apple", "41=Cup"]    # vision_msgs class ids -> object names; unset: the ids are names
     instruction_durability: "transient_local"  # transient_local or volatile (volatile to hear plain publishers)

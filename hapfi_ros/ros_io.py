@@ -1,8 +1,9 @@
 """What the nodes read from and write to topics, as plain Python (no rclpy needed here).
 
 Images are converted straight from the message buffer (``np.frombuffer`` + reshape, honouring the
-row ``step``); detections and executed reports are JSON strings parsed with size limits. Every bad
-input raises :class:`~hapfi_ros.subgoal.InvalidInput` with a message saying what is wrong, so a node
+row ``step``); detections and executed reports are JSON strings parsed with size limits, or detections
+come as ``vision_msgs/Detection2DArray`` (read as plain values, so that no vision_msgs is needed here). Every
+bad input raises :class:`~hapfi_ros.subgoal.InvalidInput` with a message saying what is wrong, so a node
 can count it and go on.
 """
 
@@ -10,12 +11,14 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.vocab import class_id_of_label
 
 #: Image encodings the planner accepts and their channel counts.
 ENCODINGS: dict[str, int] = {"rgb8": 3, "bgr8": 3, "mono8": 1}
@@ -154,6 +157,59 @@ def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections
             raise InvalidInput(f"detection {number}: bbox {box} has x_max < x_min or y_max < y_min")
         boxes.append({"label": label, "score": score, "bbox": box})
     return Detections(stamp_ns, frame_id, sizes[0], sizes[1], tuple(boxes))
+
+
+#: One ``vision_msgs/Detection2D`` as plain values: its hypotheses ``[(class_id, score)]`` and its box
+#: ``(center_x, center_y, size_x, size_y)`` in pixels.
+VisionDetection = tuple[Sequence[tuple[str, float]], tuple[float, float, float, float]]
+
+
+def parse_label_map(entries: Sequence[str]) -> dict[str, str]:
+    """The ``label_map`` parameter, ``["0=Apple", "41=Cup"]``: a detector's class ids -> vocabulary names."""
+    mapping = {}
+    for entry in entries:
+        class_id, equals, name = (part.strip() for part in entry.partition("="))
+        if not equals or not class_id or class_id_of_label(name) is None:
+            raise InvalidInput(f"entry {entry!r} must be <class id>=<object name of the vocabulary>")
+        mapping[class_id] = name
+    return mapping
+
+
+def detections_from_vision(stamp_ns: int, frame_id: str, detections: Sequence[VisionDetection],
+                           label_map: Mapping[str, str]) -> Detections:
+    """A ``vision_msgs/Detection2DArray``, as plain values, in pixels of the image it pairs with.
+
+    Each box's class is its highest-scoring hypothesis's ``class_id``, through ``label_map`` when that
+    has it (detectors that publish numeric ids), else read as a vocabulary name; the box is
+    ``bbox.center.position`` +- half ``size_x`` / ``size_y``. Checked as the JSON detections are.
+    """
+    if len(detections) > MAX_DETECTIONS:
+        raise InvalidInput(f"{len(detections)} detections in one message, at most {MAX_DETECTIONS} accepted")
+    boxes = []
+    for number, (hypotheses, box) in enumerate(detections):
+        if not hypotheses:
+            raise InvalidInput(f"detection {number} has no hypothesis (results is empty)")
+        scored = [(_number(score, f"detection {number} score"), class_id) for class_id, score in hypotheses]
+        score, class_id = max(scored, key=lambda item: item[0])
+        if not isinstance(class_id, str) or not class_id:
+            raise InvalidInput(f"detection {number}: class_id must be a non-empty string, got {class_id!r:.80}")
+        center_x, center_y, size_x, size_y = (_number(value, f"detection {number} bbox") for value in box)
+        if size_x < 0 or size_y < 0:
+            raise InvalidInput(f"detection {number}: bbox size {size_x} x {size_y} is negative")
+        boxes.append({"label": label_map.get(class_id, class_id), "score": score,
+                      "bbox": [center_x - size_x / 2, center_y - size_y / 2, center_x + size_x / 2,
+                               center_y + size_y / 2]})
+    return Detections(stamp_ns, frame_id, None, None, tuple(boxes))
+
+
+def detections_from_vision_msg(msg: Any, label_map: Mapping[str, str]) -> Detections:
+    """:func:`detections_from_vision` on a ``vision_msgs/Detection2DArray`` message."""
+    stamp = msg.header.stamp
+    return detections_from_vision(
+        stamp_to_ns(stamp.sec, stamp.nanosec), msg.header.frame_id,
+        [([(result.hypothesis.class_id, result.hypothesis.score) for result in detection.results],
+          (detection.bbox.center.position.x, detection.bbox.center.position.y, detection.bbox.size_x,
+           detection.bbox.size_y)) for detection in msg.detections], label_map)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ Starts ``hapfi_planner`` with config/planner.yaml and ``alfred_player`` on ``epi
 of bags or a bag name under the installed bags/), recording to ``record`` when given, and shuts down
 when the player is done. ``managed:=true`` starts the planner unconfigured (``autostart: false``) and
 has launch drive its lifecycle, configure and then activate, as a lifecycle manager would; by default
-the planner configures and activates itself.
+the planner configures and activates itself. ``detections_format:=vision_msgs`` sends and reads the
+detections as ``vision_msgs/Detection2DArray``.
 """
 
 from pathlib import Path
@@ -26,8 +27,9 @@ from launch import LaunchDescription
 def generate_launch_description() -> LaunchDescription:
     share = Path(get_package_share_directory("hapfi_ros"))
     episode, record = LaunchConfiguration("episode"), LaunchConfiguration("record")
-    managed = LaunchConfiguration("managed")
-    parameters = [str(share / "config" / "planner.yaml"), {"checkpoint": LaunchConfiguration("checkpoint")}]
+    managed, detections_format = LaunchConfiguration("managed"), LaunchConfiguration("detections_format")
+    parameters = [str(share / "config" / "planner.yaml"), {"checkpoint": LaunchConfiguration("checkpoint"),
+                                                           "detections_format": detections_format}]
     planner = Node(package="hapfi_ros", executable="planner", name="hapfi_planner", output="screen",
                    parameters=parameters, condition=UnlessCondition(managed))
     managed_planner = LifecycleNode(package="hapfi_ros", executable="planner", name="hapfi_planner", namespace="",
@@ -44,9 +46,9 @@ def generate_launch_description() -> LaunchDescription:
     has_record = PythonExpression(["'", record, "' != ''"])
     players = [
         Node(package="hapfi_ros", executable="alfred_player", output="screen", condition=IfCondition(has_record),
-             arguments=["--episode", episode, "--record", record]),
+             arguments=["--episode", episode, "--detections-format", detections_format, "--record", record]),
         Node(package="hapfi_ros", executable="alfred_player", output="screen", condition=UnlessCondition(has_record),
-             arguments=["--episode", episode]),
+             arguments=["--episode", episode, "--detections-format", detections_format]),
     ]
     stop_when_done = [RegisterEventHandler(OnProcessExit(target_action=player, on_exit=[EmitEvent(event=Shutdown())]))
                       for player in players]
@@ -56,6 +58,8 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("checkpoint", default_value="", description="model folder (empty: shipped model)"),
         DeclareLaunchArgument("managed", default_value="false",
                               description="true: launch drives the planner's lifecycle (configure, activate)"),
+        DeclareLaunchArgument("detections_format", default_value="json",
+                              description="json or vision_msgs: the detections the player sends, the planner reads"),
         planner, managed_planner, activate_when_configured, transition(Transition.TRANSITION_CONFIGURE),
         *players, *stop_when_done,
     ])

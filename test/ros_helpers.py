@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from hapfi_ros.nodes.messages import image_message, set_stamp
+from hapfi_ros.ros_io import ns_to_stamp
 from hapfi_ros.topics import CAMERA, DETECTIONS, DIAGNOSTICS, EPISODE, EXECUTED, INSTRUCTION, SUBGOAL
 
 BIN = Path(sys.executable).parent
@@ -95,14 +96,9 @@ def rss_mib(pid: int) -> float:
     raise ValueError(f"no VmRSS for process {pid}")
 
 
-def stamp_json(stamp_ns: int) -> dict[str, int]:
-    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
-    return {"sec": sec, "nanosec": nanosec}
-
-
 def detections_json(stamp_ns: int, width: int, height: int, boxes: list[dict[str, Any]] | None = None) -> str:
     boxes = [{"label": "Apple", "score": 0.9, "bbox": [10, 10, 60, 80]}] if boxes is None else boxes
-    return json.dumps({"stamp": stamp_json(stamp_ns), "frame_id": "camera", "width": width, "height": height,
+    return json.dumps({"stamp": ns_to_stamp(stamp_ns), "frame_id": "camera", "width": width, "height": height,
                        "detections": boxes})
 
 
@@ -152,7 +148,7 @@ class Robot:
         self.text(self.detections_pub, detections_json(stamp_ns, rgb.shape[1], rgb.shape[0], boxes))
 
     def report(self, subgoal: dict[str, Any], stamp_ns: int, success: bool = True) -> None:
-        self.text(self.executed_pub, json.dumps({**subgoal, "success": success, "stamp": stamp_json(stamp_ns)}))
+        self.text(self.executed_pub, json.dumps({**subgoal, "success": success, "stamp": ns_to_stamp(stamp_ns)}))
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds

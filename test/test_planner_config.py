@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+import sys
+
 import pytest
 from rcl_interfaces.msg import ParameterType
 from rclpy.parameter import Parameter
 
-from hapfi_ros.nodes.planner_config import BY_NAME, PARAMETERS, RUNTIME, check
+from hapfi_ros.nodes.planner_config import BY_NAME, PARAMETERS, RUNTIME, check, detections_input
 from hapfi_ros.planning_session import RUNTIME_SETTINGS
 
 UNCONFIGURED, INACTIVE, ACTIVE = (False, False), (True, False), (True, True)
@@ -31,6 +34,9 @@ def test_descriptors_state_ranges_choices_and_when_each_parameter_is_read():
     assert BY_NAME["autostart"].descriptor().read_only and not trigger.read_only
     assert {parameter.name for parameter in PARAMETERS if parameter.read == RUNTIME} == set(RUNTIME_SETTINGS)
     for parameter in PARAMETERS:  # every default is of a ROS parameter type and within its own limits
+        if parameter.name == "label_map":  # none: a string array only when set
+            assert parameter.default == Parameter.Type.STRING_ARRAY
+            continue
         assert Parameter(parameter.name, value=parameter.default).type_ != ParameterType.PARAMETER_NOT_SET
         assert check([Parameter(parameter.name, value=parameter.default)], *UNCONFIGURED).successful
 
@@ -54,3 +60,21 @@ def test_what_activate_reads_is_settable_while_not_active_and_runtime_parameters
 def test_values_outside_the_choices_are_refused_with_the_choices():
     assert refused("trigger", "sometimes", UNCONFIGURED) == "trigger must be one of executed, frame, got 'sometimes'"
     assert "best_effort, reliable" in refused("image_reliability", "fast", INACTIVE)
+
+
+def test_vision_msgs_and_label_maps_are_checked_when_set(monkeypatch):
+    monkeypatch.setitem(sys.modules, "vision_msgs", None)  # as where it is not installed
+    assert refused("detections_format", "vision_msgs", INACTIVE).startswith(
+        "detections_format: vision_msgs is not installed here: apt install ros-jazzy-vision-msgs")
+    assert refused("detections_format", "json", INACTIVE) == ""
+    assert refused("label_map", ["7=Apple", "8=cup"], INACTIVE) == ""
+    assert "entry '8=Unicorn' must be <class id>=<object name" in refused("label_map", ["8=Unicorn"], INACTIVE)
+
+
+def test_json_detections_are_read_from_a_string():
+    from std_msgs.msg import String
+
+    values = {"detections_format": "json", "label_map": None}
+    message_type, parse = detections_input(values.get)
+    text = json.dumps({"stamp": {"sec": 1, "nanosec": 0}, "width": 8, "height": 6, "detections": []})
+    assert message_type is String and parse(String(data=text)).width == 8

@@ -23,6 +23,7 @@ from hapfi_ros.ros_io import (
     MAX_DETECTIONS_BYTES,
     MAX_INSTRUCTION_BYTES,
     Detections,
+    detections_from_vision,
     parse_detections,
     parse_episode,
     parse_executed,
@@ -75,6 +76,21 @@ def test_parse_detections_accepts_or_raises_invalid_input(text):
         assert isinstance(box["label"], str) and box["label"]
     mask = box_mask(detections.as_list(), detections.width, detections.height, 14)
     assert mask.shape == (14, 14) and int(mask.min()) >= 0  # what the parser accepts, the model can draw
+
+
+@PROPERTY
+@given(st.lists(st.tuples(st.lists(st.tuples(st.sampled_from(["Apple", "7", "", "Unicorn"]) | json_values, numbers),
+                                   max_size=3),
+                          st.tuples(numbers, numbers, numbers, numbers)), max_size=4),
+       st.dictionaries(st.sampled_from(["7", "8"]), st.sampled_from(["Apple", "Bowl"])))
+def test_vision_msgs_detections_accept_or_raise_invalid_input(detections, label_map):
+    try:
+        parsed = detections_from_vision(0, "camera", detections, label_map)
+    except InvalidInput:
+        return
+    for box in parsed.boxes:
+        x_min, y_min, x_max, y_max = box["bbox"]
+        assert isinstance(box["label"], str) and box["label"] and x_min <= x_max and y_min <= y_max
 
 
 @PROPERTY

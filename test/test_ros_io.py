@@ -1,9 +1,11 @@
-"""Image conversion from message buffers, bounded JSON parsing and stamps (no ROS graph needed)."""
+"""Image conversion from message buffers, bounded JSON parsing, vision_msgs detections as plain values and
+stamps (no ROS graph, no vision_msgs needed)."""
 
 from __future__ import annotations
 
 import array
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,11 +13,14 @@ import pytest
 from hapfi_ros.ros_io import (
     MAX_DETECTIONS,
     ExecutedReport,
+    detections_from_vision,
+    detections_from_vision_msg,
     ns_to_stamp,
     parse_detections,
     parse_episode,
     parse_executed,
     parse_instruction,
+    parse_label_map,
     rgb_from_image,
     rgb_from_image_msg,
     stamp_from_json,
@@ -104,6 +109,59 @@ def test_detections_parse():
 def test_bad_detections_are_rejected(text, message):
     with pytest.raises(InvalidInput, match=message):
         parse_detections(text)
+
+
+def test_vision_msgs_detections_take_the_best_hypothesis_and_the_box_from_center_and_size():
+    detections = detections_from_vision(7, "camera", [
+        ([("Bowl", 0.2), ("Apple", 0.9), ("Cup", 0.9)], (20.0, 30.0, 10.0, 4.0)),  # a tie keeps the first
+        ([("41", 0.5)], (5.0, 5.0, 0.0, 0.0)),  # a numeric id through the label map
+        ([("Unicorn", 1.0)], (1.0, 1.0, 2.0, 2.0)),  # not in the vocabulary: kept, the model ignores it
+    ], {"41": "Cup"})
+    assert (detections.stamp_ns, detections.width, detections.height) == (7, None, None)  # the image's size
+    assert detections.as_list() == [{"label": "Apple", "score": 0.9, "bbox": [15.0, 28.0, 25.0, 32.0]},
+                                    {"label": "Cup", "score": 0.5, "bbox": [5.0, 5.0, 5.0, 5.0]},
+                                    {"label": "Unicorn", "score": 1.0, "bbox": [0.0, 0.0, 2.0, 2.0]}]
+
+
+def vision_message(class_id="Apple", score=0.8, box=(10.0, 20.0, 4.0, 6.0)) -> SimpleNamespace:
+    """A stand-in for a vision_msgs/Detection2DArray with one detection (the same attributes)."""
+    center_x, center_y, size_x, size_y = box
+    result = SimpleNamespace(hypothesis=SimpleNamespace(class_id=class_id, score=score))
+    bbox = SimpleNamespace(center=SimpleNamespace(position=SimpleNamespace(x=center_x, y=center_y)),
+                           size_x=size_x, size_y=size_y)
+    header = SimpleNamespace(stamp=SimpleNamespace(sec=2, nanosec=5), frame_id="camera")
+    return SimpleNamespace(header=header, detections=[SimpleNamespace(results=[result], bbox=bbox)])
+
+
+def test_vision_msgs_message_fields_are_read_as_plain_values():
+    detections = detections_from_vision_msg(vision_message(), {})
+    assert (detections.stamp_ns, detections.frame_id) == (2_000_000_005, "camera")
+    assert detections.as_list() == [{"label": "Apple", "score": 0.8, "bbox": [8.0, 17.0, 12.0, 23.0]}]
+
+
+@pytest.mark.parametrize("message, error", [
+    (vision_message(score=float("nan")), "score must be a finite number"),
+    (vision_message(box=(1.0, 1.0, -2.0, 1.0)), "is negative"),
+    (vision_message(box=(float("inf"), 1.0, 2.0, 1.0)), "bbox must be a finite number"),
+    (vision_message(class_id=""), "class_id must be a non-empty string"),
+])
+def test_bad_vision_msgs_detections_are_rejected(message, error):
+    with pytest.raises(InvalidInput, match=error):
+        detections_from_vision_msg(message, {})
+
+
+def test_empty_or_oversized_vision_msgs_detections_are_rejected():
+    with pytest.raises(InvalidInput, match="no hypothesis"):
+        detections_from_vision(0, "", [([], (1.0, 1.0, 1.0, 1.0))], {})
+    with pytest.raises(InvalidInput, match="at most 1000"):
+        detections_from_vision(0, "", [([("Apple", 1.0)], (1.0, 1.0, 1.0, 1.0))] * 1001, {})
+
+
+def test_label_maps_name_vocabulary_objects():
+    assert parse_label_map(["0=Apple", " 41 = cup "]) == {"0": "Apple", "41": "cup"}
+    for bad in (["0:Apple"], ["=Apple"], ["3=Unicorn"]):
+        with pytest.raises(InvalidInput, match="must be <class id>=<object name of the vocabulary>"):
+            parse_label_map(bad)
 
 
 def test_oversized_detections_are_rejected_before_parsing():

@@ -4,7 +4,9 @@
 For each episode it publishes ``alfred/episode`` and the instruction, then for each step the frame
 (``camera/image_raw``) and its ``detections`` with the bag's stamps, waits for the planner's
 ``hapfi/subgoal`` for that step (re-publishing the same frame every 0.5 s), and reports the expert's
-sub-goal on ``hapfi/executed`` (teacher forcing). With ``--record OUT`` it writes a plan bag
+sub-goal on ``hapfi/executed`` (teacher forcing), each report naming the step it completes. Detections go
+out as the bag has them (JSON) or, with ``--detections-format vision_msgs``, as ``vision_msgs/Detection2DArray``
+(for a planner with ``detections_format:=vision_msgs``). With ``--record OUT`` it writes a plan bag
 (:mod:`hapfi_ros.recording`), closed cleanly at the end, on Ctrl-C and on SIGTERM. At the end it
 prints the score table.
 
@@ -30,7 +32,7 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from hapfi_ros.nodes.messages import image_message
+from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, detection2d_array, image_message, import_vision_msgs
 from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
 from hapfi_ros.recording import PlanPairer
 from hapfi_ros.ros_io import ns_to_stamp
@@ -72,12 +74,14 @@ def resolve_episode_bags(spec: str) -> list[Path]:
 class AlfredPlayer(Node):
     """Publishes what a robot would and listens for the planner's answers."""
 
-    def __init__(self, record: Path | None, stop_signals: list[int]) -> None:
+    def __init__(self, record: Path | None, stop_signals: list[int], detections_format: str = "json") -> None:
         super().__init__(NODE_NAME)
         self.episode_pub = self.create_publisher(String, EPISODE, LATCHED)
         self.instruction_pub = self.create_publisher(String, INSTRUCTION, LATCHED)
         self.image_pub = self.create_publisher(Image, CAMERA, CAMERA_PUBLISHER)
-        self.detections_pub = self.create_publisher(String, DETECTIONS, RELIABLE)
+        self.vision_msgs = detections_format == "vision_msgs"
+        detections_type = import_vision_msgs().Detection2DArray if self.vision_msgs else String
+        self.detections_pub = self.create_publisher(detections_type, DETECTIONS, RELIABLE)
         self.executed_pub = self.create_publisher(String, EXECUTED, EVERY_MESSAGE)
         self.create_subscription(String, SUBGOAL, self.on_subgoal, EVERY_MESSAGE)
         self.answers: list[str] = []
@@ -122,7 +126,8 @@ class AlfredPlayer(Node):
 
     def publish_frame(self, stamp_ns: int, rgb: np.ndarray, detections: dict[str, Any]) -> None:
         self.image_pub.publish(image_message(rgb, stamp_ns, frame_id=detections.get("frame_id", "camera")))
-        self.detections_pub.publish(String(data=json.dumps({**detections, "stamp": ns_to_stamp(stamp_ns)})))
+        self.detections_pub.publish(detection2d_array(detections, stamp_ns) if self.vision_msgs
+                                    else String(data=json.dumps({**detections, "stamp": ns_to_stamp(stamp_ns)})))
 
     def wait_for_answer(self, executor: SingleThreadedExecutor, episode_id: str, step: int, publish,
                         timeout_s: float, published: bool = False) -> dict[str, Any]:
@@ -198,8 +203,12 @@ def main(args: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=10.0,
                         help="seconds to wait for the planner and for each answer (default 10)")
     parser.add_argument("--record", type=Path, help="write the plans to this new plan bag folder")
+    parser.add_argument("--detections-format", choices=DETECTIONS_FORMATS, default="json",
+                        help="publish detections as JSON strings (default) or vision_msgs/Detection2DArray")
     options = parser.parse_args(argv)
     try:
+        if options.detections_format == "vision_msgs":
+            import_vision_msgs()
         bags = resolve_episode_bags(options.episode)
         if options.record is not None and options.record.exists():
             raise InvalidInput(f"{options.record} exists; --record needs a new folder")
@@ -213,7 +222,7 @@ def main(args: list[str] | None = None) -> int:
     node = None
     status = 0
     try:
-        node = AlfredPlayer(options.record, stop_signals)
+        node = AlfredPlayer(options.record, stop_signals, options.detections_format)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         for bag in bags:

@@ -1,4 +1,5 @@
-"""The ROS messages the nodes publish, built from plain values (what they read is parsed in ``ros_io``)."""
+"""The ROS messages the nodes publish, built from plain values (what they read is parsed in ``ros_io``), and
+``vision_msgs``, which only some machines have."""
 
 from __future__ import annotations
 
@@ -9,6 +10,21 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import Image
 
 from hapfi_ros.ros_io import NS_PER_S
+from hapfi_ros.subgoal import InvalidInput
+
+#: How detections travel on ``detections``: DESIGN §3's JSON in a std_msgs/String, or vision_msgs/Detection2DArray.
+DETECTIONS_FORMATS = ("json", "vision_msgs")
+VISION_MSGS_MISSING = ("vision_msgs is not installed here: apt install ros-jazzy-vision-msgs on a ROS machine "
+                       "(on a pip-only one: make ros-tools, then source .ros-ws/setup.bash)")
+
+
+def import_vision_msgs() -> Any:
+    """The ``vision_msgs.msg`` module, or InvalidInput saying how to install it."""
+    try:
+        import vision_msgs.msg
+    except ImportError:
+        raise InvalidInput(VISION_MSGS_MISSING) from None
+    return vision_msgs.msg
 
 
 def set_stamp(message: Any, stamp_ns: int) -> None:
@@ -33,4 +49,22 @@ def diagnostic_array(name: str, message: str, values: dict[str, Any], degraded: 
                               values=[KeyValue(key=key, value=str(value)) for key, value in values.items()])
     array = DiagnosticArray(status=[status])
     array.header.stamp = stamp
+    return array
+
+
+def detection2d_array(detections: dict[str, Any], stamp_ns: int) -> Any:
+    """The ``vision_msgs/Detection2DArray`` of a detections JSON message (DESIGN §3), stamped ``stamp_ns``:
+    one hypothesis per box (``class_id`` = label), the box as center and size in pixels."""
+    vision = import_vision_msgs()
+    array = vision.Detection2DArray()
+    set_stamp(array, stamp_ns)
+    array.header.frame_id = detections.get("frame_id", "camera")
+    for box in detections["detections"]:
+        x_min, y_min, x_max, y_max = (float(value) for value in box["bbox"])
+        result = vision.ObjectHypothesisWithPose()
+        result.hypothesis.class_id, result.hypothesis.score = box["label"], float(box.get("score", 1.0))
+        detection = vision.Detection2D(header=array.header, results=[result])
+        detection.bbox.center.position.x, detection.bbox.center.position.y = (x_min + x_max) / 2, (y_min + y_max) / 2
+        detection.bbox.size_x, detection.bbox.size_y = x_max - x_min, y_max - y_min
+        array.detections.append(detection)
     return array

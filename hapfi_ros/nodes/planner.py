@@ -66,8 +66,8 @@ class PlannerNode(LifecycleNode):
                                              and self.trigger_activate() == TransitionCallbackReturn.SUCCESS):
             raise planner_config.StartupError("autostart: the planner could not be configured (the log says why)")
 
-    def _value(self, name: str) -> Any:
-        return self.get_parameter(name).value
+    def _value(self, name: str) -> Any:  # None for one not set (label_map)
+        return self.get_parameter_or(name, Parameter(name)).value
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         for parameter in parameters:
@@ -90,9 +90,10 @@ class PlannerNode(LifecycleNode):
         self.subgoal_pub = self.create_publisher(String, SUBGOAL, qos.EVERY_MESSAGE, event_callbacks=events)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, qos.RELIABLE)
         self._opened += [(self.destroy_publisher, self.subgoal_pub), (self.destroy_publisher, self.diagnostics_pub)]
-        camera, instruction = planner_config.subscription_qos(self._value)
+        camera, detections, instruction = planner_config.subscription_qos(self._value)
+        detections_type, self._parse_detections = planner_config.detections_input(self._value)
         self._subscribe(Image, CAMERA, camera, self.on_image, "image_reliability")
-        self._subscribe(String, DETECTIONS, qos.RELIABLE, self.on_detections)
+        self._subscribe(detections_type, DETECTIONS, detections, self.on_detections, "detections_reliability")
         self._subscribe(String, INSTRUCTION, instruction, self.on_instruction, "instruction_durability")
         self._subscribe(String, EXECUTED, qos.EVERY_MESSAGE, self.on_executed)
         self._subscribe(String, EPISODE, qos.LATCHED, self.on_episode)
@@ -145,8 +146,8 @@ class PlannerNode(LifecycleNode):
         stamp_ns = ros_io.stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
         self._feed(CAMERA, ros_io.rgb_from_image_msg, msg, partial(self.session.on_image, stamp_ns))
 
-    def on_detections(self, msg: String) -> None:
-        self._feed(DETECTIONS, ros_io.parse_detections, msg.data, self.session.on_detections)
+    def on_detections(self, msg: Any) -> None:
+        self._feed(DETECTIONS, self._parse_detections, msg, self.session.on_detections)
 
     def on_instruction(self, msg: String) -> None:
         self._feed(INSTRUCTION, ros_io.parse_instruction, msg.data, self.session.on_instruction)

@@ -24,9 +24,12 @@ from typing import Any
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
 
-from hapfi_ros.nodes.qos import camera_subscription, instruction_subscription
+from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, import_vision_msgs
+from hapfi_ros.nodes.qos import camera_subscription, detections_subscription, instruction_subscription
 from hapfi_ros.planning_session import TRIGGERS, PlanningSession
+from hapfi_ros.ros_io import Detections, detections_from_vision_msg, parse_detections, parse_label_map
 from hapfi_ros.subgoal import InvalidInput
 
 STARTUP, CONFIGURE, ACTIVATE, RUNTIME = "startup", "configure", "activate", "runtime"
@@ -38,7 +41,8 @@ DURABILITIES = {"transient_local": DurabilityPolicy.TRANSIENT_LOCAL, "volatile":
 
 @dataclass(frozen=True)
 class PlannerParameter:
-    """One parameter: its default (which gives its type), what it means, when it is read, what it allows."""
+    """One parameter: its default (which gives its type; a ``Parameter.Type`` for none), what it means, when
+    it is read, what it allows."""
 
     name: str
     default: Any
@@ -77,6 +81,12 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
                      "training)", RUNTIME, bounds=(0.0, 1.0)),
     PlannerParameter("image_reliability", "best_effort", "camera QoS reliability (must suit the camera driver)",
                      ACTIVATE, choices=tuple(RELIABILITIES)),
+    PlannerParameter("detections_format", "json", "detections: std_msgs/String JSON or vision_msgs/Detection2DArray",
+                     ACTIVATE, choices=DETECTIONS_FORMATS),
+    PlannerParameter("detections_reliability", "reliable", "detections QoS reliability (must suit the detector)",
+                     ACTIVATE, choices=tuple(RELIABILITIES)),
+    PlannerParameter("label_map", Parameter.Type.STRING_ARRAY, "vision_msgs class ids to object names, "
+                     "[\"0=Apple\", ...] (unset: the class ids are object names)", ACTIVATE),
     PlannerParameter("instruction_durability", "transient_local", "instruction QoS durability (volatile hears "
                      "plain publishers such as ros2 topic pub)", ACTIVATE, choices=tuple(DURABILITIES)),
 )
@@ -86,6 +96,13 @@ BY_NAME = {parameter.name: parameter for parameter in PARAMETERS}
 def _refusal(spec: PlannerParameter, value: Any, configured: bool, active: bool) -> str | None:
     if spec.choices and value not in spec.choices:
         return f"{spec.name} must be one of {', '.join(spec.choices)}, got {value!r}"
+    try:
+        if spec.name == "label_map":
+            parse_label_map(value or [])
+        elif spec.name == "detections_format" and value == "vision_msgs":
+            import_vision_msgs()
+    except InvalidInput as error:
+        return f"{spec.name}: {error}"
     if spec.read == CONFIGURE and configured:
         return (f"{spec.name} is read by configure and the planner is configured: deactivate, cleanup, set it, "
                 "configure (ros2 lifecycle set <node> cleanup ...)")
@@ -141,7 +158,17 @@ def build_session(value: Callable[[str], Any], logger: Any,
                      f"trigger {value('trigger')}")
 
 
-def subscription_qos(value: Callable[[str], Any]) -> tuple[QoSProfile, QoSProfile]:
-    """What ``activate`` subscribes with, from the parameters: the camera's and the instruction's QoS."""
+def subscription_qos(value: Callable[[str], Any]) -> tuple[QoSProfile, QoSProfile, QoSProfile]:
+    """What ``activate`` subscribes with, from the parameters: the camera's, the detections' and the
+    instruction's QoS."""
     return (camera_subscription(RELIABILITIES[value("image_reliability")]),
+            detections_subscription(RELIABILITIES[value("detections_reliability")]),
             instruction_subscription(DURABILITIES[value("instruction_durability")]))
+
+
+def detections_input(value: Callable[[str], Any]) -> tuple[type, Callable[[Any], Detections]]:
+    """What ``activate`` subscribes to on ``detections`` (the message type) and how it reads it."""
+    if value("detections_format") == "json":
+        return String, lambda msg: parse_detections(msg.data)
+    label_map = parse_label_map(value("label_map") or [])
+    return import_vision_msgs().Detection2DArray, lambda msg: detections_from_vision_msg(msg, label_map)

@@ -20,8 +20,13 @@ def instruction_subscription(durability: DurabilityPolicy) -> QoSProfile:
                       durability=durability)
 
 
+def detections_subscription(reliability: ReliabilityPolicy) -> QoSProfile:
+    """The planner's detections subscription: the last 10, reliable or best effort (a best-effort detector)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=reliability)
+
+
 #: Detections and diagnostics.
-RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+RELIABLE = detections_subscription(ReliabilityPolicy.RELIABLE)
 #: Instruction and alfred/episode: a late subscriber (a restarted planner) still gets the last one.
 LATCHED = instruction_subscription(DurabilityPolicy.TRANSIENT_LOCAL)
 #: A camera publisher: reliable serves both best-effort and reliable subscriptions; only the newest frames.
