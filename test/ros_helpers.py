@@ -73,6 +73,17 @@ def planner_params(path: Path, checkpoint: Path, **parameters: Any) -> Path:
     return path
 
 
+def tiny_checkpoint(folder: Path) -> Path:
+    """A tiny random full-row checkpoint in ``folder``: what the planner processes of most tests load."""
+    from hapfi_ros.model.checkpoint import save_checkpoint
+
+    from .test_model import tiny_model, tiny_tokenizer
+
+    tokenizer = tiny_tokenizer()
+    save_checkpoint(folder, tiny_model("full", tokenizer), tokenizer)
+    return folder
+
+
 def start_planner(env: dict[str, str], params: Path, log: Path, *ros_args: str) -> subprocess.Popen:
     """The planner entry point with a parameter file; returns once it waits for an instruction."""
     with log.open("a") as out:

@@ -15,11 +15,19 @@ import time
 import numpy as np
 import pytest
 
-from hapfi_ros.model.checkpoint import save_checkpoint
 from hapfi_ros.topics import INSTRUCTION
 
-from .ros_helpers import DOMAINS, NS_PER_S, PLANNER, Robot, planner_params, ros_env, stop_process, wait_for_text
-from .test_model import tiny_model, tiny_tokenizer
+from .ros_helpers import (
+    DOMAINS,
+    NS_PER_S,
+    PLANNER,
+    Robot,
+    planner_params,
+    ros_env,
+    stop_process,
+    tiny_checkpoint,
+    wait_for_text,
+)
 
 pytestmark = pytest.mark.skipif(not PLANNER.exists(), reason="entry points missing: run .venv/bin/pip install "
                                                                "--no-deps --no-build-isolation -e .")
@@ -30,10 +38,7 @@ PICKUP = {"action": "PickupObject", "object": "Apple", "receptacle": "empty"}
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("checkpoint") / "tiny-full"
-    tokenizer = tiny_tokenizer()
-    save_checkpoint(folder, tiny_model("full", tokenizer), tokenizer)
-    return folder
+    return tiny_checkpoint(tmp_path_factory.mktemp("checkpoint") / "tiny-full")
 
 
 def call(robot: Robot, service_type, name: str, request, timeout: float = 30):

@@ -16,7 +16,6 @@ import pytest
 from hapfi_ros.alfred.bags import read_episode_bag, write_episode_bag
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
-from hapfi_ros.model.checkpoint import save_checkpoint
 from hapfi_ros.recording import read_plan_bags
 from hapfi_ros.topics import DIAGNOSTICS, SUBGOAL
 
@@ -31,8 +30,8 @@ from .ros_helpers import (
     ros_env,
     start_planner,
     stop_process,
+    tiny_checkpoint,
 )
-from .test_model import tiny_model, tiny_tokenizer
 
 pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
                                 reason="entry points missing: run .venv/bin/pip install --no-deps "
@@ -45,8 +44,7 @@ def test_two_planners_in_two_namespaces_plan_their_own_episodes(tmp_path):
 
     from hapfi_ros.nodes.qos import RELIABLE
 
-    tokenizer = tiny_tokenizer()
-    save_checkpoint(tmp_path / "checkpoint", tiny_model("full", tokenizer), tokenizer)
+    tiny_checkpoint(tmp_path / "checkpoint")
     episodes = load_episodes(FIXTURE_ALFRED, "train", "location")[:2]
     bags = [write_episode_bag(tmp_path / f"bag{index}", render_episode(episode, seed=0, size=32))
             for index, episode in enumerate(episodes)]

@@ -19,7 +19,6 @@ import pytest
 from hapfi_ros.alfred.bags import read_episode_bag, write_episode_bag
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
-from hapfi_ros.model.checkpoint import save_checkpoint
 from hapfi_ros.topics import DIAGNOSTICS, EPISODE, EXECUTED, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
 
 from .ros_helpers import (
@@ -32,9 +31,9 @@ from .ros_helpers import (
     read_bag,
     ros_env,
     run_player,
+    tiny_checkpoint,
     wait_for_text,
 )
-from .test_model import tiny_model, tiny_tokenizer
 
 pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
                                 reason="entry points missing: run .venv/bin/pip install --no-deps "
@@ -57,8 +56,7 @@ def bags(tmp_path_factory, valid_seen_tar) -> dict[str, Path]:
 def planner(tmp_path_factory):
     """A planner process on its own domain, parameters from YAML, topics remapped."""
     tmp_path = tmp_path_factory.mktemp("planner")
-    tokenizer = tiny_tokenizer()
-    save_checkpoint(tmp_path / "checkpoint", tiny_model("full", tokenizer), tokenizer)
+    tiny_checkpoint(tmp_path / "checkpoint")
     params = tmp_path / "params.yaml"
     params.write_text("hapfi_planner:\n  ros__parameters:\n"
                       f"    checkpoint: \"{tmp_path / 'checkpoint'}\"\n    history_length: 2\n"

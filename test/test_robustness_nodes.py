@@ -18,7 +18,7 @@ import pytest
 from hapfi_ros.alfred.bags import BagWriter, read_episode_bag, write_episode_bag
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
-from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from hapfi_ros.model.checkpoint import load_checkpoint
 from hapfi_ros.ros_io import parse_detections
 from hapfi_ros.topics import CAMERA, EPISODE, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
 
@@ -40,9 +40,9 @@ from .ros_helpers import (
     rss_mib,
     start_planner,
     stop_process,
+    tiny_checkpoint,
     wait_for_text,
 )
-from .test_model import tiny_model, tiny_tokenizer
 
 pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
                                 reason="entry points missing: run .venv/bin/pip install --no-deps "
@@ -58,10 +58,7 @@ def s(seconds: float) -> int:
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("checkpoint") / "tiny-full"
-    tokenizer = tiny_tokenizer()
-    save_checkpoint(folder, tiny_model("full", tokenizer), tokenizer)
-    return folder
+    return tiny_checkpoint(tmp_path_factory.mktemp("checkpoint") / "tiny-full")
 
 
 @pytest.fixture(scope="module")

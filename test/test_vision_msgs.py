@@ -15,7 +15,6 @@ import sys
 import numpy as np
 import pytest
 
-from hapfi_ros.model.checkpoint import save_checkpoint
 from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, VISION_MSGS_MISSING, image_message
 from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model, find_shipped_path
 from hapfi_ros.topics import DETECTIONS, SUBGOAL
@@ -33,8 +32,8 @@ from .ros_helpers import (
     run_player,
     start_planner,
     stop_process,
+    tiny_checkpoint,
 )
-from .test_model import tiny_model, tiny_tokenizer
 from .test_online_offline import SCORED
 
 try:
@@ -95,8 +94,7 @@ def test_a_best_effort_detector_with_numeric_class_ids_and_bad_arrays_counted(tm
 
     from hapfi_ros.nodes.messages import detection2d_array
 
-    tokenizer = tiny_tokenizer()
-    save_checkpoint(tmp_path / "checkpoint", tiny_model("full", tokenizer), tokenizer)
+    tiny_checkpoint(tmp_path / "checkpoint")
     env = ros_env(tmp_path, next(DOMAINS))
     params = planner_params(tmp_path / "params.yaml", tmp_path / "checkpoint", detections_format="vision_msgs",
                             detections_reliability="best_effort", label_map=["7=Apple"], image_reliability="reliable")
