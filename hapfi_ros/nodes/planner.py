@@ -64,7 +64,7 @@ class PlannerNode(LifecycleNode):
             raise planner_config.StartupError(f"{error}; see config/planner.yaml for each parameter") from None
         if self._value("autostart") and not (self.trigger_configure() == TransitionCallbackReturn.SUCCESS
                                              and self.trigger_activate() == TransitionCallbackReturn.SUCCESS):
-            raise planner_config.StartupError("autostart: the planner could not be configured (the log says why)")
+            raise planner_config.StartupError("autostart: configure or activate failed (the log above says why)")
 
     def _value(self, name: str) -> Any:  # None for one not set (label_map)
         return self.get_parameter_or(name, Parameter(name)).value
