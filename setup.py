@@ -42,6 +42,7 @@ setup(
             "hapfi = hapfi_ros.cli:main",
             "planner = hapfi_ros.nodes.planner:main",
             "alfred_player = hapfi_ros.nodes.alfred_player:main",
+            "alfred_sim = hapfi_ros.nodes.alfred_sim:main",
         ],
     },
 )

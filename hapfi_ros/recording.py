@@ -4,7 +4,9 @@ A plan bag (rosbag2 MCAP, written with :class:`~hapfi_ros.alfred.bags.BagWriter`
 ``alfred/episode`` (episode metadata), every ``hapfi/subgoal`` the player received and, for each,
 the matching ``alfred/expert_subgoal`` (same ``episode`` and ``step`` keys, ``"recovery": true`` on
 recovery steps). :class:`PlanPairer` turns those messages into :class:`StepRecord` s for the Scorer,
-both live in the player and offline in ``hapfi score``.
+both live in the player and offline in ``hapfi score``. A closed-loop plan bag (``alfred_sim``) has no
+expert sub-goals: it holds the ``hapfi/executed`` reports of what was executed and each episode's
+``alfred/outcome``, which the pairer collects for ``rollout.summarize``.
 """
 
 from __future__ import annotations
@@ -15,10 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from hapfi_ros.subgoal import InvalidInput, SubGoal
-from hapfi_ros.topics import EPISODE, EXPERT_SUBGOAL, SUBGOAL
+from hapfi_ros.topics import EPISODE, EXPERT_SUBGOAL, OUTCOME, SUBGOAL
 from hapfi_ros.training.metrics import Scorer, StepRecord
 
-PLAN_TOPICS = (EPISODE, SUBGOAL, EXPERT_SUBGOAL)
+PLAN_TOPICS = (EPISODE, SUBGOAL, EXPERT_SUBGOAL, OUTCOME)
+#: The keys of an ``alfred/outcome`` (``EpisodeRun.outcome``) that ``rollout.summarize`` reads.
+OUTCOME_KEYS = ("episode", "task_type", "success", "goal_conditions", "steps", "expert_steps", "stopped",
+                "failures_injected", "failures_planned", "precondition_failures")
 
 
 def _step_key(data: dict[str, Any], topic: str) -> tuple[str, int]:
@@ -36,6 +41,8 @@ class PlanPairer:
         self.plans: dict[tuple[str, int], SubGoal] = {}
         self.experts: dict[tuple[str, int], tuple[SubGoal, bool]] = {}
         self.duplicate_plans = 0
+        #: The ``alfred/outcome`` of every closed-loop episode, in order.
+        self.outcomes: list[dict[str, Any]] = []
 
     def add(self, topic: str, text: str) -> None:
         """One message of a plan bag (other topics are ignored)."""
@@ -51,6 +58,12 @@ class PlanPairer:
             if not isinstance(data.get("episode"), str):
                 raise InvalidInput(f"{EPISODE} message without an 'episode' id: {text!r:.120}")
             self.task_types[data["episode"]] = str(data.get("task_type", "unknown"))
+            return
+        if topic == OUTCOME:
+            missing = [key for key in OUTCOME_KEYS if key not in data]
+            if missing:
+                raise InvalidInput(f"{OUTCOME} message without {', '.join(missing)}: {text!r:.120}")
+            self.outcomes.append(data)
             return
         key = _step_key(data, topic)
         subgoal = SubGoal.from_dict(data)

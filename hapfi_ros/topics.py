@@ -13,4 +13,6 @@ SUBGOAL = "hapfi/subgoal"
 EPISODE = "alfred/episode"
 #: The expert's sub-goal of each step, in episode bags and recorded plan bags.
 EXPERT_SUBGOAL = "alfred/expert_subgoal"
+#: The outcome of each closed-loop episode (``alfred_sim`` and its plan bags).
+OUTCOME = "alfred/outcome"
 DIAGNOSTICS = "/diagnostics"

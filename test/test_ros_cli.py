@@ -38,7 +38,7 @@ def test_setup_bash_gives_ros2_and_this_checkouts_package(ros_tools, tmp_path):
     env = shell_env(tmp_path, next(DOMAINS))
     executables = run_sourced(["ros2", "pkg", "executables", "hapfi_ros"], env)
     assert executables.returncode == 0, executables.stdout
-    assert {"hapfi_ros planner", "hapfi_ros alfred_player", "hapfi_ros hapfi"} <= set(
+    assert {"hapfi_ros planner", "hapfi_ros alfred_player", "hapfi_ros alfred_sim", "hapfi_ros hapfi"} <= set(
         executables.stdout.splitlines()), executables.stdout
     prefix = run_sourced(["ros2", "pkg", "prefix", "hapfi_ros"], env)
     assert prefix.stdout.strip() == str(ROS_WS / "install" / "hapfi_ros"), prefix.stdout

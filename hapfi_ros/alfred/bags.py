@@ -6,6 +6,10 @@ Layout of an episode bag (DESIGN §3), all ``std_msgs/msg/String`` JSON but the 
 ``alfred/expert_subgoal`` at the same stamp, ``hapfi/executed`` (the robot's report of step n-1)
 just before frame n. Compression is zstd per chunk (``CompressionMode.STORAGE``), which
 ``mcap_ros2`` readers understand.
+
+The ``alfred/episode`` metadata carries the ALFRED episode itself (``Episode.metadata``: task type,
+``pddl_params``, the plan) and, for rendered bags, the floor plan's ``scene_objects``, so that
+``alfred_sim`` runs a bag's episode closed loop without the ALFRED data (``executable_episodes``).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from rosbags.rosbag2.errors import WriterError
 from rosbags.typesys import Stores, get_typestore
 
 from hapfi_ros.alfred.synth import T0_NS, EpisodeStep, SyntheticEpisode, executed_reports, expert_message
+from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.ros_io import rgb_from_image_msg, stamp_to_ns
 from hapfi_ros.subgoal import InvalidInput, SubGoal
 
@@ -207,6 +212,31 @@ def read_episode_bag(folder: str | Path) -> SyntheticEpisode:
         steps.append(EpisodeStep(int(expert.get("step", len(steps))), stamp_ns, image, detections[stamp_ns],
                                  subgoal, bool(expert.get("recovery", False))))
     return SyntheticEpisode(metadata or {}, instruction or "", steps)
+
+
+def read_episode_metadata(folder: str | Path) -> dict:
+    """An episode bag's ``alfred/episode`` metadata (its first message), without reading the frames."""
+    folder = Path(folder)
+    for topic, _, message in iter_bag_messages(folder):
+        if topic == "alfred/episode":
+            return _json(folder, topic, message.data)
+    raise BagError(f"bag {folder} has no alfred/episode message")
+
+
+def executable_episodes(folders: list[Path]) -> tuple[list[Episode], dict[str, list[str]]]:
+    """The ALFRED episodes of episode bags (``Episode.from_metadata``) and the object types of their floor
+    plans where the bags carry them (rendered bags do; ``EpisodeRun``'s ``scene_objects``)."""
+    episodes, scene_objects = [], {}
+    for folder in folders:
+        metadata = read_episode_metadata(folder)
+        try:
+            episode = Episode.from_metadata(metadata)
+        except InvalidInput as error:
+            raise BagError(f"bag {folder}: {error}") from None
+        episodes.append(episode)
+        if isinstance(metadata.get("scene_objects"), list):
+            scene_objects[episode.floor_plan] = [str(name) for name in metadata["scene_objects"]]
+    return episodes, scene_objects
 
 
 def find_episode_bags(path: str | Path) -> list[Path]:

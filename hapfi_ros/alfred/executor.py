@@ -38,7 +38,7 @@ import numpy as np
 
 from hapfi_ros.alfred.executable_world import ExecutableWorldBuilder
 from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, is_pickupable
-from hapfi_ros.alfred.render import stable_hash
+from hapfi_ros.alfred.render import RENDER_VERSION, stable_hash
 from hapfi_ros.alfred.synth import (
     DROP,
     WRONG_NAVIGATION,
@@ -279,6 +279,13 @@ class EpisodeRun:
     @property
     def done(self) -> bool:
         return self.stopped or self.steps >= self.step_limit
+
+    def metadata(self) -> dict:
+        """The ``alfred/episode`` JSON of this run: the episode's, with the seed, failure rate, frame size
+        and step limit of the closed loop."""
+        return {**self.episode.metadata("synthetic"), "closed_loop": True, "seed": self.seed,
+                "failure_rate": self.failure_rate, "size": self.size, "step_limit": self.step_limit,
+                "render_version": RENDER_VERSION}
 
     def observation(self) -> Observation:
         """The current step's frame and detections (rendered once per step)."""

@@ -201,3 +201,21 @@ TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("Success", "success_rate"), ("GC", "goal_condition_rate"), ("Steps", "steps_per_episode"),
     ("Expert steps", "expert_steps_per_episode"), ("Failures", "failures_injected"),
     ("Recovered", "episodes_recovered"), ("Recovery %", "recovery_rate"))
+
+
+def format_summary(name: str, summary: dict) -> str:
+    """The rollout table of one planner's ``summarize`` and its success per task type."""
+    from hapfi_ros.training.metrics import format_table
+
+    return "\n".join([format_table([(name, summary)], columns=TABLE_COLUMNS), "", "per task type:",
+                      format_table(sorted(summary["per_task_type"].items()), title="task type",
+                                   columns=TABLE_COLUMNS[:2])])
+
+
+def describe_outcome(outcome: dict) -> str:
+    """One line on an ``EpisodeRun.outcome``: the task's result, its goal conditions, steps and failures."""
+    how = "succeeded" if outcome["success"] else "stopped, task not done" if outcome["stopped"] else (
+        f"failed: step limit {outcome['step_limit']} reached")
+    return (f"{outcome['episode']}: {how}; goal conditions {outcome['conditions_met']}/{outcome['conditions']}, "
+            f"{outcome['steps']} steps (expert {outcome['expert_steps']}), {outcome['failures_injected']} "
+            f"failure(s) injected, {outcome['precondition_failures']} sub-goal(s) refused")

@@ -211,5 +211,5 @@ def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: f
         state = after
     metadata = {**episode.metadata("synthetic"), "steps": len(steps), "plan_steps": len(episode.steps),
                 "failures": injected, "seed": seed, "size": size, "failure_rate": failure_rate,
-                "render_version": RENDER_VERSION}
+                "render_version": RENDER_VERSION, "scene_objects": list(scene)}
     return SyntheticEpisode(metadata, episode.instruction, steps)

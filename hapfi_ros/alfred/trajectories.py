@@ -54,13 +54,34 @@ class Episode:
         return [step.subgoal for step in self.steps]
 
     def metadata(self, source: str = "real") -> dict[str, Any]:
-        """The ``alfred/episode`` JSON of DESIGN §3."""
+        """The ``alfred/episode`` JSON of DESIGN §3, with what ``from_metadata`` needs to rebuild the episode
+        (ALFRED's ``pddl_params`` and the plan: each step's sub-goal and links)."""
         return {
             "episode": self.episode_id, "task_id": self.task_id, "task_type": self.task_type,
             "split": self.split, "annotation": self.annotation_index,
             "instruction": self.instruction, "floor_plan": self.floor_plan,
             "navigate_target": self.navigate_target, "steps": len(self.steps), "source": source,
+            "pddl_params": self.pddl_params,
+            "plan": [step.subgoal.to_dict(location=step.location, high_idx=step.high_idx,
+                                          image_index=step.image_index) for step in self.steps],
         }
+
+    @classmethod
+    def from_metadata(cls, metadata: dict[str, Any]) -> Episode:
+        """The episode whose ``metadata()`` this is (an episode bag's ``alfred/episode``)."""
+        if not isinstance(metadata.get("plan"), list) or not isinstance(metadata.get("pddl_params"), dict):
+            raise InvalidInput(f"the alfred/episode metadata of {metadata.get('episode', '?')} has no plan and "
+                               "pddl_params (a bag rendered before they were added: render it again with hapfi synth)")
+        try:
+            steps = tuple(Step(SubGoal.from_dict(step), int(step["high_idx"]), int(step["image_index"]),
+                               str(step["location"])) for step in metadata["plan"])
+            return cls(str(metadata["episode"]), str(metadata["task_id"]), str(metadata["task_type"]),
+                       str(metadata["split"]), int(metadata["annotation"]), str(metadata["instruction"]),
+                       str(metadata["floor_plan"]), str(metadata["navigate_target"]), steps,
+                       dict(metadata["pddl_params"]))
+        except (KeyError, TypeError, ValueError) as error:
+            raise InvalidInput(f"bad alfred/episode metadata of {metadata.get('episode', '?')}: "
+                               f"{type(error).__name__}: {error}") from None
 
 
 @dataclass

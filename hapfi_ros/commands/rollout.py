@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from hapfi_ros.alfred.rollout import BATCH_EPISODES, PLANNERS, TABLE_COLUMNS, make_planner, rollout, summarize
+from hapfi_ros.alfred.rollout import BATCH_EPISODES, PLANNERS, format_summary, make_planner, rollout, summarize
 from hapfi_ros.alfred.synth import load_scene_objects
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.commands.synth import spread_over_task_types
 from hapfi_ros.subgoal import InvalidInput
-from hapfi_ros.training.metrics import format_table
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -66,10 +65,7 @@ def run_rollout(args: argparse.Namespace) -> int:
         identity["navigate_target"] = args.navigate_target
     print(f"{planner.name} on {args.split}: {summary['episodes']} episodes closed loop, failure rate "
           f"{args.failure_rate}, seed {args.seed}")
-    print(format_table([(planner.name, summary)], columns=TABLE_COLUMNS))
-    print("\nper task type:")
-    print(format_table(sorted(summary["per_task_type"].items()), title="task type",
-                       columns=TABLE_COLUMNS[:2]))
+    print(format_summary(planner.name, summary))
     if args.json:
         print_json_last({**summary, **identity, "split": args.split, "failure_rate": args.failure_rate,
                          "seed": args.seed, "size": args.size})

@@ -1,4 +1,4 @@
-"""The rclpy nodes: ``planner`` (hapfi_planner) and ``alfred_player``, thin shells over plain objects.
+"""The rclpy nodes: ``planner`` (hapfi_planner), ``alfred_player`` and ``alfred_sim``, thin shells over plain objects.
 
 Before torch loads: libgomp's worker threads spin for about a millisecond after every parallel region
 by default (GOMP_SPINCOUNT 300,000). On a two-core machine that spinning takes the core DDS needs to

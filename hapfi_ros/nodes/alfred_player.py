@@ -20,6 +20,7 @@ import json
 import signal
 import sys
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -74,8 +75,9 @@ def resolve_episode_bags(spec: str) -> list[Path]:
 class AlfredPlayer(Node):
     """Publishes what a robot would and listens for the planner's answers."""
 
-    def __init__(self, record: Path | None, stop_signals: list[int], detections_format: str = "json") -> None:
-        super().__init__(NODE_NAME)
+    def __init__(self, record: Path | None, stop_signals: list[int], detections_format: str = "json",
+                 node_name: str = NODE_NAME) -> None:
+        super().__init__(node_name)
         self.episode_pub = self.create_publisher(String, EPISODE, LATCHED)
         self.instruction_pub = self.create_publisher(String, INSTRUCTION, LATCHED)
         self.image_pub = self.create_publisher(Image, CAMERA, CAMERA_PUBLISHER)
@@ -88,6 +90,7 @@ class AlfredPlayer(Node):
         #: Signals received (appended by the handlers main installs); checked at every spin.
         self.stop_signals = stop_signals
         self.pairer = PlanPairer()
+        self.record_path = record
         self.writer = None
         if record is not None:
             from hapfi_ros.alfred.bags import BagWriter
@@ -192,6 +195,52 @@ class AlfredPlayer(Node):
                 f"{planned.get('receptacle')}; expert {step.expert.words()}{' (recovery)' if step.recovery else ''}")
         logger.info(f"{episode_id}: done, planned action = expert action at {matched} of {len(steps)} steps")
 
+    def report(self) -> None:
+        """The score table of the steps played, and where they were recorded."""
+        records = self.pairer.records()
+        if records:
+            print(format_table([("hapfi_planner", self.pairer.scorer().summary("replay"))]))
+        if self.record_path is not None:
+            print(f"recorded {len(records)} steps to {self.record_path}")
+
+
+def drive(name: str, args: list[str] | None, make_node: Callable[[list[int]], AlfredPlayer], items: Iterable[Any],
+          timeout_s: float) -> int:
+    """ROS up, ``node.play(executor, item, timeout_s)`` for each item, ROS down; the exit status.
+
+    ``make_node(stop_signals)`` builds the node; SIGINT and SIGTERM are appended to ``stop_signals`` and
+    stop it at its next spin. Whatever happens, its recording is closed (a valid bag) and its ``report()``
+    printed. Status: 0, 2 on an error (said on standard error), 130 on Ctrl-C, 128 + the signal's number.
+    """
+    stop_signals: list[int] = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda received, frame: stop_signals.append(received))
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    status = 0
+    try:
+        node = make_node(stop_signals)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        for item in items:
+            node.play(executor, item, timeout_s)
+    except (PlayerError, InvalidInput, FileNotFoundError) as error:
+        print(f"{name}: error: {error}", file=sys.stderr)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print(f"{name}: interrupted", file=sys.stderr)
+        status = 130
+    except Stopped as stop:
+        print(f"{name}: stopped by {stop}", file=sys.stderr)
+        status = 128 + stop.signum
+    finally:
+        if node is not None:
+            node.close_recording()
+            node.report()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
 
 def main(args: list[str] | None = None) -> int:
     argv = remove_ros_args(args if args is not None else sys.argv)[1:]
@@ -215,38 +264,8 @@ def main(args: list[str] | None = None) -> int:
     except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
         return 2
-    stop_signals: list[int] = []
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda received, frame: stop_signals.append(received))
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    status = 0
-    try:
-        node = AlfredPlayer(options.record, stop_signals, options.detections_format)
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        for bag in bags:
-            node.play(executor, bag, options.timeout)
-    except (PlayerError, InvalidInput, FileNotFoundError) as error:
-        print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        print(f"{NODE_NAME}: interrupted", file=sys.stderr)
-        status = 130
-    except Stopped as stop:
-        print(f"{NODE_NAME}: stopped by {stop}", file=sys.stderr)
-        status = 128 + stop.signum
-    finally:
-        if node is not None:
-            node.close_recording()
-            records = node.pairer.records()
-            if records:
-                print(format_table([("hapfi_planner", node.pairer.scorer().summary("replay"))]))
-            if options.record is not None:
-                print(f"recorded {len(records)} steps to {options.record}")
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    return drive(NODE_NAME, args, lambda stop_signals: AlfredPlayer(options.record, stop_signals,
+                                                                    options.detections_format), bags, options.timeout)
 
 
 if __name__ == "__main__":
