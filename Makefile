@@ -32,7 +32,8 @@ $(STAMP): requirements.txt setup.py
 
 setup: $(STAMP)
 
-## The main job: planner + player over ROS 2, the bundled bags replayed, the score table printed.
+## The main job: planner + player over ROS 2, the bundled bags replayed, the score table printed; then the
+## same planner closed loop through the bundled episodes (alfred_sim, failures injected), tasks completed.
 demo: setup
 	$(HAPFI) demo
 

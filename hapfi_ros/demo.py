@@ -1,9 +1,13 @@
-"""``hapfi demo``: the main job. Planner + player over ROS, the bundled bags replayed, the score table.
+"""``hapfi demo``: the main job. Planner + player over ROS, the bundled bags replayed, the score table; then
+the same planner closed loop through the bundled episodes with failures injected.
 
 Starts the planner (its ``planner`` entry point, as ``ros2 run`` would) with the shipped parameters
-and model, replays the bundled episode bags with ``alfred_player --record``, prints the player's score
-table and the recorded bag's path, and shuts the planner down with SIGINT (then waits for it).
-Discovery stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) unless set otherwise.
+and model, replays the bundled episode bags with ``alfred_player --record`` and prints the player's score
+table (teacher forced, the paper's metric); then runs the bags' episodes with ``alfred_sim --record``
+(the planner's own sub-goals executed, failures injected at ``--failure-rate``, seed ``--seed``) and prints
+each episode's outcome, the rollout table and the tasks completed and failures recovered. Shuts the
+planner down with SIGINT (then waits for it). Discovery stays on this machine
+(``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) unless set otherwise.
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--out", help="folder for the recorded plan bag and the ROS logs (default: a new temp folder)")
     demo.add_argument("--timeout", type=float, default=60.0,
                       help="seconds the player waits for the planner and for each answer (default 60)")
+    demo.add_argument("--failure-rate", type=float, default=0.5,
+                      help="share of the closed-loop episodes with injected failures (default 0.5)")
+    demo.add_argument("--seed", type=int, default=0, help="world, frame and failure seed of the closed loop "
+                                                          "(default 0)")
     demo.set_defaults(func=run_demo)
 
 
@@ -57,6 +65,32 @@ def _stop(process: subprocess.Popen) -> int:
         return process.wait()
 
 
+def _run_beside(planner: subprocess.Popen, planner_log: Path, command: list[str], env: dict[str, str]) -> int:
+    """Run ``command`` to its end while the planner runs; its exit status (it is stopped if the planner ends)."""
+    process = subprocess.Popen(command, env=env)
+    try:
+        while process.poll() is None:
+            if planner.poll() is not None:
+                raise InvalidInput(f"the planner exited with code {planner.returncode}:\n"
+                                   f"{planner_log.read_text()[-2000:]}")
+            time.sleep(0.2)
+    finally:
+        status = _stop(process)
+    return status
+
+
+def closed_loop_line(record: Path, failure_rate: float, seed: int) -> str:
+    """Tasks completed and failures recovered in a closed-loop recording."""
+    from hapfi_ros.alfred.rollout import summarize
+    from hapfi_ros.recording import read_plan_bags
+
+    summary = summarize(read_plan_bags([record]).outcomes)
+    return (f"closed loop (failure rate {failure_rate:g}, seed {seed}): {summary['episodes_succeeded']} of "
+            f"{summary['episodes']} tasks completed; {summary['failures_injected']} failures injected in "
+            f"{summary['episodes_with_failures']} episodes, {summary['failures_recovered']} of them recovered "
+            f"({summary['episodes_recovered']} of those episodes completed their task)")
+
+
 def run_demo(args: argparse.Namespace) -> int:
     bags = Path(args.bags) if args.bags else find_shipped_path("bags")
     checkpoint = Path(args.checkpoint) if args.checkpoint else find_shipped_model(DEFAULT_MODEL)
@@ -64,9 +98,10 @@ def run_demo(args: argparse.Namespace) -> int:
         raise InvalidInput(f"checkpoint {checkpoint} is not a folder")
     params = find_shipped_path("config", "planner.yaml")
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hapfi-demo-"))
-    record = out / "plans"
-    if record.exists():
-        raise InvalidInput(f"{record} exists; give another --out")
+    record, closed_loop = out / "plans", out / "closed_loop"
+    for folder in (record, closed_loop):
+        if folder.exists():
+            raise InvalidInput(f"{folder} exists; give another --out")
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -76,20 +111,21 @@ def run_demo(args: argparse.Namespace) -> int:
     with planner_log.open("w") as log:
         planner = subprocess.Popen([str(entry_point("planner")), "--ros-args", "--params-file", str(params),
                                     "-p", f"checkpoint:={checkpoint}"], env=env, stdout=log, stderr=subprocess.STDOUT)
-    player = None
     try:
-        player = subprocess.Popen([str(entry_point("alfred_player")), "--episode", str(bags), "--record", str(record),
-                                   "--timeout", str(args.timeout)], env=env)
-        while player.poll() is None:
-            if planner.poll() is not None:
-                _stop(player)
-                raise InvalidInput(f"the planner exited with code {planner.returncode}:\n"
-                                   f"{planner_log.read_text()[-2000:]}")
-            time.sleep(0.2)
+        status = _run_beside(planner, planner_log, [str(entry_point("alfred_player")), "--episode", str(bags),
+                                                    "--record", str(record), "--timeout", str(args.timeout)], env)
+        print(f"recorded plans: {record} (score again with: hapfi score {record})", flush=True)
+        if status == 0:
+            print(f"\nclosed loop: the planner's own sub-goals executed in the simulated world of each episode "
+                  f"(alfred_sim), failures injected at rate {args.failure_rate:g}", flush=True)
+            status = _run_beside(planner, planner_log, [
+                str(entry_point("alfred_sim")), "--episode", str(bags), "--failure-rate", str(args.failure_rate),
+                "--seed", str(args.seed), "--record", str(closed_loop), "--timeout", str(args.timeout)], env)
     finally:
-        player_status = _stop(player) if player is not None else 1
         planner_status = _stop(planner)
-    print(f"recorded plans: {record} (score again with: hapfi score {record})")
+    if status == 0:
+        print(closed_loop_line(closed_loop, args.failure_rate, args.seed))
+        print(f"recorded closed loop: {closed_loop} (hapfi score {closed_loop})")
     if planner_status not in (0, -signal.SIGINT):
         print(f"planner exited with code {planner_status}; see {planner_log}", file=sys.stderr)
-    return player_status
+    return status

@@ -35,7 +35,7 @@ def outcome(episode: str, success: bool, failures: int, steps: int = 5, ratio: f
 def test_summary_defines_recovery_over_episodes_with_failures() -> None:
     summary = summarize([outcome("a", True, 0), outcome("b", True, 2, steps=9), outcome("c", False, 1, ratio=0.5),
                          outcome("d", False, 0, ratio=0.0)])
-    assert summary["episodes"] == 4 and summary["success_rate"] == 50.0
+    assert summary["episodes"] == 4 and summary["episodes_succeeded"] == 2 and summary["success_rate"] == 50.0
     assert summary["goal_condition_rate"] == 62.5
     assert summary["steps_per_episode"] == 6.0 and summary["steps_vs_expert"] == 1.2
     assert summary["failures_injected"] == 3 and summary["episodes_with_failures"] == 2

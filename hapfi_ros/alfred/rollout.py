@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from statistics import mean
+from statistics import fmean
 from typing import Protocol
 
 from tqdm import tqdm
@@ -171,9 +171,10 @@ def summarize(outcomes: Sequence[dict]) -> dict:
     expert_steps = sum(o["expert_steps"] for o in outcomes)
     summary = {
         "episodes": len(outcomes),
+        "episodes_succeeded": sum(o["success"] for o in outcomes),
         "success_rate": _percent(sum(o["success"] for o in outcomes), len(outcomes)),
-        "goal_condition_rate": round(100.0 * mean(o["goal_conditions"] for o in outcomes), 2),
-        "steps_per_episode": round(mean(o["steps"] for o in outcomes), 2),
+        "goal_condition_rate": round(100.0 * fmean(o["goal_conditions"] for o in outcomes), 2),
+        "steps_per_episode": round(fmean(o["steps"] for o in outcomes), 2),
         "expert_steps_per_episode": round(expert_steps / len(outcomes), 2),
         "steps_vs_expert": round(sum(o["steps"] for o in outcomes) / expert_steps, 3),
         "stopped_rate": _percent(sum(o["stopped"] for o in outcomes), len(outcomes)),
@@ -191,7 +192,7 @@ def summarize(outcomes: Sequence[dict]) -> dict:
         by_type.setdefault(outcome["task_type"], []).append(outcome)
     summary["per_task_type"] = {
         task_type: {"episodes": len(group), "success_rate": _percent(sum(o["success"] for o in group), len(group)),
-                    "goal_condition_rate": round(100.0 * mean(o["goal_conditions"] for o in group), 2)}
+                    "goal_condition_rate": round(100.0 * fmean(o["goal_conditions"] for o in group), 2)}
         for task_type, group in sorted(by_type.items())}
     return summary
 
