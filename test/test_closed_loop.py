@@ -30,8 +30,20 @@ from hapfi_ros.subgoal import InvalidInput, SubGoal
 from hapfi_ros.topics import EPISODE, EXECUTED, OUTCOME, SUBGOAL
 
 from .conftest import FIXTURE_ALFRED
-from .ros_helpers import BIN, DOMAINS, HAPFI, PLANNER, read_bag, ros_env, wait_for_text
+from .ros_helpers import (
+    BIN,
+    DOMAINS,
+    HAPFI,
+    PLANNER,
+    planner_params,
+    read_bag,
+    ros_env,
+    start_planner,
+    stop_process,
+    wait_for_text,
+)
 from .test_executor import ROOM
+from .test_vision_msgs import needs_vision_msgs
 
 SIM = BIN / "alfred_sim"
 BUNDLED = find_shipped_path("bags")
@@ -135,6 +147,24 @@ def test_sim_over_dds_runs_what_rollout_runs_offline(source, planner, tmp_path, 
     assert score.returncode == 0, score.stderr
     assert "closed loop" in score.stdout and "Recovery %" in score.stdout and "Actions" not in score.stdout
     assert json.loads(score.stdout.strip().splitlines()[-1])["closed_loop"] == summarize(outcomes)
+
+
+@needs_vision_msgs
+def test_a_closed_loop_with_vision_msgs_detections_runs_what_rollout_runs(tmp_path):
+    env = ros_env(tmp_path, next(DOMAINS))
+    params = planner_params(tmp_path / "params.yaml", find_shipped_model("hapfi-full"), detections_format="vision_msgs")
+    planner = start_planner(env, params, tmp_path / "planner.log")
+    try:
+        sim = subprocess.run([str(SIM), "--episode", str(BUNDLED), "--limit", "2", "--failure-rate", "1", "--seed", "5",
+                              "--detections-format", "vision_msgs", "--record", str(tmp_path / "closed_loop"),
+                              "--timeout", "30"], env=env, capture_output=True, text=True, timeout=300)
+    finally:
+        assert stop_process(planner) == 0
+    assert sim.returncode == 0, sim.stderr[-3000:]
+    episodes, scenes = executable_episodes(find_episode_bags(BUNDLED))
+    outcomes = rollout(spread_over_task_types(episodes, 2), CheckpointRollout(str(find_shipped_model("hapfi-full"))),
+                       5, 1.0, scenes, 300, progress=False)
+    assert [data for topic, data in read_mcap(tmp_path / "closed_loop") if topic == OUTCOME] == outcomes
 
 
 def test_ctrl_c_mid_run_leaves_a_valid_bag_with_every_episode_so_far(planner, tmp_path):
