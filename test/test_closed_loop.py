@@ -59,19 +59,14 @@ def fixture_episodes() -> list[Episode]:
 
 @pytest.fixture(scope="module")
 def planner(tmp_path_factory):
-    """The shipped planner, default parameters, on its own domain."""
+    """The shipped planner with the default parameters, on its own domain."""
     tmp_path = tmp_path_factory.mktemp("planner")
-    env = ros_env(tmp_path, next(DOMAINS))
-    log = tmp_path / "planner.log"
-    with log.open("w") as out:
-        process = subprocess.Popen([str(PLANNER)], env=env, stdout=out, stderr=subprocess.STDOUT)
+    env, log = ros_env(tmp_path, next(DOMAINS)), tmp_path / "planner.log"
+    process = start_planner(env, planner_params(tmp_path / "params.yaml", find_shipped_model("hapfi-full")), log)
     try:
-        wait_for_text(log, "waiting for an instruction", 90, process)
         yield {"env": env, "log": log}
     finally:
-        process.send_signal(signal.SIGINT)
-        returncode = process.wait(timeout=15)
-    assert returncode == 0 and "Traceback" not in log.read_text(), log.read_text()
+        assert stop_process(process) == 0 and "Traceback" not in log.read_text(), log.read_text()
 
 
 def read_mcap(folder: Path) -> list[tuple[str, dict]]:

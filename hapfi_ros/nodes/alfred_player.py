@@ -242,6 +242,23 @@ def drive(name: str, args: list[str] | None, make_node: Callable[[list[int]], Al
     return status
 
 
+def add_driver_args(parser: argparse.ArgumentParser, record_help: str) -> None:
+    """``--timeout``, ``--record`` and ``--detections-format``, as the player and ``alfred_sim`` take them."""
+    parser.add_argument("--timeout", type=float, default=10.0,
+                        help="seconds to wait for the planner and for each answer (default 10)")
+    parser.add_argument("--record", type=Path, help=record_help)
+    parser.add_argument("--detections-format", choices=DETECTIONS_FORMATS, default="json",
+                        help="publish detections as JSON strings (default) or vision_msgs/Detection2DArray")
+
+
+def check_driver_options(options: argparse.Namespace) -> None:
+    """InvalidInput where ``add_driver_args``' options cannot work: vision_msgs missing, ``--record`` there."""
+    if options.detections_format == "vision_msgs":
+        import_vision_msgs()
+    if options.record is not None and options.record.exists():
+        raise InvalidInput(f"{options.record} exists; --record needs a new folder")
+
+
 def main(args: list[str] | None = None) -> int:
     argv = remove_ros_args(args if args is not None else sys.argv)[1:]
     parser = argparse.ArgumentParser(prog=NODE_NAME, description=__doc__.split("\n\n")[0],
@@ -249,18 +266,11 @@ def main(args: list[str] | None = None) -> int:
                                             "--ros-args --log-level alfred_player:=debug")
     parser.add_argument("--episode", required=True,
                         help="an episode bag, a folder of bags (all, in order) or a bag name under bags/")
-    parser.add_argument("--timeout", type=float, default=10.0,
-                        help="seconds to wait for the planner and for each answer (default 10)")
-    parser.add_argument("--record", type=Path, help="write the plans to this new plan bag folder")
-    parser.add_argument("--detections-format", choices=DETECTIONS_FORMATS, default="json",
-                        help="publish detections as JSON strings (default) or vision_msgs/Detection2DArray")
+    add_driver_args(parser, "write the plans to this new plan bag folder")
     options = parser.parse_args(argv)
     try:
-        if options.detections_format == "vision_msgs":
-            import_vision_msgs()
+        check_driver_options(options)
         bags = resolve_episode_bags(options.episode)
-        if options.record is not None and options.record.exists():
-            raise InvalidInput(f"{options.record} exists; --record needs a new folder")
     except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
         return 2

@@ -29,8 +29,13 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import String
 
-from hapfi_ros.nodes.alfred_player import AlfredPlayer, drive, resolve_episode_bags
-from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, import_vision_msgs
+from hapfi_ros.nodes.alfred_player import (
+    AlfredPlayer,
+    add_driver_args,
+    check_driver_options,
+    drive,
+    resolve_episode_bags,
+)
 from hapfi_ros.ros_io import ns_to_stamp
 from hapfi_ros.subgoal import InvalidInput, SubGoal
 from hapfi_ros.topics import EPISODE, EXECUTED, OUTCOME, SUBGOAL
@@ -149,17 +154,10 @@ def main(args: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
     parser.add_argument("--scene-objects", help="scene_objects.json for episodes whose bags do not carry their "
                                                 "floor plan's objects (default: the one beside the ALFRED data)")
-    parser.add_argument("--timeout", type=float, default=10.0,
-                        help="seconds to wait for the planner and for each answer (default 10)")
-    parser.add_argument("--record", type=Path, help="write plans, reports and outcomes to this new plan bag folder")
-    parser.add_argument("--detections-format", choices=DETECTIONS_FORMATS, default="json",
-                        help="publish detections as JSON strings (default) or vision_msgs/Detection2DArray")
+    add_driver_args(parser, "write plans, reports and outcomes to this new plan bag folder")
     options = parser.parse_args(argv)
     try:
-        if options.detections_format == "vision_msgs":
-            import_vision_msgs()
-        if options.record is not None and options.record.exists():
-            raise InvalidInput(f"{options.record} exists; --record needs a new folder")
+        check_driver_options(options)
         runs = episode_runs(options)
     except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
