@@ -32,7 +32,7 @@ from common import (
 from latency import Frames
 from torch.utils.flop_counter import FlopCounterMode
 
-from hapfi_ros.history import StreamingPlanner
+from hapfi_ros.streaming import StreamingPlanner
 
 HISTORY_LENGTH = 4
 PRIOR_SUBGOALS = 6

@@ -1,6 +1,6 @@
 """Issue 6 item 1: per-step planner latency, cached history (StreamingPlanner) against naive recomputation.
 
-Cached: ``hapfi_ros.history.StreamingPlanner.step`` encodes only the current frame; the past l frames'
+Cached: ``hapfi_ros.streaming.StreamingPlanner.step`` encodes only the current frame; the past l frames'
 embeddings come from its buffer. Naive (a plain reading of the paper): every step re-encodes all l past
 frames and the current one with ``HAPFI.encode_frames`` and averages the past ones. Both convert the
 current camera frame and detections (``image_tensor``, ``box_mask``), trim the text padding and reuse the
@@ -35,10 +35,10 @@ from common import (
 from tokenizers import Tokenizer
 
 from hapfi_ros.alfred.synth import SyntheticEpisode
-from hapfi_ros.history import Prediction, StreamingPlanner
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, trim_padding
+from hapfi_ros.streaming import Prediction, StreamingPlanner
 from hapfi_ros.subgoal import SubGoal, history_string
 
 PLOT_NAME = "latency_vs_history.png"  # written beside the results JSON (benchmarks/ for a full run)
@@ -97,8 +97,8 @@ class NaivePlanner:
                        else torch.zeros_like(current))
             subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
                 self.tokenizer, [history_string(self.subgoals)], config.max_subgoal_tokens, keep="end"))
-            logits, _ = self.model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
-                                   torch.tensor([count]), instruction_embedding=instruction)
+            logits = self.model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
+                                torch.tensor([count]), instruction_embedding=instruction)
         self.past.append(current_inputs)
         return Prediction.from_logits(logits)
 

@@ -43,8 +43,8 @@ from common import (
 )
 
 from hapfi_ros.alfred.synth import SyntheticEpisode, executed_reports
-from hapfi_ros.history import StreamingPlanner
 from hapfi_ros.model.checkpoint import load_checkpoint
+from hapfi_ros.streaming import StreamingPlanner
 
 HISTORY_LENGTH = 4
 SCORE_THRESHOLD = 0.0  # the planner's default (config/planner.yaml)

@@ -31,7 +31,7 @@ from common import (
 )
 from latency import Frames, prepared_planners
 
-from hapfi_ros.history import StreamingPlanner
+from hapfi_ros.streaming import StreamingPlanner
 
 NARROW = {"vision_width": 32, "rgb_layers": 1, "rgb_heads": 2, "rgb_mlp": 64, "box_layers": 1, "box_heads": 2,
           "box_mlp": 64, "stage2_layers": 1, "stage2_heads": 2, "stage2_mlp": 64, "text_width": 32, "text_layers": 1,

@@ -45,13 +45,13 @@ TRAIN_STEPS = 224_881  # steps of ALFRED json_2.1.0 train (counted again when th
 def timed_update(model, optimizer: torch.optim.Optimizer, batch, bf16: bool = False) -> float:
     """Seconds of one teacher-forced update as ``hapfi train`` does it: ``batch_logits`` forward (in
     bfloat16 autocast if asked), loss, backward, gradient clipping, AdamW step."""
+    from hapfi_ros.model.heads import subgoal_loss
     from hapfi_ros.training.prediction import StepModel
-    from hapfi_ros.training.trainer import step_loss
 
     started = time.perf_counter()
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         logits = StepModel(model)(batch)
-    loss = step_loss({name: value.float() for name, value in logits.items()}, batch.targets, batch.steps)
+    loss = subgoal_loss({name: value.float() for name, value in logits.items()}, batch.targets, batch.steps)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -7,7 +7,7 @@ import importlib
 import sys
 
 from hapfi_ros import __version__
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 
 #: Modules that each add one or more sub-commands through ``register(subparsers)``.
 COMMAND_MODULES: tuple[str, ...] = (

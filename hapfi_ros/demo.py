@@ -22,8 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model, find_shipped_path
-from hapfi_ros.subgoal import InvalidInput
 
 SHUTDOWN_WAIT_S = 15.0
 
@@ -81,8 +81,8 @@ def _run_beside(planner: subprocess.Popen, planner_log: Path, command: list[str]
 
 def closed_loop_line(record: Path, failure_rate: float, seed: int) -> str:
     """Tasks completed and failures recovered in a closed-loop recording."""
-    from hapfi_ros.alfred.rollout import summarize
-    from hapfi_ros.recording import read_plan_bags
+    from hapfi_ros.evaluation.outcomes import summarize
+    from hapfi_ros.evaluation.recording import read_plan_bags
 
     summary = summarize(read_plan_bags([record]).outcomes)
     return (f"closed loop (failure rate {failure_rate:g}, seed {seed}): {summary['episodes_succeeded']} of "

@@ -1,4 +1,4 @@
-"""The planner's protocol (DESIGN §2) as one plain object: parsed inputs in, sub-goal replies out.
+"""The planner's protocol (../shared/DESIGN.md §2) as one plain object: parsed inputs in, sub-goal replies out.
 
 :class:`PlanningSession` owns the :class:`~hapfi_ros.step_assembler.StepAssembler` (which frame answers
 which step), the streaming planner (HAPFI and its cached history), the counters and the reply schema.
@@ -10,7 +10,7 @@ A node, an offline executor or a test feeds it parsed inputs with the monotonic 
     replies = session.on_image(stamp_ns, rgb, now_ns) + session.on_detections(detections, now_ns)
 
 No ROS and no torch here: the planner is anything with ``reset`` / ``step`` / ``executed`` and a
-``score_threshold`` (:class:`~hapfi_ros.history.StreamingPlanner`). The session reads its clock only to
+``score_threshold`` (:class:`~hapfi_ros.streaming.StreamingPlanner`). The session reads its clock only to
 time inference. Not thread-safe: the node calls it from its one executor thread.
 """
 
@@ -24,9 +24,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import Detections, ExecutedReport, ns_to_stamp
 from hapfi_ros.step_assembler import StepAssembler, StepReady
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import EXECUTED, INSTRUCTION
 from hapfi_ros.vocab import class_id_of_label
 
@@ -42,7 +43,7 @@ def _ns(seconds: float) -> int:
 
 
 class Planner(Protocol):
-    """What the session needs of :class:`~hapfi_ros.history.StreamingPlanner`."""
+    """What the session needs of :class:`~hapfi_ros.streaming.StreamingPlanner`."""
 
     score_threshold: float
 
@@ -206,7 +207,7 @@ class PlanningSession:
         """Log at most once per 5 s for each key.
 
         Throttled here rather than with rclpy's ``throttle_duration_sec``: rclpy inspects the caller's
-        source for every call, throttled or not (about 5 ms with torch loaded), too slow for a hot path.
+        source for every call, throttled or not (benchmarks/README.md), too slow for a hot path.
         """
         last = self._last_warning_ns.get(key)
         if last is None or now_ns - last >= WARN_THROTTLE_NS:

@@ -3,7 +3,7 @@
 Images are converted straight from the message buffer (``np.frombuffer`` + reshape, honouring the
 row ``step``); detections and executed reports are JSON strings parsed with size limits, or detections
 come as ``vision_msgs/Detection2DArray`` (read as plain values, so that no vision_msgs is needed here). Every
-bad input raises :class:`~hapfi_ros.subgoal.InvalidInput` with a message saying what is wrong, so a node
+bad input raises :class:`~hapfi_ros.errors.InvalidInput` with a message saying what is wrong, so a node
 can count it and go on.
 """
 
@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import class_id_of_label
 
 #: Image encodings the planner accepts and their channel counts.
@@ -40,7 +41,7 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
 
 
 def ns_to_stamp(stamp_ns: int) -> dict[str, int]:
-    """Integer nanoseconds as the ``{"sec", "nanosec"}`` JSON of DESIGN §3."""
+    """Integer nanoseconds as the ``{"sec", "nanosec"}`` stamp JSON of the messages."""
     sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
     return {"sec": sec, "nanosec": nanosec}
 
@@ -122,7 +123,7 @@ def _number(value: Any, what: str) -> float:
 
 
 def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections:
-    """Parse the detections JSON of DESIGN §3 (labels checked against nothing: the model maps them)."""
+    """Parse the detections JSON (../shared/DESIGN.md §3; labels checked against nothing: the model maps them)."""
     data = _load_json(text, limit, "detections message")
     if not isinstance(data, dict):
         raise InvalidInput("detections message must be a JSON object with stamp, width, height, detections")

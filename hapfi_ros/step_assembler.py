@@ -1,4 +1,4 @@
-"""The planner's step protocol (DESIGN §2) as a plain object: which frame answers which request.
+"""The planner's step protocol (../shared/DESIGN.md §2) as a plain object: which frame answers which request.
 
 A frame is an image paired with the detections of the same stamp (within ``sync_slop_ns``). The
 assembler keeps a few recent frames and at most one open request:
@@ -28,8 +28,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import Detections
-from hapfi_ros.subgoal import InvalidInput
 
 
 @dataclass(frozen=True)

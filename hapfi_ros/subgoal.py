@@ -7,11 +7,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import ACTION_INDEX, EMPTY, OBJECT_INDEX, RECEPTACLE_INDEX
-
-
-class InvalidInput(ValueError):
-    """Input from a user, a file or a topic that cannot be used; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -40,7 +37,7 @@ class SubGoal:
         return " ".join(w for w in (self.action, self.object, self.receptacle) if w != EMPTY)
 
     def to_dict(self, **extra: Any) -> dict[str, Any]:
-        """The DESIGN §3 sub-goal JSON object; ``extra`` adds keys such as ``episode``, ``step``."""
+        """The sub-goal JSON object of the topics; ``extra`` adds keys such as ``episode``, ``step``."""
         return {**extra, "action": self.action, "object": self.object, "receptacle": self.receptacle}
 
     def to_json(self, **extra: Any) -> str:

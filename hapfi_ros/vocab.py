@@ -57,6 +57,10 @@ EXTRA_TARGETS: tuple[str, ...] = (
     "AppleSliced", "BreadSliced", "Faucet", "LettuceSliced", "PotatoSliced", "TomatoSliced",
 )
 
+#: The Navigate conventions: a Navigate sub-goal's object is ALFRED's GotoLocation destination
+#: (``location``, e.g. CounterTop) or the next interaction's object (``object``, e.g. Apple).
+NAVIGATE_TARGETS: tuple[str, ...] = ("location", "object")
+
 #: ALFRED's seven task types.
 TASK_TYPES: tuple[str, ...] = (
     "pick_and_place_simple", "pick_two_obj_and_place", "look_at_obj_in_light",

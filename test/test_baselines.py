@@ -9,6 +9,7 @@ import pytest
 
 from hapfi_ros import cli
 from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.evaluation.metrics import evaluate_planner
 from hapfi_ros.paths import find_shipped_model
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.baselines import (
@@ -26,7 +27,6 @@ from hapfi_ros.training.baselines import (
     template_position,
 )
 from hapfi_ros.training.instruction_classifier import InstructionClassifier, episode_labels, train_classifier
-from hapfi_ros.training.metrics import evaluate_planner
 
 from .conftest import FIXTURE_ALFRED
 

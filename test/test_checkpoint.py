@@ -9,14 +9,14 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from hapfi_ros.history import StreamingPlanner
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import CHECKPOINT_FILES, CheckpointError, load_checkpoint, save_checkpoint
-from hapfi_ros.model.hapfi import HEADS
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.model.heads import HEADS
+from hapfi_ros.streaming import StreamingPlanner
 from hapfi_ros.vocab import vocabulary
 
-from .test_history import episode_frames
 from .test_model import TEXTS, tiny_model, tiny_tokenizer
+from .test_streaming import episode_frames
 
 torch.set_num_threads(1)
 PACKAGE = Path(__file__).resolve().parents[1] / "hapfi_ros"
@@ -135,7 +135,7 @@ def test_a_pretrained_vit_folder_is_not_needed_to_load(tmp_path):
 
 
 def test_no_pickle_anywhere_in_model_code():
-    sources = [PACKAGE / "history.py", *sorted((PACKAGE / "model").glob("*.py"))]
+    sources = [PACKAGE / "streaming.py", *sorted((PACKAGE / "model").glob("*.py"))]
     for source in sources:
         text = source.read_text()
         assert "torch.load" not in text and "import pickle" not in text, source

@@ -19,14 +19,16 @@ from mcap_ros2.decoder import DecoderFactory
 from hapfi_ros import cli
 from hapfi_ros.alfred.bags import BagError, BagWriter, executable_episodes, find_episode_bags, write_episode_bag
 from hapfi_ros.alfred.executor import EpisodeRun
-from hapfi_ros.alfred.rollout import CheckpointRollout, make_planner, rollout, summarize
+from hapfi_ros.alfred.rollout import CheckpointRollout, make_planner, rollout
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
 from hapfi_ros.commands.synth import spread_over_task_types
 from hapfi_ros.demo import closed_loop_line
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.outcomes import summarize
+from hapfi_ros.evaluation.recording import PlanPairer
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
-from hapfi_ros.recording import PlanPairer
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import EPISODE, EXECUTED, OUTCOME, SUBGOAL
 
 from .conftest import FIXTURE_ALFRED

@@ -10,7 +10,7 @@ import pytest
 from hapfi_ros import cli
 from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
 from hapfi_ros.alfred.convert import convert_episodes, load_detections
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 
 FIXTURE = Path(__file__).parent / "fixtures" / "raw_images"
 JSON = FIXTURE / "json_2.1.0"

@@ -12,7 +12,8 @@ from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal
 from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, with_location_targets
 from hapfi_ros.alfred.world import WorldState
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.baselines import TaskArguments
 from hapfi_ros.vocab import TASK_TYPES
 

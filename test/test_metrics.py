@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from hapfi_ros.subgoal import InvalidInput, SubGoal
-from hapfi_ros.training.metrics import Scorer, StepRecord, evaluate_planner, format_table, step_kind
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.metrics import Scorer, StepRecord, evaluate_planner, format_table, step_kind
+from hapfi_ros.subgoal import SubGoal
 
 NAV_APPLE = SubGoal("Navigate", "Apple")
 PICK_APPLE = SubGoal("PickupObject", "Apple")

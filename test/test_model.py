@@ -8,12 +8,14 @@ import torch
 from transformers import ViTConfig, ViTModel
 
 from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import ROWS, HAPFIConfig, preset_config
 from hapfi_ros.model.fusion import FusionBlock
-from hapfi_ros.model.hapfi import HAPFI, HEADS
+from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.heads import HEADS, decode, subgoal_loss
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, train_tokenizer
-from hapfi_ros.subgoal import InvalidInput, SubGoal, history_string
+from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECT_INDEX, OBJECTS, RECEPTACLES
 
 from .conftest import FIXTURE_ALFRED
@@ -68,7 +70,7 @@ def run(model: HAPFI, tokenizer, instructions, histories, frames=None, history=N
     inputs = text_inputs(tokenizer, model.config, instructions, histories, **tokens)
     with torch.no_grad():
         current = model.encode_frames(*frames) if frames is not None else None
-        logits, _ = model(**inputs, current=current, history=history, history_count=counts)
+        logits = model(**inputs, current=current, history=history, history_count=counts)
     return logits
 
 
@@ -216,12 +218,19 @@ def test_loss_is_the_mean_of_the_three_cross_entropies():
     tokenizer = tiny_tokenizer()
     model = tiny_model("lang", tokenizer)
     inputs = text_inputs(tokenizer, model.config, TEXTS[:2], HISTORIES)
-    targets = (torch.tensor([0, 2]), torch.tensor([5, 7]), torch.tensor([0, 3]))
-    logits, loss = model(**inputs, targets=targets)
-    expected = sum(torch.nn.functional.cross_entropy(logits[name], target)
-                   for name, target in zip(HEADS, targets, strict=True)) / 3
-    assert torch.allclose(loss, expected)
-    assert model(**inputs)[1] is None
+    targets = torch.tensor([[0, 5, 0], [2, 7, 3]])
+    logits = model(**inputs)
+    expected = sum(torch.nn.functional.cross_entropy(logits[name], targets[:, column])
+                   for column, name in enumerate(HEADS)) / 3
+    assert torch.allclose(subgoal_loss(logits, targets), expected)
+
+
+def test_decode_is_the_argmax_of_each_head():
+    logits = {name: torch.randn(3, classes) for name, classes in
+              (("action", len(ACTIONS)), ("object", len(OBJECTS)), ("receptacle", len(RECEPTACLES)))}
+    subgoals = decode(logits)
+    assert [subgoal.indices for subgoal in subgoals] == [
+        tuple(int(logits[name][row].argmax()) for name in HEADS) for row in range(3)]
 
 
 # --- masking --------------------------------------------------------------------------------------------
@@ -334,8 +343,8 @@ def test_gradient_reaches_every_parameter(row):
         current = embeddings[1:]
         if config.uses_visual_history:
             history, counts = embeddings[:2], torch.tensor([0, 1])   # one sample without a past
-    targets = (torch.tensor([1, 2]), torch.tensor([3, 4]), torch.tensor([0, 5]))
-    _, loss = model(**inputs, current=current, history=history, history_count=counts, targets=targets)
+    targets = torch.tensor([[1, 3, 0], [2, 4, 5]])
+    loss = subgoal_loss(model(**inputs, current=current, history=history, history_count=counts), targets)
     loss.backward()
     dead = [name for name, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not dead, f"no gradient reaches {dead}"
@@ -356,8 +365,8 @@ def test_switched_off_inputs_have_no_effect_and_switched_on_ones_do():
         lang.encode_frames(*random_frames(lang.config, 1))
     inputs = text_inputs(tokenizer, lang.config, TEXTS[:1], HISTORIES[1:])
     with torch.no_grad():
-        plain, _ = lang(**inputs)
-        given, _ = lang(**inputs, current=torch.randn(1, 196, 32), history=torch.randn(1, 196, 32),
+        plain = lang(**inputs)
+        given = lang(**inputs, current=torch.randn(1, 196, 32), history=torch.randn(1, 196, 32),
                         history_count=torch.tensor([2]))
     assert all(torch.equal(plain[name], given[name]) for name in HEADS)
 
@@ -420,15 +429,14 @@ def test_full_row_learns_to_read_the_box_image():
     boxes[0, :14, :14] = OBJECT_INDEX["Apple"]
     boxes[1, 14:, 14:] = OBJECT_INDEX["Mug"]
     inputs = text_inputs(tokenizer, config, [TEXTS[2]] * 2, [""] * 2)
-    targets = (torch.tensor([1, 1]), torch.tensor([OBJECT_INDEX["Apple"], OBJECT_INDEX["Mug"]]),
-               torch.tensor([0, 0]))
+    targets = torch.tensor([[1, OBJECT_INDEX["Apple"], 0], [1, OBJECT_INDEX["Mug"], 0]])
     optimizer = model.configure_optimizer(lr=1e-3, weight_decay=0.0)
     for _ in range(80):
-        logits, loss = model(**inputs, current=model.encode_frames(rgb, boxes),
-                             history=torch.zeros(2, 196, 32), history_count=torch.tensor([0, 0]),
-                             targets=targets)
+        logits = model(**inputs, current=model.encode_frames(rgb, boxes),
+                       history=torch.zeros(2, 196, 32), history_count=torch.tensor([0, 0]))
+        loss = subgoal_loss(logits, targets)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    assert logits["object"].argmax(-1).tolist() == targets[1].tolist()
+    assert logits["object"].argmax(-1).tolist() == targets[:, 1].tolist()
     assert float(loss.detach()) < 0.3

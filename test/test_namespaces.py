@@ -16,7 +16,7 @@ import pytest
 from hapfi_ros.alfred.bags import read_episode_bag, write_episode_bag
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
-from hapfi_ros.recording import read_plan_bags
+from hapfi_ros.evaluation.recording import read_plan_bags
 from hapfi_ros.topics import DIAGNOSTICS, SUBGOAL
 
 from .conftest import FIXTURE_ALFRED

@@ -197,8 +197,9 @@ def test_missing_or_corrupt_inputs_fail_with_a_clear_message(tmp_path):
 
 
 def test_plan_pairer_pairs_by_episode_and_step_not_by_order():
-    from hapfi_ros.recording import PlanPairer
-    from hapfi_ros.subgoal import InvalidInput, SubGoal
+    from hapfi_ros.errors import InvalidInput
+    from hapfi_ros.evaluation.recording import PlanPairer
+    from hapfi_ros.subgoal import SubGoal
 
     pairer = PlanPairer()
     pairer.add(EPISODE, json.dumps({"episode": "e:0", "task_type": "pick_and_place_simple"}))

@@ -15,10 +15,11 @@ import subprocess
 import torch
 
 from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
+from hapfi_ros.model.heads import decode
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
 from hapfi_ros.topics import SUBGOAL
 from hapfi_ros.training.dataset import from_synthetic, make_batch
-from hapfi_ros.training.prediction import CheckpointPlanner, batch_logits, decode
+from hapfi_ros.training.prediction import CheckpointPlanner, batch_logits
 
 from .test_nodes import DOMAINS, HAPFI, PLANNER, PLAYER, read_bag, ros_env, wait_for_text
 

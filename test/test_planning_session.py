@@ -13,9 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.planning_session import PlanningSession
 from hapfi_ros.ros_io import Detections, ExecutedReport
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 
 MS = 1_000_000
 S = 1000 * MS

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.training.pretrain_vit import LABELS, PretrainOptions, pretrain_vit
 
 from .conftest import FIXTURE_ALFRED

@@ -221,7 +221,7 @@ def test_a_flood_of_executed_reports_is_answered_report_by_report_and_the_planne
 def test_planner_restart_mid_episode_starts_the_episode_over(tmp_path, checkpoint):
     """The restarted planner hears the latched instruction and episode again and answers the next frame as
     step 0 with an empty history (past frames and sub-goals are gone): exactly a fresh episode."""
-    from hapfi_ros.history import StreamingPlanner
+    from hapfi_ros.streaming import StreamingPlanner
 
     env = ros_env(tmp_path, next(DOMAINS))
     params = planner_params(tmp_path / "params.yaml", checkpoint, history_length=2, image_reliability="reliable")

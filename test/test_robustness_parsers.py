@@ -17,6 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.inputs import box_mask
 from hapfi_ros.ros_io import (
     ENCODINGS,
@@ -32,7 +33,7 @@ from hapfi_ros.ros_io import (
     stamp_from_json,
 )
 from hapfi_ros.step_assembler import StepAssembler
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import ACTIONS, OBJECTS, class_id_of_label
 
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -259,7 +260,7 @@ def test_instructions_non_ascii_bounded_in_bytes_and_in_tokens():
     assert parse_instruction(text) == text.strip()
     with pytest.raises(InvalidInput, match="longer than"):
         parse_instruction("€" * (MAX_INSTRUCTION_BYTES // 3 + 1))  # fewer characters than bytes: bytes count
-    from hapfi_ros.history import StreamingPlanner
+    from hapfi_ros.streaming import StreamingPlanner
 
     from .test_model import tiny_model, tiny_tokenizer
 

@@ -6,11 +6,13 @@ import pytest
 
 from hapfi_ros import cli
 from hapfi_ros.alfred.executor import EpisodeRun
-from hapfi_ros.alfred.rollout import CheckpointRollout, PlanReplay, make_planner, rollout, summarize
+from hapfi_ros.alfred.rollout import CheckpointRollout, PlanReplay, make_planner, rollout
 from hapfi_ros.alfred.trajectories import load_episodes
-from hapfi_ros.history import StreamingPlanner
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.outcomes import summarize
 from hapfi_ros.paths import find_shipped_model
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.streaming import StreamingPlanner
+from hapfi_ros.subgoal import SubGoal
 
 from .conftest import FIXTURE_ALFRED
 from .test_executor import ROOM

@@ -10,6 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import (
     MAX_DETECTIONS,
     ExecutedReport,
@@ -25,7 +26,7 @@ from hapfi_ros.ros_io import (
     rgb_from_image_msg,
     stamp_from_json,
 )
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 
 RNG = np.random.default_rng(0)
 

@@ -1,12 +1,12 @@
-"""The DESIGN §2 step protocol, without ROS: pairing, step 0, executed reports, timeouts, duplicates."""
+"""The step protocol (../shared/DESIGN.md §2), without ROS: pairing, step 0, executed reports, timeouts, duplicates."""
 
 from __future__ import annotations
 
 import pytest
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import Detections
 from hapfi_ros.step_assembler import StepAssembler
-from hapfi_ros.subgoal import InvalidInput
 
 MS = 1_000_000
 SLOP = 20 * MS

@@ -5,7 +5,8 @@ import json
 import pytest
 
 from hapfi_ros import vocab
-from hapfi_ros.subgoal import InvalidInput, SubGoal, history_string
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal, history_string
 
 
 def test_vocabulary_sizes_match_the_paper_plus_the_documented_extras() -> None:

@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import load_file
 
 from hapfi_ros.cli import main
+from hapfi_ros.model.heads import subgoal_loss
 from hapfi_ros.training.dataset import episode_batches, history_strings, in_holdout
 from hapfi_ros.training.trainer import TrainOptions, train
 
@@ -177,8 +178,8 @@ def test_a_visual_row_started_from_the_language_row_keeps_its_text_side_and_trai
     assert torch.equal(head[:, width:], source_head) and head[:, :width].abs().sum() > 0
     ids, mask = torch.tensor([[2, 5, 6, 3]]), torch.tensor([[True] * 4])
     frames = torch.randn(1, model.config.num_patches, width, requires_grad=True)
-    logits, loss = model(ids, mask, ids, mask, current=frames, history=frames.detach(),
-                         history_count=torch.tensor([1]), targets=(torch.tensor([1]),) * 3)
+    logits = model(ids, mask, ids, mask, current=frames, history=frames.detach(), history_count=torch.tensor([1]))
+    loss = subgoal_loss(logits, torch.tensor([[1, 1, 1]]))
     loss.backward()
     # The vision side gets gradient from the first update (zero vision columns would pass none back).
     assert frames.grad.abs().sum() > 0 and model.boxes is not None
@@ -235,15 +236,13 @@ def test_optimizer_groups_give_each_parameter_its_learning_rate() -> None:
 
 
 def test_recovery_weight_scales_the_loss_of_recovery_steps() -> None:
-    from hapfi_ros.training.trainer import step_loss
-
     logits = {name: torch.randn(4, 9) for name in ("action", "object", "receptacle")}
     targets = torch.randint(0, 9, (4, 3))
-    plain = step_loss(logits, targets, 4.0)
-    assert torch.allclose(step_loss(logits, targets, 4.0, torch.ones(4)), plain)
+    plain = subgoal_loss(logits, targets, 4.0)
+    assert torch.allclose(subgoal_loss(logits, targets, 4.0, torch.ones(4)), plain)
     weights = torch.tensor([1.0, 3.0, 1.0, 1.0])
-    single = step_loss({k: v[1:2] for k, v in logits.items()}, targets[1:2], 4.0)
-    assert torch.allclose(step_loss(logits, targets, 4.0, weights), plain + 2 * single)
+    single = subgoal_loss({k: v[1:2] for k, v in logits.items()}, targets[1:2], 4.0)
+    assert torch.allclose(subgoal_loss(logits, targets, 4.0, weights), plain + 2 * single)
 
 
 def test_init_from_keeps_the_source_tokenizer(tmp_path) -> None:
@@ -279,8 +278,8 @@ def test_batch_logits_in_chunks_of_similar_length_equal_one_padded_chunk(row) ->
                          for chunk in current.split(batch.steps_per_episode)]
                 history, counts = torch.cat([m for m, _ in pairs]), torch.cat([c for _, c in pairs])
         instruction = model.encode_instruction(batch.instruction_ids, batch.instruction_mask)[steps]
-        whole, _ = model(None, batch.instruction_mask[steps], batch.subgoal_ids, batch.subgoal_mask, current,
-                         history, counts, instruction_embedding=instruction)
+        whole = model(None, batch.instruction_mask[steps], batch.subgoal_ids, batch.subgoal_mask, current,
+                      history, counts, instruction_embedding=instruction)
         chunked = batch_logits(model, batch, chunk_steps=3)
     for name, logits in whole.items():
         assert logits.std(0).mean() > 1e-4  # steps differ, so a step answered with another's logits shows

@@ -6,7 +6,7 @@ import pytest
 
 from hapfi_ros.alfred.trajectories import LoadReport, load_episodes, object_type
 from hapfi_ros.cli import main
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import TASK_TYPES
 
 from .conftest import FIXTURE_ALFRED

@@ -1,6 +1,6 @@
 """Episode bags: rosbag2 MCAP folders (``metadata.yaml`` + one ``.mcap``) written and read with rosbags.
 
-Layout of an episode bag (DESIGN §3), all ``std_msgs/msg/String`` JSON but the image:
+Layout of an episode bag (the topics of ``hapfi_ros.topics``), all ``std_msgs/msg/String`` JSON but the image:
 ``alfred/episode`` and ``instruction`` (transient local) just before the first frame,
 ``camera/image_raw`` (``sensor_msgs/msg/Image`` rgb8) and ``detections`` at each step's stamp,
 ``alfred/expert_subgoal`` at the same stamp, ``hapfi/executed`` (the robot's report of step n-1)
@@ -26,8 +26,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from hapfi_ros.alfred.synth import T0_NS, EpisodeStep, SyntheticEpisode, executed_reports, expert_message
 from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import rgb_from_image_msg, stamp_to_ns
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 
 STRING = "std_msgs/msg/String"
 IMAGE = "sensor_msgs/msg/Image"
@@ -110,7 +111,7 @@ class BagWriter:
 
 
 def write_episode_bag(folder: str | Path, episode: SyntheticEpisode) -> Path:
-    """Write one episode as a bag folder (DESIGN §3 topics) and return the folder."""
+    """Write one episode as a bag folder (the topics of ``hapfi_ros.topics``) and return the folder."""
     folder = Path(folder)
     first = episode.steps[0].stamp_ns if episode.steps else T0_NS
     reports = executed_reports(episode)

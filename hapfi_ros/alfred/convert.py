@@ -21,7 +21,7 @@ import numpy as np
 
 from hapfi_ros.alfred.synth import EpisodeStep, SyntheticEpisode, detections_message, step_stamp
 from hapfi_ros.alfred.trajectories import episodes_from_trajectory, iter_raw_trajectories
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import OBJECT_INDEX
 
 IMAGE_EXTENSIONS = (".jpg", ".png")

@@ -60,7 +60,8 @@ from hapfi_ros.alfred.world import (
     is_fixed_receptacle,
     sliced_name,
 )
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import EMPTY, OPENABLE
 
 KNIVES: tuple[str, ...] = ("Knife", "ButterKnife")

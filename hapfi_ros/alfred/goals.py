@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import FIXTURES, STANDALONE, WorldState, is_fixed_receptacle
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.training.baselines import TaskArguments
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, RECEPTACLE_INDEX
 

@@ -3,31 +3,27 @@
 Planners (``make_planner``):
 - a HAPFI checkpoint, closed loop: at each step it gets the frame and detections that the executor rendered
   of the state its own sub-goals led to, and its sub-goal history is what it chose itself (whatever became
-  of it), through ``history.StreamingPlanner`` as on the robot; the episodes of a batch share one forward
-  per step (``history.step_together``). Language-only rows read no frames (none are rendered for them);
+  of it), through ``streaming.StreamingPlanner`` as on the robot; the episodes of a batch share one forward
+  per step (``streaming.step_together``). Language-only rows read no frames (none are rendered for them);
 - ``film`` / ``oracle-template``: FILM's template plan (``baselines.template_plan``) of the classifier's
   / ALFRED's task arguments, executed in order and never re-planned (Stop past its end);
 - ``expert``: ALFRED's plan replayed open loop: it never sees a failure, so it fails with most of them.
 
-Scores (``summarize``, percentages over episodes): success (every goal condition met at Stop), the mean
-goal-condition ratio, steps per episode against the expert plan's, the failures injected (those the
-planner met: a failure strikes the k-th Navigate or PickupObject it executes), and recovery: an episode
-with at least one injected failure is recovered when its task still succeeds (``recovery_rate`` =
-recovered / episodes with failures; ``failures_recovered`` counts the failures in those episodes).
+Each episode ends with its ``EpisodeRun.outcome``; :mod:`hapfi_ros.evaluation.outcomes` scores them.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from statistics import fmean
 from typing import Protocol
 
 from tqdm import tqdm
 
 from hapfi_ros.alfred.executor import EpisodeRun
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal
 
 EXPERT = "expert"
 PLANNERS = ("film", "oracle-template", EXPERT)
@@ -91,7 +87,7 @@ class CheckpointRollout:
         return self.model.config
 
     def begin(self, episodes: Sequence[Episode]) -> None:
-        from hapfi_ros.history import StreamingPlanner
+        from hapfi_ros.streaming import StreamingPlanner
 
         self.planners = [StreamingPlanner(self.model, self.tokenizer, self.history_length, self.device)
                          for _ in episodes]
@@ -99,7 +95,7 @@ class CheckpointRollout:
             planner.reset(episode.instruction)
 
     def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
-        from hapfi_ros.history import Frame, step_together
+        from hapfi_ros.streaming import Frame, step_together
 
         frames = []
         for run in runs:
@@ -155,68 +151,3 @@ def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0,
                 bar.update(len(subgoals) - len(active))
             outcomes.extend(run.outcome() for run in runs)
     return outcomes
-
-
-def _percent(part: float, whole: float) -> float | None:
-    return round(100.0 * part / whole, 2) if whole else None
-
-
-def summarize(outcomes: Sequence[dict]) -> dict:
-    """The rollout's scores (module docstring), overall and per task type."""
-    if not outcomes:
-        raise InvalidInput("no episodes to summarize")
-    with_failures = [o for o in outcomes if o["failures_injected"]]
-    without = [o for o in outcomes if not o["failures_injected"]]
-    recovered = [o for o in with_failures if o["success"]]
-    expert_steps = sum(o["expert_steps"] for o in outcomes)
-    summary = {
-        "episodes": len(outcomes),
-        "episodes_succeeded": sum(o["success"] for o in outcomes),
-        "success_rate": _percent(sum(o["success"] for o in outcomes), len(outcomes)),
-        "goal_condition_rate": round(100.0 * fmean(o["goal_conditions"] for o in outcomes), 2),
-        "steps_per_episode": round(fmean(o["steps"] for o in outcomes), 2),
-        "expert_steps_per_episode": round(expert_steps / len(outcomes), 2),
-        "steps_vs_expert": round(sum(o["steps"] for o in outcomes) / expert_steps, 3),
-        "stopped_rate": _percent(sum(o["stopped"] for o in outcomes), len(outcomes)),
-        "precondition_failures": sum(o["precondition_failures"] for o in outcomes),
-        "failures_planned": sum(o["failures_planned"] for o in outcomes),
-        "failures_injected": sum(o["failures_injected"] for o in outcomes),
-        "episodes_with_failures": len(with_failures),
-        "episodes_recovered": len(recovered),
-        "failures_recovered": sum(o["failures_injected"] for o in recovered),
-        "recovery_rate": _percent(len(recovered), len(with_failures)),
-        "success_rate_without_failures": _percent(sum(o["success"] for o in without), len(without)),
-    }
-    by_type: dict[str, list[dict]] = {}
-    for outcome in outcomes:
-        by_type.setdefault(outcome["task_type"], []).append(outcome)
-    summary["per_task_type"] = {
-        task_type: {"episodes": len(group), "success_rate": _percent(sum(o["success"] for o in group), len(group)),
-                    "goal_condition_rate": round(100.0 * fmean(o["goal_conditions"] for o in group), 2)}
-        for task_type, group in sorted(by_type.items())}
-    return summary
-
-
-#: The columns of a rollout table (``training.metrics.format_table``): (heading, summary key).
-TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
-    ("Success", "success_rate"), ("GC", "goal_condition_rate"), ("Steps", "steps_per_episode"),
-    ("Expert steps", "expert_steps_per_episode"), ("Failures", "failures_injected"),
-    ("Recovered", "episodes_recovered"), ("Recovery %", "recovery_rate"))
-
-
-def format_summary(name: str, summary: dict) -> str:
-    """The rollout table of one planner's ``summarize`` and its success per task type."""
-    from hapfi_ros.training.metrics import format_table
-
-    return "\n".join([format_table([(name, summary)], columns=TABLE_COLUMNS), "", "per task type:",
-                      format_table(sorted(summary["per_task_type"].items()), title="task type",
-                                   columns=TABLE_COLUMNS[:2])])
-
-
-def describe_outcome(outcome: dict) -> str:
-    """One line on an ``EpisodeRun.outcome``: the task's result, its goal conditions, steps and failures."""
-    how = "succeeded" if outcome["success"] else "stopped, task not done" if outcome["stopped"] else (
-        f"failed: step limit {outcome['step_limit']} reached")
-    return (f"{outcome['episode']}: {how}; goal conditions {outcome['conditions_met']}/{outcome['conditions']}, "
-            f"{outcome['steps']} steps (expert {outcome['expert_steps']}), {outcome['failures_injected']} "
-            f"failure(s) injected, {outcome['precondition_failures']} sub-goal(s) refused")

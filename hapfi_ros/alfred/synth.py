@@ -35,8 +35,9 @@ from hapfi_ros.alfred.render import (
 )
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import ns_to_stamp
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import OBJECT_INDEX
 
 T0_NS = 1_000_000_000
@@ -76,7 +77,7 @@ def step_stamp(step: int) -> int:
 
 
 def detections_message(stamp_ns: int, size: tuple[int, int], detections: list[dict]) -> dict:
-    """The DESIGN §3 detections JSON object; ``size`` is (width, height)."""
+    """The detections JSON object (as ``ros_io.parse_detections`` reads it); ``size`` is (width, height)."""
     return {"stamp": ns_to_stamp(stamp_ns), "frame_id": FRAME_ID, "width": size[0], "height": size[1],
             "detections": detections}
 

@@ -14,10 +14,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from hapfi_ros.subgoal import InvalidInput, SubGoal
-from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, RECEPTACLE_INDEX
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal
+from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, NAVIGATE_TARGETS, RECEPTACLE_INDEX
 
-NAVIGATE_TARGETS = ("location", "object")
 TRAJECTORY_FILE = "traj_data.json"
 
 
@@ -54,7 +54,7 @@ class Episode:
         return [step.subgoal for step in self.steps]
 
     def metadata(self, source: str = "real") -> dict[str, Any]:
-        """The ``alfred/episode`` JSON of DESIGN §3, with what ``from_metadata`` needs to rebuild the episode
+        """The ``alfred/episode`` JSON, with what ``from_metadata`` needs to rebuild the episode
         (ALFRED's ``pddl_params`` and the plan: each step's sub-goal and links)."""
         return {
             "episode": self.episode_id, "task_id": self.task_id, "task_type": self.task_type,

@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_train_baseline(args: argparse.Namespace) -> int:
     import torch
 
-    from hapfi_ros.subgoal import InvalidInput
+    from hapfi_ros.errors import InvalidInput
     from hapfi_ros.training.instruction_classifier import train_classifier
 
     if not 0.0 <= args.holdout < 1.0:

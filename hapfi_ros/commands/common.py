@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from hapfi_ros.alfred.trajectories import NAVIGATE_TARGETS
+from hapfi_ros.vocab import NAVIGATE_TARGETS
 
 
 def add_alfred_args(parser: argparse.ArgumentParser, split: str | None = "valid_seen") -> None:

@@ -9,11 +9,12 @@ from typing import TYPE_CHECKING
 
 from tqdm import tqdm
 
-from hapfi_ros.alfred.trajectories import NAVIGATE_TARGETS, load_episodes
+from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.commands.common import add_navigate_arg, print_json_last
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.metrics import EpisodePlanner, Scorer, evaluate_planner, format_table, step_kind_table
 from hapfi_ros.training.baselines import ALIGNMENTS, PLANNERS, make_template_planner
-from hapfi_ros.training.metrics import RECOVERY, STEP_KINDS, EpisodePlanner, Scorer, evaluate_planner, format_table
+from hapfi_ros.vocab import NAVIGATE_TARGETS
 
 if TYPE_CHECKING:
     from hapfi_ros.training.dataset import StepSequence
@@ -134,15 +135,6 @@ def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = 
                                    sequence.recovery)
             bar.update(len(chunk))
     return scorer, conventions.pop() if conventions else NAVIGATE_TARGETS[0]
-
-
-def step_kind_table(summary: dict) -> str:
-    lines = [f"{'step kind':<16} | {'steps':>6} | {'errors':>6} | {'Total':>6}"]
-    lines.append("-" * len(lines[0]))
-    for kind in (*STEP_KINDS, RECOVERY):
-        row = summary["per_step_kind"][kind]
-        lines.append(f"{kind:<16} | {row['steps']:>6} | {row['errors']:>6} | {row['total']:>6.2f}")
-    return "\n".join(lines)
 
 
 def run_evaluate(args: argparse.Namespace) -> int:

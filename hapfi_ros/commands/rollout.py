@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from hapfi_ros.alfred.rollout import BATCH_EPISODES, PLANNERS, format_summary, make_planner, rollout, summarize
+from hapfi_ros.alfred.rollout import BATCH_EPISODES, PLANNERS, make_planner, rollout
 from hapfi_ros.alfred.synth import load_scene_objects
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.commands.synth import spread_over_task_types
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.outcomes import format_summary, summarize
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -6,10 +6,10 @@ import argparse
 from pathlib import Path
 
 from hapfi_ros.commands.common import print_json_last
-from hapfi_ros.commands.evaluate import step_kind_table
-from hapfi_ros.recording import read_plan_bags
-from hapfi_ros.subgoal import InvalidInput
-from hapfi_ros.training.metrics import format_table
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.metrics import format_table, step_kind_table
+from hapfi_ros.evaluation.outcomes import format_summary, summarize
+from hapfi_ros.evaluation.recording import read_plan_bags
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -50,8 +50,6 @@ def run_score(args: argparse.Namespace) -> int:
         print(step_kind_table(summary))
         result.update(summary)
     if pairer.outcomes:
-        from hapfi_ros.alfred.rollout import format_summary, summarize
-
         closed_loop = summarize(pairer.outcomes)
         print(f"{args.name} closed loop in {len(args.bags)} recorded bag(s): {closed_loop['episodes']} episodes, "
               "task outcomes")

@@ -16,7 +16,7 @@ from hapfi_ros.alfred.render import draw_boxes
 from hapfi_ros.alfred.synth import SyntheticEpisode, load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import TASK_TYPES
 
 GRID_COLUMNS = 4

@@ -2,7 +2,8 @@
 
 from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hapfi_ros.model.config import ROWS, HAPFIConfig, preset_config
-from hapfi_ros.model.hapfi import HAPFI, HEADS
+from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.heads import HEADS
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, train_tokenizer
 

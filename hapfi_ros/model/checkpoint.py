@@ -10,9 +10,9 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tokenizers import Tokenizer
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.hapfi import HAPFI
-from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.vocab import vocabulary
 
 WEIGHTS, CONFIG, TOKENIZER, VOCAB = "model.safetensors", "config.json", "tokenizer.json", "vocab.json"

@@ -6,9 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from hapfi_ros.alfred.trajectories import NAVIGATE_TARGETS
-from hapfi_ros.subgoal import InvalidInput
-from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.vocab import ACTIONS, NAVIGATE_TARGETS, OBJECTS, RECEPTACLES
 
 #: Table 1 rows: lang = (S_<n, I); current = (O_n, B_n, I); rgb-history = (O_n, O_<n, S_<n, I);
 #: full = (O_n, B_n, O_<n, B_<n, S_<n, I). A switched-off input is absent: no module is built for it.
@@ -32,8 +31,8 @@ class HAPFIConfig:
     # vision: RGB ViT (O_k -> E^O), box ViT (B_k -> E^B), stage-2 ViT on the fused 14x14 grid
     image_size: int = 112            # small: 112 with patch 8 -> 14x14 grid; paper: 224 with patch 16
     patch_size: int = 8
-    # The small sizes train at about 50 steps/s (full row) on 2 CPU cores: the budget of this project's
-    # shipped models. The paper preset below is ViT-B/16 and BERT-base.
+    # The small sizes fit the budget of this project's shipped models on 2 CPU cores (training rates in
+    # benchmarks/README.md). The paper preset below is ViT-B/16 and BERT-base.
     vision_width: int = 128          # E^O and E^B width (they are summed, so one width)
     rgb_layers: int = 2
     rgb_heads: int = 4

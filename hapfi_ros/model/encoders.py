@@ -9,8 +9,8 @@ import torch
 from torch import Tensor, nn
 from transformers import BertConfig, BertLayer, BertModel, ViTConfig, ViTModel
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
-from hapfi_ros.subgoal import InvalidInput
 
 
 def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,

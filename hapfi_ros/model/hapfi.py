@@ -14,12 +14,11 @@ import torch
 import torch.nn.functional as functional
 from torch import Tensor, nn
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.encoders import BoxEncoder, GridEncoder, RGBEncoder, TextEncoder, TextLayer
 from hapfi_ros.model.fusion import FusionBlock
-from hapfi_ros.subgoal import InvalidInput
-
-HEADS: tuple[str, ...] = ("action", "object", "receptacle")
+from hapfi_ros.model.heads import HEADS
 
 
 class MLPHead(nn.Module):
@@ -111,9 +110,9 @@ class HAPFI(nn.Module):
     def forward(self, instruction_ids: Tensor | None, instruction_mask: Tensor,
                 subgoal_ids: Tensor | None = None, subgoal_mask: Tensor | None = None,
                 current: Tensor | None = None, history: Tensor | None = None,
-                history_count: Tensor | None = None, targets: tuple[Tensor, Tensor, Tensor] | None = None,
-                instruction_embedding: Tensor | None = None) -> tuple[dict[str, Tensor], Tensor | None]:
-        """Logits of the three heads, and the mean cross-entropy when ``targets`` are given.
+                history_count: Tensor | None = None,
+                instruction_embedding: Tensor | None = None) -> dict[str, Tensor]:
+        """Logits of the three heads (``heads.subgoal_loss`` is their loss, ``heads.decode`` their sub-goals).
 
         instruction (B, Ti) ids/mask, or its cached ``instruction_embedding`` (B, Ti, Dt);
         subgoal (B, Ts) ids/mask; current (B, P, Dv) = encode_frames of the current frame;
@@ -150,12 +149,7 @@ class HAPFI(nn.Module):
             vision, text = self.grid(vision), self.text_stage2(text, text_mask)      # (B, P, Dv), (B, T, Dt)
             vision, text = self.fusion2(vision, text, None, text_mask)               # V_f2, L_f2
             features = torch.cat([vision.mean(1), _masked_mean(text, text_mask)], -1)  # F (B, Dv + Dt)
-        logits = {name: head(features) for name, head in self.heads.items()}
-        loss = None
-        if targets is not None:
-            loss = sum(functional.cross_entropy(logits[name], target)
-                       for name, target in zip(HEADS, targets, strict=True)) / len(HEADS)
-        return logits, loss
+        return {name: head(features) for name, head in self.heads.items()}
 
     @staticmethod
     def history_means(frames: Tensor, history_length: int) -> tuple[Tensor, Tensor]:

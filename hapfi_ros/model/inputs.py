@@ -1,4 +1,4 @@
-"""Camera images and detections (DESIGN §3) to the model's input tensors O_k and B_k."""
+"""Camera images and detections (the ``detections`` JSON) to the model's input tensors O_k and B_k."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import class_id_of_label
 
 

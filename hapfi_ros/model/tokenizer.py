@@ -8,7 +8,7 @@ from collections.abc import Iterable, Sequence
 import torch
 from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers
 
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import ACTIONS, EMPTY, OBJECTS, RECEPTACLES
 
 PAD, UNK, CLS, SEP = "[PAD]", "[UNK]", "[CLS]", "[SEP]"

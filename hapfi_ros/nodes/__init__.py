@@ -2,8 +2,8 @@
 
 Before torch loads: libgomp's worker threads spin for about a millisecond after every parallel region
 by default (GOMP_SPINCOUNT 300,000). On a two-core machine that spinning takes the core DDS needs to
-deliver the next message; a shorter spin cut the planner's ROS overhead from about 3.2 to 1.5 ms p50
-here with no slower inference. Set GOMP_SPINCOUNT yourself to override.
+deliver the next message; a shorter spin cuts the planner's ROS overhead with no slower inference
+(benchmarks/README.md, ROS overhead, has the figures). Set GOMP_SPINCOUNT yourself to override.
 """
 
 import os

@@ -7,7 +7,7 @@ For each episode it publishes ``alfred/episode`` and the instruction, then for e
 sub-goal on ``hapfi/executed`` (teacher forcing), each report naming the step it completes. Detections go
 out as the bag has them (JSON) or, with ``--detections-format vision_msgs``, as ``vision_msgs/Detection2DArray``
 (for a planner with ``detections_format:=vision_msgs``). With ``--record OUT`` it writes a plan bag
-(:mod:`hapfi_ros.recording`), closed cleanly at the end, on Ctrl-C and on SIGTERM. At the end it
+(:mod:`hapfi_ros.evaluation.recording`), closed cleanly at the end, on Ctrl-C and on SIGTERM. At the end it
 prints the score table.
 
     ros2 run hapfi_ros alfred_player --episode bags/ --record /tmp/plans
@@ -33,13 +33,13 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.metrics import format_table
+from hapfi_ros.evaluation.recording import PlanPairer
 from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, detection2d_array, image_message, import_vision_msgs
 from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
-from hapfi_ros.recording import PlanPairer
 from hapfi_ros.ros_io import ns_to_stamp
-from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.topics import CAMERA, DETECTIONS, EPISODE, EXECUTED, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
-from hapfi_ros.training.metrics import format_table
 
 NODE_NAME = "alfred_player"
 REPUBLISH_PERIOD_S = 0.5
@@ -189,7 +189,7 @@ class AlfredPlayer(Node):
             self.record(SUBGOAL, json.dumps(planned))
             self.record(EXPERT_SUBGOAL, json.dumps(expert_message(episode, step)))
             matched += planned.get("action") == step.expert.action
-            # Debug, not info: an rclpy log call that prints costs about 5 ms (it inspects the caller's source).
+            # Debug, not info: a printing rclpy log call is slow (it reads the caller's source; benchmarks/README.md).
             logger.debug(
                 f"step {step.step}: planned {planned.get('action')} {planned.get('object')} "
                 f"{planned.get('receptacle')}; expert {step.expert.words()}{' (recovery)' if step.recovery else ''}")

@@ -29,6 +29,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import String
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.nodes.alfred_player import (
     AlfredPlayer,
     add_driver_args,
@@ -37,7 +38,7 @@ from hapfi_ros.nodes.alfred_player import (
     resolve_episode_bags,
 )
 from hapfi_ros.ros_io import ns_to_stamp
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import EPISODE, EXECUTED, OUTCOME, SUBGOAL
 
 if TYPE_CHECKING:
@@ -58,8 +59,8 @@ class AlfredSim(AlfredPlayer):
 
     def play(self, executor: SingleThreadedExecutor, run: EpisodeRun, timeout_s: float) -> None:
         """One episode closed loop: ``run`` is a fresh :class:`~hapfi_ros.alfred.executor.EpisodeRun`."""
-        from hapfi_ros.alfred.rollout import describe_outcome
         from hapfi_ros.alfred.synth import REPORT_LEAD_NS
+        from hapfi_ros.evaluation.outcomes import describe_outcome
 
         episode_id = run.episode.episode_id
         metadata_text = json.dumps(run.metadata())
@@ -92,7 +93,7 @@ class AlfredSim(AlfredPlayer):
                 self.publish_seen(after)
                 self.record(EXECUTED, json.dumps(report))
             self.record(SUBGOAL, json.dumps(planned))
-            # Debug, not info: an rclpy log call that prints costs about 5 ms (it inspects the caller's source).
+            # Debug, not info: a printing rclpy log call is slow (it reads the caller's source; benchmarks/README.md).
             logger.debug(f"step {result['step']}: {subgoal.words()}: "
                          f"{'done' if result['success'] else 'refused, ' + result['reason']}")
         outcome = run.outcome()
@@ -101,7 +102,7 @@ class AlfredSim(AlfredPlayer):
 
     def report(self) -> None:
         """The rollout table of the episodes run, and where they were recorded."""
-        from hapfi_ros.alfred.rollout import format_summary, summarize
+        from hapfi_ros.evaluation.outcomes import format_summary, summarize
 
         outcomes = self.pairer.outcomes
         if outcomes:

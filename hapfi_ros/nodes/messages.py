@@ -9,10 +9,10 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import Image
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import NS_PER_S
-from hapfi_ros.subgoal import InvalidInput
 
-#: How detections travel on ``detections``: DESIGN §3's JSON in a std_msgs/String, or vision_msgs/Detection2DArray.
+#: How detections travel on ``detections``: their JSON in a std_msgs/String, or vision_msgs/Detection2DArray.
 DETECTIONS_FORMATS = ("json", "vision_msgs")
 VISION_MSGS_MISSING = ("vision_msgs is not installed here: apt install ros-jazzy-vision-msgs on a ROS machine "
                        "(on a pip-only one: make ros-tools, then source .ros-ws/setup.bash)")
@@ -53,7 +53,7 @@ def diagnostic_array(name: str, message: str, values: dict[str, Any], degraded: 
 
 
 def detection2d_array(detections: dict[str, Any], stamp_ns: int) -> Any:
-    """The ``vision_msgs/Detection2DArray`` of a detections JSON message (DESIGN §3), stamped ``stamp_ns``:
+    """The ``vision_msgs/Detection2DArray`` of a detections JSON message, stamped ``stamp_ns``:
     one hypothesis per box (``class_id`` = label), the box as center and size in pixels."""
     vision = import_vision_msgs()
     array = vision.Detection2DArray()

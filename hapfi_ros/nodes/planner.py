@@ -2,7 +2,7 @@
 """The ``hapfi_planner`` lifecycle node: camera + detections + instruction + executed reports -> next sub-goal.
 
 Wiring only: :class:`~hapfi_ros.planning_session.PlanningSession` holds the protocol, and
-:mod:`~hapfi_ros.nodes.planner_config` the parameters. Unconfigured, the node is up in about a second;
+:mod:`~hapfi_ros.nodes.planner_config` the parameters. Unconfigured, the node starts without torch;
 ``configure`` imports the model code and loads the checkpoint (a bad one fails the transition, the log says
 why), ``activate`` opens the subscriptions, publishers and timers, ``deactivate`` closes them, ``cleanup``
 frees the model; ``autostart`` (default) configures and activates. Every callback runs on the one executor
@@ -33,10 +33,10 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from hapfi_ros import ros_io
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.nodes import planner_config, qos
 from hapfi_ros.nodes.messages import diagnostic_array
 from hapfi_ros.planning_session import RUNTIME_SETTINGS, PlanningSession
-from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.topics import CAMERA, DETECTIONS, DIAGNOSTICS, EPISODE, EXECUTED, INSTRUCTION, SUBGOAL
 
 RCLError = rclpy_implementation.RCLError

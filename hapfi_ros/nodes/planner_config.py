@@ -26,11 +26,11 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, import_vision_msgs
 from hapfi_ros.nodes.qos import camera_subscription, detections_subscription, instruction_subscription
 from hapfi_ros.planning_session import TRIGGERS, PlanningSession
 from hapfi_ros.ros_io import Detections, detections_from_vision_msg, parse_detections, parse_label_map
-from hapfi_ros.subgoal import InvalidInput
 
 STARTUP, CONFIGURE, ACTIVATE, RUNTIME = "startup", "configure", "activate", "runtime"
 WHEN = {STARTUP: "read at start-up (read-only)", CONFIGURE: "read by configure: set it while unconfigured",
@@ -131,9 +131,9 @@ def load_planner(checkpoint: str, device: str, history_length: int, score_thresh
 
     Imports the model code (torch) on the first call: the unconfigured node has not loaded it.
     """
-    from hapfi_ros.history import StreamingPlanner
     from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
     from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
+    from hapfi_ros.streaming import StreamingPlanner
 
     try:
         folder = Path(checkpoint) if checkpoint else find_shipped_model(DEFAULT_MODEL)

@@ -1,1 +1,1 @@
-"""Training, evaluation and baselines: the shared metric and scorer, template planners, datasets, trainer."""
+"""Training and baselines: datasets, the trainer, teacher-forced predictions, template planners, ViT pre-training."""

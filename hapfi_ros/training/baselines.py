@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any
 
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, OBJECT_INDEX, TASK_TYPES
 
 #: FILM's names for the receptacle part of sinks and bathtubs.
@@ -41,6 +42,10 @@ BASIN = {"Sink": "SinkBasin", "Bathtub": "BathtubBasin"}
 OPEN_TO_PUT = ("Fridge", "Cabinet", "Microwave", "Drawer", "Safe")
 PLANNERS = ("film", "oracle-template")
 ALIGNMENTS = ("history", "index")
+#: History alignment: how many template steps ahead an interaction of the history is looked for. Chosen on
+#: ALFRED train (every 10th annotation, oracle template, ``object``: Total 82.07 with 1 or 2, 80.87 with 3,
+#: 78.26 unbounded), never on valid_seen.
+LOOKAHEAD = 2
 SHIPPED_CLASSIFIER = "film-classifier"
 
 
@@ -145,15 +150,19 @@ def align_by_index(plan: list[SubGoal], steps: int) -> list[SubGoal]:
 def template_position(interactions: list[SubGoal], history: list[SubGoal]) -> int:
     """How many of the template's ``interactions`` the ``history`` has done.
 
-    Each interaction of the history advances the position past the first template step at or after it
-    that equals it; one that the template does not contain counts as the template's next step where
-    the action is the same (the data's argument differs, e.g. ButterKnife for Knife), else it is skipped.
+    Each interaction of the history advances the position past the first template step within
+    ``LOOKAHEAD`` steps of it that equals it (the data skipped the steps between, e.g. an Open of a
+    receptacle already open); one not found there counts as the template's next step where the action is
+    the same (the data's argument differs, e.g. ButterKnife for Knife), else the template lacks it and it is
+    skipped. The window keeps an interaction the template does later (an Open before the pickup) from
+    jumping the position past everything between.
     """
     position = 0
     for done in history:
         if done.action in ("Navigate", "Stop"):
             continue
-        match = next((index for index in range(position, len(interactions)) if interactions[index] == done), None)
+        window = range(position, min(position + LOOKAHEAD, len(interactions)))
+        match = next((index for index in window if interactions[index] == done), None)
         if match is not None:
             position = match + 1
         elif position < len(interactions) and interactions[position].action == done.action:

@@ -21,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.subgoal import InvalidInput
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY
 
 LABEL_FIELDS = ("task_type", "object_target", "parent_target", "mrecep_target", "object_sliced")

@@ -7,10 +7,10 @@ from collections.abc import Sequence
 import torch
 
 from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.heads import decode
 from hapfi_ros.model.tokenizer import trim_padding
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import Batch, StepSequence, make_batch
-from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
 #: Steps per chunk of similar text length in ``batch_logits``.
 CHUNK_STEPS = 64
@@ -46,7 +46,7 @@ def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None,
         subgoal_ids = subgoal_mask = None
         if config.uses_subgoals:
             subgoal_ids, subgoal_mask = trim_padding(batch.subgoal_ids[chunk], batch.subgoal_mask[chunk])
-        logits, _ = model(
+        logits = model(
             None, instruction_mask, subgoal_ids, subgoal_mask,
             current=None if current is None else current[chunk], history=None if history is None else history[chunk],
             history_count=None if counts is None else counts[chunk], instruction_embedding=instruction_embedding)
@@ -64,13 +64,6 @@ class StepModel(torch.nn.Module):
 
     def forward(self, batch: Batch) -> dict[str, torch.Tensor]:
         return batch_logits(self.model, batch)
-
-
-def decode(logits: dict[str, torch.Tensor]) -> list[SubGoal]:
-    """Argmax of each head as sub-goals."""
-    actions, objects, receptacles = (logits[name].argmax(-1).tolist() for name in ("action", "object", "receptacle"))
-    return [SubGoal(ACTIONS[a], OBJECTS[o], RECEPTACLES[r])
-            for a, o, r in zip(actions, objects, receptacles, strict=True)]
 
 
 @torch.no_grad()

@@ -26,10 +26,10 @@ from tqdm import tqdm
 from hapfi_ros.alfred.render import LABEL_GRID, RENDER_VERSION
 from hapfi_ros.alfred.synth import load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.encoders import RGBEncoder
 from hapfi_ros.model.inputs import image_tensor
-from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.training.dataset import in_holdout
 from hapfi_ros.vocab import OBJECTS
 

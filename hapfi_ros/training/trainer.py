@@ -20,16 +20,17 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.metrics import Scorer
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.model.config import ROWS, preset_config
 from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.heads import subgoal_loss
 from hapfi_ros.model.tokenizer import train_tokenizer
-from hapfi_ros.subgoal import InvalidInput
 from hapfi_ros.training.dataset import (
     Batch,
     StepSequence,
@@ -39,7 +40,6 @@ from hapfi_ros.training.dataset import (
     in_holdout,
     make_batch,
 )
-from hapfi_ros.training.metrics import Scorer
 from hapfi_ros.training.prediction import StepModel, predict_sequences
 from hapfi_ros.vocab import OBJECTS
 
@@ -153,17 +153,6 @@ class BatchDataset(torch.utils.data.Dataset):
         total = sum(len(sequence.subgoals) for sequence in sequences)
         local = sequences[self.rank::self.world]
         return make_batch(local, self.config, self.tokenizer), total
-
-
-def step_loss(logits: dict[str, torch.Tensor], targets: torch.Tensor, normaliser: float,
-              weights: torch.Tensor | None = None) -> torch.Tensor:
-    """Sum over steps of the mean of the three cross-entropies (times each step's weight), over ``normaliser``."""
-    losses = [F.cross_entropy(logits[name], targets[:, column], reduction="none")
-              for column, name in enumerate(("action", "object", "receptacle"))]
-    per_step = sum(losses)
-    if weights is not None:
-        per_step = per_step * weights
-    return per_step.sum() / (3.0 * normaliser)
 
 
 def selection_score(holdout: dict) -> float:
@@ -381,7 +370,7 @@ def train(options: TrainOptions) -> dict:
             weights = None
             if options.recovery_weight != 1.0:
                 weights = 1.0 + (options.recovery_weight - 1.0) * batch.recovery.to(torch.float32)
-            loss = step_loss(logits, batch.targets, global_steps / world, weights)
+            loss = subgoal_loss(logits, batch.targets, global_steps / world, weights)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

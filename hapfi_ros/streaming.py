@@ -17,18 +17,18 @@ import torch.nn.functional as functional
 from tokenizers import Tokenizer
 from torch import Tensor
 
-from hapfi_ros.model.hapfi import HAPFI, HEADS
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.heads import HEADS, decode
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, trim_padding
-from hapfi_ros.subgoal import InvalidInput, SubGoal, history_string
-from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
-
-_NAMES: dict[str, tuple[str, ...]] = {"action": ACTIONS, "object": OBJECTS, "receptacle": RECEPTACLES}
+from hapfi_ros.subgoal import SubGoal, history_string
 
 
 @dataclass
 class Prediction:
-    """The predicted sub-goal (argmax of each head), the softmax probability of each argmax, the logits."""
+    """The predicted sub-goal (``heads.decode``: argmax of each head), the softmax probability of each argmax,
+    the logits."""
 
     subgoal: SubGoal
     scores: dict[str, float]
@@ -37,13 +37,11 @@ class Prediction:
     @classmethod
     def from_logits(cls, logits: Mapping[str, Tensor], row: int = 0) -> Prediction:
         """The prediction for batch row ``row`` of the model's logits."""
-        chosen, scores = {}, {}
-        for name in HEADS:
-            probabilities = torch.softmax(logits[name][row].float(), dim=-1)
-            index = int(probabilities.argmax())
-            chosen[name], scores[name] = _NAMES[name][index], float(probabilities[index])
-        return cls(SubGoal(chosen["action"], chosen["object"], chosen["receptacle"]), scores,
-                   {name: logits[name][row].detach().cpu() for name in HEADS})
+        row_logits = {name: logits[name][row] for name in HEADS}
+        subgoal = decode({name: value[None] for name, value in row_logits.items()})[0]
+        scores = {name: float(torch.softmax(row_logits[name].float(), dim=-1)[index])
+                  for name, index in zip(HEADS, subgoal.indices, strict=True)}
+        return cls(subgoal, scores, {name: value.detach().cpu() for name, value in row_logits.items()})
 
 
 class HistoryBuffer:
@@ -209,8 +207,8 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Frame])
             history_count = torch.tensor([count for _, count in means], device=device)
         instruction = _stack_padded([planner._instruction[0] for planner in planners])
         instruction_mask = _stack_padded([planner._instruction[1] for planner in planners])
-        logits, _ = model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
-                          history_count, instruction_embedding=instruction)
+        logits = model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
+                       history_count, instruction_embedding=instruction)
     predictions = [Prediction.from_logits(logits, row) for row in range(len(planners))]
     for row, planner in enumerate(planners):
         if config.uses_visual_history:

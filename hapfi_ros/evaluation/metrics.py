@@ -17,7 +17,8 @@ from typing import Protocol
 from tqdm import tqdm
 
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import ACTION_INDEX, ACTIONS
 
 STEP_KINDS = ("first_navigate", "later_navigate", "interaction", "stop")
@@ -237,6 +238,16 @@ def format_table(rows: Sequence[tuple[str, dict]], title: str = "Planner",
             text = str(value) if isinstance(value, int) else f"{value:.2f}" if isinstance(value, float) else "-"
             cells.append(f"{text:>{max(len(title), 6)}}")
         lines.append(" | ".join([f"{name:<{name_width}}", *cells]))
+    return "\n".join(lines)
+
+
+def step_kind_table(summary: dict) -> str:
+    """A text table of a ``Scorer.summary``'s ``per_step_kind``: steps, errors and Total per step kind."""
+    lines = [f"{'step kind':<16} | {'steps':>6} | {'errors':>6} | {'Total':>6}"]
+    lines.append("-" * len(lines[0]))
+    for kind in (*STEP_KINDS, RECOVERY):
+        row = summary["per_step_kind"][kind]
+        lines.append(f"{kind:<16} | {row['steps']:>6} | {row['errors']:>6} | {row['total']:>6.2f}")
     return "\n".join(lines)
 
 

@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from hapfi_ros.history import HistoryBuffer, Prediction, StreamingPlanner
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import ROWS, preset_config
-from hapfi_ros.model.hapfi import HAPFI, HEADS
+from hapfi_ros.model.hapfi import HAPFI
+from hapfi_ros.model.heads import HEADS
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts
-from hapfi_ros.subgoal import InvalidInput, SubGoal, history_string
+from hapfi_ros.streaming import HistoryBuffer, Prediction, StreamingPlanner
+from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
 from .test_model import TEXTS, tiny_model, tiny_tokenizer
@@ -23,7 +25,7 @@ EPISODE = [SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Apple"), 
 
 
 def episode_frames(count: int, seed: int = 0):
-    """Camera images (H, W, 3) uint8 and DESIGN §3 detections for ``count`` steps."""
+    """Camera images (H, W, 3) uint8 and detections JSON for ``count`` steps."""
     rng = np.random.default_rng(seed)
     images = [rng.integers(0, 256, (60, 80, 3), dtype=np.uint8) for _ in range(count)]
     detections = [[{"label": str(rng.choice(["Apple", "Fridge", "CounterTop", "Mug"])),
@@ -53,7 +55,7 @@ def batched_logits(model: HAPFI, tokenizer, instruction: str, images, detections
                                  for frame in detections])
             current = model.encode_frames(rgb, boxes)
             history, counts = HAPFI.history_means(current, history_length)
-        logits, _ = model(ids, mask, subgoal_ids, subgoal_mask, current, history, counts)
+        logits = model(ids, mask, subgoal_ids, subgoal_mask, current, history, counts)
     return logits
 
 

@@ -6,7 +6,7 @@ the matching ``alfred/expert_subgoal`` (same ``episode`` and ``step`` keys, ``"r
 recovery steps). :class:`PlanPairer` turns those messages into :class:`StepRecord` s for the Scorer,
 both live in the player and offline in ``hapfi score``. A closed-loop plan bag (``alfred_sim``) has no
 expert sub-goals: it holds the ``hapfi/executed`` reports of what was executed and each episode's
-``alfred/outcome``, which the pairer collects for ``rollout.summarize``.
+``alfred/outcome``, which the pairer collects for ``outcomes.summarize``.
 """
 
 from __future__ import annotations
@@ -16,14 +16,13 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from hapfi_ros.subgoal import InvalidInput, SubGoal
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.evaluation.metrics import Scorer, StepRecord
+from hapfi_ros.evaluation.outcomes import OUTCOME_KEYS
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import EPISODE, EXPERT_SUBGOAL, OUTCOME, SUBGOAL
-from hapfi_ros.training.metrics import Scorer, StepRecord
 
 PLAN_TOPICS = (EPISODE, SUBGOAL, EXPERT_SUBGOAL, OUTCOME)
-#: The keys of an ``alfred/outcome`` (``EpisodeRun.outcome``) that ``rollout.summarize`` reads.
-OUTCOME_KEYS = ("episode", "task_type", "success", "goal_conditions", "steps", "expert_steps", "stopped",
-                "failures_injected", "failures_planned", "precondition_failures")
 
 
 def _step_key(data: dict[str, Any], topic: str) -> tuple[str, int]:
