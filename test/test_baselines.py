@@ -89,6 +89,10 @@ def test_template_position_matches_in_order_and_takes_a_same_action_stand_in() -
     assert template_position(interactions, [pickup, put, pickup]) == 3
     assert template_position(interactions, [SubGoal("PickupObject", "Cup")]) == 1   # a stand-in for the Mug
     assert template_position(interactions, [SubGoal("SliceObject", "Mug")]) == 0    # not in the template
+    # An interaction the template has only far ahead does not jump the position past everything between.
+    clean = film_interactions(TaskArguments("pick_clean_then_place_in_recep", "Cloth", "Cabinet"))
+    assert clean[-3] == SubGoal("OpenObject", "Cabinet")
+    assert template_position(clean, [SubGoal("OpenObject", "Cabinet"), SubGoal("PickupObject", "Cloth")]) == 1
     assert next_after_history(interactions, [pickup, put, pickup, put]) == SubGoal("Stop")
     assert next_after_history(interactions, [pickup]) == SubGoal("Navigate", "Shelf")
     # Under ``location`` the Navigate names the place: the interaction follows it whatever it names.
