@@ -4,7 +4,8 @@ Every command runs in a new bash that sources ``.ros-ws/setup.bash`` (``make ros
 ``../shared/ros``; the venv is not activated there): ``ros2 pkg``, ``ros2 run hapfi_ros planner`` with the
 shipped parameter file, ``ros2 param get/set``, ``ros2 topic echo``, ``ros2 launch hapfi_ros
 replay.launch.py`` replaying and recording a bundled bag that ``hapfi score`` then scores, and the
-``ros2 lifecycle`` helpers of ``test/ros_shell.py``. Skipped with a reason without ``../shared/ros``.
+``ros2 lifecycle`` transitions of the planner (helpers in ``test/ros_shell.py``). Skipped with a reason
+without ``../shared/ros``.
 """
 
 from __future__ import annotations
@@ -196,3 +197,48 @@ def test_lifecycle_helpers_drive_a_lifecycle_node(ros_tools, tmp_path):
         assert refused.returncode != 0 and "Unknown transition requested" in refused.stdout, refused.stdout
     finally:
         stop_group(probe)
+
+
+def test_ros2_lifecycle_drives_the_planner(ros_tools, tmp_path):
+    """``autostart:=false``: the planner comes up unconfigured and ``ros2 lifecycle set`` walks it through
+    configure (a bad checkpoint fails it), activate (it plans), deactivate and cleanup."""
+    domain = next(DOMAINS)
+    env = shell_env(tmp_path, domain)
+    log = tmp_path / "planner.log"
+    process = start_sourced(["ros2", "run", "hapfi_ros", "planner", "--ros-args", "--params-file", PARAMS_FILE,
+                             "-p", "autostart:=false"], env, log)
+
+    def step(transition: str, state: str) -> None:
+        result = lifecycle_set(env, transition)
+        assert result.returncode == 0 and "Transitioning successful" in result.stdout, result.stdout + log.read_text()
+        assert lifecycle_get(env) == state
+
+    robot = None
+    try:
+        assert lifecycle_get(env) == "unconfigured"
+        bad = run_sourced(["ros2", "param", "set", "--no-daemon", "--timeout", str(NODE_TIMEOUT_S), "/hapfi_planner",
+                           "checkpoint", str(tmp_path / "no-such-model")], env)
+        assert "Set parameter successful" in bad.stdout, bad.stdout
+        failed = lifecycle_set(env, "configure")
+        assert "Transitioning successful" not in failed.stdout, failed.stdout
+        assert lifecycle_get(env) == "unconfigured"
+        assert "no-such-model" in log.read_text()
+        reset = run_sourced(["ros2", "param", "set", "--no-daemon", "--timeout", str(NODE_TIMEOUT_S),
+                             "/hapfi_planner", "checkpoint", ""], env)
+        assert "Set parameter successful" in reset.stdout, reset.stdout
+        step("configure", "inactive")
+        step("activate", "active")
+        robot = Robot(domain)
+        robot.wait_for_planner(60)
+        robot.text(robot.instruction_pub, "Put a washed apple in the fridge.")
+        rgb = np.zeros((300, 300, 3), dtype=np.uint8)
+        robot.wait_until(lambda: robot.replies, 60, "sub-goal 0", resend=lambda: robot.frame(1_000_000_000, rgb))
+        assert robot.replies[0]["step"] == 0
+        step("deactivate", "inactive")
+        step("cleanup", "unconfigured")
+    finally:
+        if robot is not None:
+            robot.close()
+        returncode = stop_group(process)
+    assert returncode == 0, log.read_text()
+    assert "Traceback" not in log.read_text(), log.read_text()
