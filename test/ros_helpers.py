@@ -32,14 +32,47 @@ REMAPS = ["-r", f"{INSTRUCTION}:=task/instruction", "-r", f"{CAMERA}:=rgb/image"
           "-r", f"{DETECTIONS}:=rgb/detections"]
 #: The player logs each step at debug level; tests that wait for "step 1: planned" turn it on.
 STEP_LOGS = ["--log-level", "alfred_player:=debug"]
-#: Ten domains per test run, spread by pid so that runs of several engineers at once do not meet.
-DOMAINS = itertools.count(20 + os.getpid() % 20 * 10)
+#: Thirty domains per test run (it uses about 25), spread by pid so that runs of several engineers at once
+#: do not meet.
+DOMAINS = itertools.count(20 + os.getpid() % 6 * 30)
 NS_PER_S = 1_000_000_000
+#: vision_msgs as ``make ros-tools`` builds it into the workspace (it is not on PyPI).
+WORKSPACE_VISION_MSGS = Path(__file__).resolve().parents[1] / ".ros-ws" / "install" / "vision_msgs"
+_VISION_MSGS_SITE = (WORKSPACE_VISION_MSGS / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}"
+                     / "site-packages")
+#: Its libraries in the order they need each other.
+_VISION_MSGS_LIBRARIES = ("generator_c", "typesupport_c", "typesupport_cpp", "typesupport_fastrtps_c",
+                          "typesupport_fastrtps_cpp", "typesupport_introspection_c",
+                          "typesupport_introspection_cpp", "generator_py")
 
 
 def ros_env(tmp_path: Path, domain: int) -> dict[str, str]:
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-                ROS_LOG_DIR=str(tmp_path / "ros_log"), RCUTILS_LOGGING_BUFFERED_STREAM="0", PYTHONUNBUFFERED="1")
+    """A node subprocess's environment: its own domain and log folder, and the workspace's vision_msgs
+    where ``make ros-tools`` built it."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_LOG_DIR=str(tmp_path / "ros_log"), RCUTILS_LOGGING_BUFFERED_STREAM="0", PYTHONUNBUFFERED="1")
+    if _VISION_MSGS_SITE.is_dir():
+        for name, path in (("PYTHONPATH", _VISION_MSGS_SITE), ("LD_LIBRARY_PATH", WORKSPACE_VISION_MSGS / "lib")):
+            env[name] = os.pathsep.join(filter(None, [str(path), env.get(name, "")]))
+    return env
+
+
+def import_vision_msgs() -> bool:
+    """Whether vision_msgs imports in this process: installed (a ROS machine), or the workspace's, whose
+    libraries are loaded first (the process started without them on LD_LIBRARY_PATH)."""
+    try:
+        import vision_msgs.msg  # noqa: F401
+        return True
+    except ImportError:
+        if not _VISION_MSGS_SITE.is_dir():
+            return False
+    import ctypes
+
+    for name in _VISION_MSGS_LIBRARIES:
+        ctypes.CDLL(str(WORKSPACE_VISION_MSGS / "lib" / f"libvision_msgs__rosidl_{name}.so"), mode=ctypes.RTLD_GLOBAL)
+    sys.path.insert(0, str(_VISION_MSGS_SITE))
+    import vision_msgs.msg  # noqa: F401
+    return True
 
 
 def read_bag(folder: Path) -> list[tuple[str, int, str]]:

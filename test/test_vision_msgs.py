@@ -1,8 +1,9 @@
 """Detections as vision_msgs/Detection2DArray over real Fast DDS (``detections_format: vision_msgs``).
 
-vision_msgs is not on PyPI: these tests run where it is importable (``make ros-tools``, then ``source
-.ros-ws/setup.bash``; on a ROS machine ``apt install ros-jazzy-vision-msgs``) and skip elsewhere, except the
-one that checks what the planner and the player say without it.
+vision_msgs is not on PyPI: these tests run where it is installed (on a ROS machine ``apt install
+ros-jazzy-vision-msgs``) or where ``make ros-tools`` built it into ``.ros-ws/`` (``make test`` does that
+where ``../shared/ros`` exists), and skip elsewhere, except the one that checks what the planner and the
+player say without it.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from .ros_helpers import (
     PLANNER,
     PLAYER,
     Robot,
+    import_vision_msgs,
     planner_params,
     read_bag,
     ros_env,
@@ -36,14 +38,9 @@ from .ros_helpers import (
 )
 from .test_online_offline import SCORED
 
-try:
-    import vision_msgs.msg  # noqa: F401
-except ImportError:
-    HAVE_VISION_MSGS = False
-else:
-    HAVE_VISION_MSGS = True
+HAVE_VISION_MSGS = import_vision_msgs()
 needs_vision_msgs = pytest.mark.skipif(not HAVE_VISION_MSGS, reason="vision_msgs is not importable here: "
-                                       "make ros-tools, then source .ros-ws/setup.bash")
+                                       "make ros-tools builds it (from ../shared/ros)")
 pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
                                 reason="entry points missing: run .venv/bin/pip install --no-deps "
                                        "--no-build-isolation -e .")
