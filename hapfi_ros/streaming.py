@@ -196,7 +196,8 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Frame])
         if config.uses_subgoals:
             # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
             # token encode_texts keeps: a step costs the same however long the episode has run.
-            texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):]) for planner in planners]
+            texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):], config.subgoal_words)
+                     for planner in planners]
             subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
                 first.tokenizer, texts, config.max_subgoal_tokens, keep="end"))
             subgoal_ids, subgoal_mask = subgoal_ids.to(device), subgoal_mask.to(device)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -65,6 +66,13 @@ class SubGoal:
         return cls.from_dict(data)
 
 
-def history_string(history: Iterable[SubGoal]) -> str:
-    """The sub-goal history S_<n for the language encoder: ``"Navigate Fridge OpenObject Fridge"``."""
-    return " ".join(subgoal.words() for subgoal in history)
+def as_words(name: str) -> str:
+    """A class name as the words an instruction would use: ``"SaltShaker"`` -> ``"salt shaker"``."""
+    return re.sub(r"(?<=[a-z])(?=[A-Z])", " ", name).lower()
+
+
+def history_string(history: Iterable[SubGoal], words: bool = False) -> str:
+    """The sub-goal history S_<n for the language encoder: ``"Navigate Fridge OpenObject Fridge"``, or
+    with ``words`` the class names as words (``"navigate fridge open object fridge"``)."""
+    text = " ".join(subgoal.words() for subgoal in history)
+    return as_words(text) if words else text

@@ -45,7 +45,7 @@ def batched_logits(model: HAPFI, tokenizer, instruction: str, images, detections
     config = model.config
     steps = len(images)
     ids, mask = encode_texts(tokenizer, [instruction] * steps, config.max_instruction_tokens)
-    histories = [history_string(EPISODE[:step]) for step in range(steps)]
+    histories = [history_string(EPISODE[:step], config.subgoal_words) for step in range(steps)]
     subgoal_ids, subgoal_mask = encode_texts(tokenizer, histories, config.max_subgoal_tokens, keep="end")
     current = history = counts = None
     with torch.no_grad():
@@ -59,10 +59,10 @@ def batched_logits(model: HAPFI, tokenizer, instruction: str, images, detections
     return logits
 
 
-@pytest.mark.parametrize("row", ROWS)
-def test_streaming_steps_match_the_batched_forward(row):
+@pytest.mark.parametrize(("row", "subgoal_words"), [(row, False) for row in ROWS] + [("lang", True)])
+def test_streaming_steps_match_the_batched_forward(row, subgoal_words):
     tokenizer = tiny_tokenizer()
-    model = tiny_model(row, tokenizer)
+    model = tiny_model(row, tokenizer, subgoal_words=subgoal_words)
     images, detections = episode_frames(len(EPISODE))
     expected = batched_logits(model, tokenizer, TEXTS[2], images, detections, history_length=2,
                               score_threshold=0.5)

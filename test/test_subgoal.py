@@ -6,7 +6,7 @@ import pytest
 
 from hapfi_ros import vocab
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.subgoal import SubGoal, history_string
+from hapfi_ros.subgoal import SubGoal, as_words, history_string
 
 
 def test_vocabulary_sizes_match_the_paper_plus_the_documented_extras() -> None:
@@ -59,3 +59,11 @@ def test_history_string_leaves_out_empty_slots() -> None:
                SubGoal("PutObject", "Apple", "Fridge")]
     assert history_string(history) == "Navigate Fridge OpenObject Fridge PutObject Apple Fridge"
     assert history_string([]) == ""
+
+
+def test_class_names_as_words() -> None:
+    assert as_words("SaltShaker") == "salt shaker"
+    assert as_words("AppleSliced") == "apple sliced"
+    assert as_words("Fridge") == "fridge"
+    history = [SubGoal("PickupObject", "SaltShaker"), SubGoal("PutObject", "SaltShaker", "SinkBasin")]
+    assert history_string(history, words=True) == "pickup object salt shaker put object salt shaker sink basin"

@@ -65,6 +65,7 @@ class HAPFIConfig:
     n_box_classes: int = len(OBJECTS)  # 0 = nothing, OBJECT_INDEX[label] for a detected label
     pretrained_vit: str | None = None  # local folder for ViTModel.from_pretrained (RGB encoder); never a download
     freeze_rgb: bool = False         # the RGB ViT is not trained (no dropout, no gradient; its output can be cached)
+    subgoal_words: bool = False      # the sub-goal history's class names as words ("salt shaker", not "SaltShaker")
     dropout: float = 0.1
 
     def __post_init__(self) -> None:

@@ -56,9 +56,9 @@ def from_synthetic(episode) -> StepSequence:
         [step.image for step in episode.steps], [step.detections for step in episode.steps])
 
 
-def history_strings(subgoals: Sequence[SubGoal]) -> list[str]:
-    """S_<n for every step n of one episode."""
-    return [history_string(subgoals[:n]) for n in range(len(subgoals))]
+def history_strings(subgoals: Sequence[SubGoal], words: bool = False) -> list[str]:
+    """S_<n for every step n of one episode (``words``: class names as words)."""
+    return [history_string(subgoals[:n], words) for n in range(len(subgoals))]
 
 
 def in_holdout(episode_id: str, fraction: float) -> bool:
@@ -101,7 +101,7 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
     episode_of_step = torch.repeat_interleave(torch.arange(len(sequences)), torch.tensor(lengths))
     subgoal_ids = subgoal_mask = rgb = boxes = None
     if config.uses_subgoals:
-        texts = [text for sequence in sequences for text in history_strings(sequence.subgoals)]
+        texts = [text for sequence in sequences for text in history_strings(sequence.subgoals, config.subgoal_words)]
         subgoal_ids, subgoal_mask = trim_padding(*encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end"))
     rgb_embedding = None
     if config.uses_vision:
