@@ -36,6 +36,15 @@ STEP_LOGS = ["--log-level", "alfred_player:=debug"]
 #: do not meet.
 DOMAINS = itertools.count(20 + os.getpid() % 6 * 30)
 NS_PER_S = 1_000_000_000
+
+
+def needs_entry_points(*scripts: Path):
+    """Skip a test module whose node entry points are not installed (the set-up installs them)."""
+    import pytest
+
+    return pytest.mark.skipif(not all(script.exists() for script in scripts),
+                              reason="entry points missing: run .venv/bin/pip install --no-deps "
+                                     "--no-build-isolation -e .")
 #: vision_msgs as ``make ros-tools`` builds it into the workspace (it is not on PyPI).
 WORKSPACE_VISION_MSGS = Path(__file__).resolve().parents[1] / ".ros-ws" / "install" / "vision_msgs"
 _VISION_MSGS_SITE = (WORKSPACE_VISION_MSGS / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}"

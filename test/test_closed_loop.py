@@ -37,6 +37,7 @@ from .ros_helpers import (
     DOMAINS,
     HAPFI,
     PLANNER,
+    needs_entry_points,
     planner_params,
     read_bag,
     ros_env,
@@ -49,9 +50,7 @@ from .test_vision_msgs import needs_vision_msgs
 
 SIM = BIN / "alfred_sim"
 BUNDLED = find_shipped_path("bags")
-pytestmark = pytest.mark.skipif(not PLANNER.exists() or not SIM.exists(),
-                                reason="entry points missing: run .venv/bin/pip install --no-deps "
-                                       "--no-build-isolation -e .")
+pytestmark = needs_entry_points(PLANNER, SIM)
 
 
 @pytest.fixture(scope="module")

@@ -22,6 +22,7 @@ from .ros_helpers import (
     NS_PER_S,
     PLANNER,
     Robot,
+    needs_entry_points,
     planner_params,
     ros_env,
     stop_process,
@@ -29,8 +30,7 @@ from .ros_helpers import (
     wait_for_text,
 )
 
-pytestmark = pytest.mark.skipif(not PLANNER.exists(), reason="entry points missing: run .venv/bin/pip install "
-                                                               "--no-deps --no-build-isolation -e .")
+pytestmark = needs_entry_points(PLANNER)
 NODE = "/hapfi_planner"
 RGB = np.random.default_rng(3).integers(0, 256, (40, 40, 3), dtype=np.uint8)
 PICKUP = {"action": "PickupObject", "object": "Apple", "receptacle": "empty"}

@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import subprocess
 
-import pytest
-
 from hapfi_ros.alfred.bags import read_episode_bag, write_episode_bag
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import load_episodes
@@ -25,6 +23,7 @@ from .ros_helpers import (
     PLANNER,
     PLAYER,
     Robot,
+    needs_entry_points,
     planner_params,
     read_bag,
     ros_env,
@@ -33,9 +32,7 @@ from .ros_helpers import (
     tiny_checkpoint,
 )
 
-pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
-                                reason="entry points missing: run .venv/bin/pip install --no-deps "
-                                       "--no-build-isolation -e .")
+pytestmark = needs_entry_points(PLANNER, PLAYER)
 ROBOTS = ("/robot1", "/robot2")
 
 

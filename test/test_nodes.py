@@ -28,6 +28,7 @@ from .ros_helpers import (
     PLAYER,
     REMAPS,
     STEP_LOGS,
+    needs_entry_points,
     read_bag,
     ros_env,
     run_player,
@@ -35,9 +36,7 @@ from .ros_helpers import (
     wait_for_text,
 )
 
-pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
-                                reason="entry points missing: run .venv/bin/pip install --no-deps "
-                                       "--no-build-isolation -e .")
+pytestmark = needs_entry_points(PLANNER, PLAYER)
 
 
 @pytest.fixture(scope="module")

@@ -34,6 +34,7 @@ from .ros_helpers import (
     detections_json,
     drive_load,
     image_message,
+    needs_entry_points,
     planner_params,
     read_bag,
     ros_env,
@@ -44,9 +45,7 @@ from .ros_helpers import (
     wait_for_text,
 )
 
-pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
-                                reason="entry points missing: run .venv/bin/pip install --no-deps "
-                                       "--no-build-isolation -e .")
+pytestmark = needs_entry_points(PLANNER, PLAYER)
 LOAD_FRAMES = 1000
 PICKUP = {"action": "PickupObject", "object": "Apple", "receptacle": "empty"}
 RNG = np.random.default_rng(7)

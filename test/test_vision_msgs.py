@@ -28,6 +28,7 @@ from .ros_helpers import (
     PLAYER,
     Robot,
     import_vision_msgs,
+    needs_entry_points,
     planner_params,
     read_bag,
     ros_env,
@@ -41,9 +42,7 @@ from .test_online_offline import SCORED
 HAVE_VISION_MSGS = import_vision_msgs()
 needs_vision_msgs = pytest.mark.skipif(not HAVE_VISION_MSGS, reason="vision_msgs is not importable here: "
                                        "make ros-tools builds it (from ../shared/ros)")
-pytestmark = pytest.mark.skipif(not PLANNER.exists() or not PLAYER.exists(),
-                                reason="entry points missing: run .venv/bin/pip install --no-deps "
-                                       "--no-build-isolation -e .")
+pytestmark = needs_entry_points(PLANNER, PLAYER)
 
 
 def replay(tmp_path, detections_format: str) -> dict:
