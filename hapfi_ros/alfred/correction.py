@@ -1,0 +1,106 @@
+"""The correct next sub-goal at a state that any planner reached closed loop, from the world and the expert plan.
+
+``ExpertPath`` executes an episode's expert plan once, without failures, on a fresh ``Executor`` of the same
+episode and seed (the same room), and keeps the world before each expert step (``world_key``: what lies where
+with its heated / cooled / cleaned marks, the held object, what is open, on, sliced; not where the agent
+stands) and the place the expert faced there. Navigates change no world, so the expert steps with one world
+form a block: the Navigates that lead to an interaction (or to Stop), then that interaction.
+
+``Oracle`` follows one closed-loop run. Its position is the block of the current world, searched forward from
+the last one (a plan that puts an object back where it lay revisits a world; a planner that undoes a step goes
+back, searched from the start). The label is the block's interaction where its preconditions hold now
+(``Executor.check``) and the agent has navigated since the world became this one as often as the expert did in
+the block (else the expert's next Navigate of the block: the expert's own step on its path, also where it
+navigates to the place it stands at); where they fail, the Navigate the expert plan took to the interaction
+(the last one before it). Stop once the world is the final one. So a silent wrong navigation is answered with
+the same Navigate again, a dropped object with its PickupObject again, as ``hapfi synth`` labels recoveries.
+Where the world matches no expert step (a planner picked up or put down what the expert never did) the
+oracle cannot say: None.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from hapfi_ros.alfred.executor import Executor
+from hapfi_ros.alfred.goals import Changes, instances
+from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.alfred.world import WorldState
+from hapfi_ros.subgoal import SubGoal
+
+#: The world of a state without the agent's place (``world_key``).
+WorldKey = tuple
+
+
+def world_key(state: WorldState, changes: Changes) -> WorldKey:
+    """Every object with where it lies ("" in hand) and its marks, sorted, and the opened, on and sliced sets."""
+    objects = sorted((name, where or "", tuple(sorted(marks))) for name, where, marks in instances(state, changes))
+    return tuple(objects), frozenset(state.opened), frozenset(state.toggled_on), frozenset(state.sliced)
+
+
+@dataclass(frozen=True)
+class ExpertPath:
+    """An episode's expert plan with the world (``world_key``) and the place before each of its steps."""
+
+    plan: tuple[SubGoal, ...]
+    worlds: tuple[WorldKey, ...]
+    places: tuple[str, ...]
+
+    @classmethod
+    def of(cls, episode: Episode, seed: int = 0, scene_objects: dict[str, list[str]] | None = None) -> ExpertPath:
+        """The expert plan of ``episode`` (its own Navigate convention) executed in the room of ``seed``."""
+        executor = Executor(episode, seed, 0.0, scene_objects)
+        worlds, places = [], []
+        for subgoal in episode.subgoals:
+            worlds.append(world_key(executor.state, executor.changes))
+            places.append(executor.state.place)
+            if subgoal.action != "Stop":
+                executor.execute(subgoal)
+        return cls(tuple(episode.subgoals), tuple(worlds), tuple(places))
+
+    def block(self, world: WorldKey, start: int) -> range | None:
+        """The steps of the first block with this world from step ``start`` on, else from the first step."""
+        for begin in (start, 0):
+            first = next((index for index in range(begin, len(self.plan)) if self.worlds[index] == world), None)
+            if first is not None:
+                last = first
+                while last + 1 < len(self.plan) and self.worlds[last + 1] == world:
+                    last += 1
+                return range(first, last + 1)
+        return None
+
+    def on_path(self, executor: Executor) -> bool:
+        """The executor's world and place are those before some expert step (where the expert itself was)."""
+        key, place = world_key(executor.state, executor.changes), executor.state.place
+        return any(world == key and at == place for world, at in zip(self.worlds, self.places, strict=True))
+
+    def navigate_before(self, index: int) -> SubGoal | None:
+        """The expert's last Navigate before step ``index``."""
+        return next((self.plan[k] for k in reversed(range(index)) if self.plan[k].action == "Navigate"), None)
+
+
+class Oracle:
+    """The labels of one closed-loop run: ``label(executor)`` before each of its steps (module docstring)."""
+
+    def __init__(self, path: ExpertPath) -> None:
+        self.path = path
+        self.world: WorldKey | None = None
+        self.steps: range | None = range(0, 1)
+        #: The executor's Navigates executed when the world became the current one.
+        self.navigations = 0
+
+    def label(self, executor: Executor) -> SubGoal | None:
+        """The correct next sub-goal in the executor's state; None where the oracle cannot say."""
+        world = world_key(executor.state, executor.changes)
+        if world != self.world:
+            start = self.steps.start if self.steps is not None else 0
+            self.world, self.steps = world, self.path.block(world, start)
+            self.navigations = executor.executed["Navigate"]
+        if self.steps is None:
+            return None
+        plan, last = self.path.plan, self.steps[-1]
+        if executor.check(plan[last]):
+            return self.path.navigate_before(last)
+        navigates = [index for index in self.steps[:-1] if plan[index].action == "Navigate"]
+        done = executor.executed["Navigate"] - self.navigations
+        return plan[navigates[done]] if done < len(navigates) else plan[last]

@@ -1,0 +1,99 @@
+"""The closed-loop oracle: the expert's own steps on its path, recoveries from failures and from a planner's errors."""
+
+import pytest
+
+from hapfi_ros.alfred.correction import ExpertPath, Oracle
+from hapfi_ros.alfred.executor import EpisodeRun
+from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION
+from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.subgoal import SubGoal
+
+from .conftest import FIXTURE_ALFRED
+from .test_executor import ROOM
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return {episode.task_type: episode for episode in load_episodes(FIXTURE_ALFRED, "train")}
+
+
+@pytest.fixture(scope="module")
+def scenes(episodes):
+    return {episode.floor_plan: ROOM for episode in episodes.values()}
+
+
+def start(episode, scenes, seed: int = 0, failure_rate: float = 0.0) -> tuple[EpisodeRun, Oracle]:
+    return EpisodeRun(episode, seed, failure_rate, scenes), Oracle(ExpertPath.of(episode, seed, scenes))
+
+
+def failing_seed(episode, scenes, kind: str) -> int:
+    """A seed at which ``episode`` gets exactly one injected failure, of ``kind``."""
+    return next(seed for seed in range(50)
+                if [f.kind for f in EpisodeRun(episode, seed, 1.0, scenes).executor.failures] == [kind])
+
+
+@pytest.mark.parametrize("convention", ["location", "object"])
+def test_on_the_expert_path_the_oracle_gives_the_experts_own_steps(convention, scenes) -> None:
+    for episode in load_episodes(FIXTURE_ALFRED, "train", convention):
+        run, oracle = start(episode, scenes, seed=1)
+        for subgoal in episode.subgoals:
+            assert oracle.label(run.executor) == subgoal, (episode.episode_id, run.steps)
+            run.execute(subgoal)
+
+
+def test_a_wrong_navigation_is_answered_with_the_same_navigate(episodes, scenes) -> None:
+    episode = episodes["pick_and_place_simple"]
+    run, oracle = start(episode, scenes, failing_seed(episode, scenes, WRONG_NAVIGATION), 1.0)
+    for subgoal in episode.subgoals:
+        run.execute(subgoal)
+        if run.failures:
+            assert oracle.label(run.executor) == subgoal and subgoal.action == "Navigate"
+            break
+    assert not ExpertPath.of(episode, 0, scenes).on_path(run.executor), "a wrong place is off the expert's path"
+
+
+def test_a_drop_is_answered_with_the_pickup_again(episodes, scenes) -> None:
+    episode = episodes["pick_and_place_simple"]
+    run, oracle = start(episode, scenes, failing_seed(episode, scenes, DROP), 1.0)
+    for subgoal in episode.subgoals:
+        oracle.label(run.executor)
+        run.execute(subgoal)
+        if run.failures:
+            assert subgoal.action == "PickupObject" and oracle.label(run.executor) == subgoal
+            break
+
+
+def test_a_planners_wrong_first_navigate_is_answered_with_the_right_one(episodes, scenes) -> None:
+    episode = episodes["pick_and_place_simple"]
+    run, oracle = start(episode, scenes)
+    first = episode.subgoals[0]
+    assert oracle.label(run.executor) == first
+    run.execute(SubGoal("Navigate", "Cabinet"))
+    run.execute(SubGoal("PickupObject", "Apple"))  # refused: no apple at the cabinet
+    assert oracle.label(run.executor) == first
+    run.execute(first)
+    assert oracle.label(run.executor) == episode.subgoals[1]
+
+
+def test_a_world_off_the_experts_path_has_no_label_and_the_final_world_stops(episodes, scenes) -> None:
+    episode = episodes["pick_and_place_simple"]
+    run, oracle = start(episode, scenes)
+    for subgoal in [*episode.subgoals[:2], SubGoal("Navigate", "DiningTable")]:
+        run.execute(subgoal)
+    run.execute(SubGoal("PutObject", "Apple", "DiningTable"))
+    assert oracle.label(run.executor) is None
+    run, oracle = start(episode, scenes)
+    for subgoal in episode.subgoals[:-1]:
+        run.execute(subgoal)
+    run.execute(SubGoal("Navigate", "CounterTop"))
+    assert oracle.label(run.executor) == SubGoal("Stop")
+
+
+def test_the_oracle_closed_loop_succeeds_through_injected_failures(episodes, scenes) -> None:
+    for episode in episodes.values():
+        for seed in range(3):
+            run, oracle = start(episode, scenes, seed, 1.0)
+            while not run.done:
+                run.execute(oracle.label(run.executor))
+            outcome = run.outcome()
+            assert outcome["success"] and outcome["failures_injected"] > 0, (episode.episode_id, seed)
