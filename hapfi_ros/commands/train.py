@@ -50,6 +50,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--init-from", default="", metavar="CHECKPOINT",
                         help="start from this checkpoint's tokenizer and language side (e.g. a visual row "
                              "from models/hapfi-lang); matching tensors are copied")
+    parser.add_argument("--closed-loop-from", default="", metavar="CHECKPOINT",
+                        help="DAgger: roll this checkpoint out closed loop on train episodes before the first "
+                             "epoch and train on the states it reaches too, each labelled with the correct next "
+                             "sub-goal (an oracle from the world and the expert plan), its own sub-goals as history")
+    parser.add_argument("--closed-loop-episodes", type=int, default=0, metavar="N",
+                        help="train episodes (never hold-out ones) drawn with the seed for --closed-loop-from "
+                             "(default 0: none)")
+    parser.add_argument("--closed-loop-failure-rate", type=float, default=0.5,
+                        help="share of the closed-loop episodes with injected failures (default 0.5)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -103,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
         failure_rate=args.failure_rate, synthetic=args.synthetic, init_from=args.init_from, device=args.device,
         overrides=args.overrides, holdout_failure_rate=args.holdout_failure_rate,
         recovery_weight=args.recovery_weight, vision_lr=args.vision_lr, bf16=args.bf16,
-        progress=not args.no_progress))
+        closed_loop_from=args.closed_loop_from, closed_loop_episodes=args.closed_loop_episodes,
+        closed_loop_failure_rate=args.closed_loop_failure_rate, progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
     return 0

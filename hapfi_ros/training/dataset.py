@@ -4,7 +4,7 @@ A batch is a list of whole episodes: every frame of an episode is encoded once a
 history term is the windowed mean of the frames before it (``HAPFI.history_means``), as the
 project's design (../shared/DESIGN.md §4) asks; the instruction is encoded once per episode. The
 sub-goal history of step n is the expert's sub-goals before n (teacher forcing: what the executor
-reports it did).
+reports it did), or for a sequence collected closed loop (``dagger``) the sub-goals the planner executed.
 """
 
 from __future__ import annotations
@@ -25,7 +25,11 @@ from hapfi_ros.subgoal import SubGoal, history_string
 
 @dataclass
 class StepSequence:
-    """One episode as the model sees it: instruction, expert sub-goals and (for visual rows) frames."""
+    """One episode as the model sees it: instruction, expert sub-goals and (for visual rows) frames.
+
+    ``history`` is what was executed before each step (step n has ``history[:n]``); None is teacher forcing
+    (the expert's sub-goals).
+    """
 
     episode_id: str
     task_type: str
@@ -37,10 +41,19 @@ class StepSequence:
     #: Cached inputs (``cache_frames``): E^O of a frozen RGB encoder (T, P, Dv) and the box masks (T, S, S).
     rgb_embedding: torch.Tensor | None = None
     box_masks: torch.Tensor | None = None
+    history: list[SubGoal] | None = None
 
     def __post_init__(self) -> None:
         if not self.recovery:
             self.recovery = [False] * len(self.subgoals)
+        if self.history is not None and len(self.history) != len(self.subgoals):
+            raise ValueError(f"episode {self.episode_id}: {len(self.history)} executed sub-goals for "
+                             f"{len(self.subgoals)} steps")
+
+    @property
+    def executed(self) -> list[SubGoal]:
+        """The sub-goals of the history: ``history``, else the expert's."""
+        return self.subgoals if self.history is None else self.history
 
 
 def from_episode(episode: Episode) -> StepSequence:
@@ -101,7 +114,7 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
     episode_of_step = torch.repeat_interleave(torch.arange(len(sequences)), torch.tensor(lengths))
     subgoal_ids = subgoal_mask = rgb = boxes = None
     if config.uses_subgoals:
-        texts = [text for sequence in sequences for text in history_strings(sequence.subgoals, config.subgoal_words)]
+        texts = [text for sequence in sequences for text in history_strings(sequence.executed, config.subgoal_words)]
         subgoal_ids, subgoal_mask = trim_padding(*encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end"))
     rgb_embedding = None
     if config.uses_vision:

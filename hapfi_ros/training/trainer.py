@@ -47,6 +47,8 @@ from hapfi_ros.vocab import OBJECTS
 HOLDOUT_SEED = 12345
 #: A run that does not replace the checkpoint in its folder logs here (train_log.jsonl stays the checkpoint's).
 NOT_KEPT_LOG, NOT_KEPT_PLOT = "train_log.not_kept.jsonl", "training.not_kept.png"
+#: Second seed of the random stream that draws the closed-loop episodes (the first is the run's seed).
+CLOSED_LOOP_STREAM = 1
 
 
 def state_folder(out: Path) -> Path:
@@ -80,6 +82,9 @@ class TrainOptions:
     device: str = "cpu"
     overrides: str = ""             # JSON object of config overrides, e.g. '{"dropout": 0.0}'
     init_from: str = ""             # checkpoint whose tokenizer and language side start this model
+    closed_loop_from: str = ""      # DAgger: checkpoint rolled out closed loop on train episodes (``dagger``)
+    closed_loop_episodes: int = 0   # train episodes it runs, drawn with the seed (0 = no closed-loop states)
+    closed_loop_failure_rate: float = 0.5  # share of those episodes with injected failures
     progress: bool = True
 
 
@@ -99,7 +104,8 @@ class SequenceSource:
 
     With a ``cache_model`` (a visual row whose RGB encoder is frozen) every episode is rendered once
     (seed ``cache_seed``) and kept with its inputs computed (``cache_frames``): epochs then re-use the
-    same renders, and an update costs no rendering and no RGB encoding.
+    same renders, and an update costs no rendering and no RGB encoding. Fixed sequences of no episode
+    (closed-loop states, ``add``) follow the episodes' indices.
     """
 
     def __init__(self, episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
@@ -109,6 +115,7 @@ class SequenceSource:
         self.image_size = image_size
         self.failure_rate = failure_rate
         self.cached: list[StepSequence] | None = None
+        self.added: list[StepSequence] = []
         if cache_model is not None:
             self.cached = []
             indices = range(len(self.episodes))
@@ -129,7 +136,21 @@ class SequenceSource:
                                               size=self.image_size, failure_rate=self.failure_rate))
                 for index in indices]
 
+    def __len__(self) -> int:
+        return len(self.steps)
+
+    def add(self, sequences: Sequence[StepSequence]) -> None:
+        """Append fixed sequences: indices len(episodes) on."""
+        self.added += sequences
+        self.steps += [len(sequence.subgoals) for sequence in sequences]
+
     def sequences(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
+        """The sequences of these indices: the episodes' first, then the added ones."""
+        count = len(self.episodes)
+        added = [self.added[index - count] for index in indices if index >= count]
+        return self._episode_sequences([index for index in indices if index < count], seed) + added
+
+    def _episode_sequences(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
         if self.cached is not None:
             return [self.cached[index] for index in indices]
         if not self.rendered:
@@ -162,6 +183,31 @@ def selection_score(holdout: dict) -> float:
     if holdout.get("recovery_steps"):
         return holdout["total"] + 0.5 * holdout["recovery_total"]
     return holdout["total"]
+
+
+def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], cache_model: HAPFI | None,
+                          device: str, progress: bool) -> list[StepSequence]:
+    """DAgger (``dagger``): the states ``closed_loop_from`` reaches on ``closed_loop_episodes`` of the train
+    episodes drawn with the seed, labelled by the oracle, their frames cached when ``cache_model`` is given."""
+    from hapfi_ros.alfred.rollout import CheckpointRollout
+    from hapfi_ros.training.dagger import collect
+
+    if not options.closed_loop_from:
+        raise InvalidInput("closed-loop episodes need the checkpoint to roll out (--closed-loop-from)")
+    planner = CheckpointRollout(options.closed_loop_from, device)
+    if planner.config.navigate_target != options.navigate_target:
+        raise InvalidInput(f"{options.closed_loop_from} plans under the {planner.config.navigate_target!r} Navigate "
+                           f"convention, this run trains {options.navigate_target!r}")
+    count = min(options.closed_loop_episodes, len(episodes))
+    chosen = np.random.default_rng([options.seed, CLOSED_LOOP_STREAM]).choice(len(episodes), count, replace=False)
+    collection = collect(planner, [episodes[index] for index in sorted(chosen)], options.seed,
+                         options.closed_loop_failure_rate, progress=progress)
+    if is_main():
+        print(f"closed loop: {collection.states} states of {options.closed_loop_from} on {count} train episodes "
+              f"({collection.cut} cut by the oracle) in {collection.seconds:.0f} s")
+    if cache_model is None:
+        return collection.sequences
+    return [cache_frames(sequence, cache_model) for sequence in collection.sequences]
 
 
 def validate(model: HAPFI, tokenizer, source: SequenceSource, seed: int, device: str) -> dict:
@@ -326,9 +372,11 @@ def train(options: TrainOptions) -> dict:
     progress = options.progress and is_main()
     train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
                                   cache_model, cache_seed=options.seed, progress=progress)
+    if options.closed_loop_episodes:
+        train_source.add(closed_loop_sequences(options, train_episodes, cache_model, device, progress))
     holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.holdout_failure_rate,
                                     cache_model, cache_seed=HOLDOUT_SEED, progress=progress)
-    batches_per_epoch = sum(1 for _ in episode_batches(len(train_episodes), train_source.steps,
+    batches_per_epoch = sum(1 for _ in episode_batches(len(train_source), train_source.steps,
                                                        options.batch_steps, None))
     total_updates = max(1, batches_per_epoch * options.epochs)
     done = start_epoch * batches_per_epoch
@@ -354,7 +402,7 @@ def train(options: TrainOptions) -> dict:
             kept_log.unlink(missing_ok=True)
     for epoch in range(start_epoch, options.epochs):
         rng = np.random.default_rng(options.seed * 7919 + epoch)
-        batches = list(episode_batches(len(train_episodes), train_source.steps, options.batch_steps, rng))
+        batches = list(episode_batches(len(train_source), train_source.steps, options.batch_steps, rng))
         dataset = BatchDataset(train_source, batches, options.seed * 104_729 + epoch, config, tokenizer, rank, world)
         loader = torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
                                              num_workers=1 if rendered and train_source.cached is None else 0)

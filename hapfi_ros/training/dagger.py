@@ -1,0 +1,105 @@
+"""DAgger for HAPFI: the states a planner reaches closed loop on train episodes, labelled by the oracle.
+
+Teacher forcing only shows the planner the expert's path: its sub-goal history is always the expert's and
+its frames are those of the expert's states (with ``hapfi synth``'s injected failures as the only detours),
+so a closed-loop planner that goes wrong once meets states it never trained on. DAgger (dataset
+aggregation, Ross et al. 2011) rolls the planner itself out, here a HAPFI checkpoint driving the symbolic
+executor (``rollout.CheckpointRollout`` on ``executor.EpisodeRun``, with injected failures), and labels
+every state it reaches with the correct next sub-goal from the world state and the expert plan
+(``correction.Oracle``). Each episode becomes a ``StepSequence`` of the frames and detections the planner
+saw, the sub-goals it executed as its history and the oracle's labels as targets, to be trained on beside
+the expert episodes. An episode ends at the planner's Stop, at its step limit, or where the oracle cannot
+label the world (the planner changed it off the expert's path).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from tqdm import tqdm
+
+from hapfi_ros.alfred.correction import ExpertPath, Oracle
+from hapfi_ros.alfred.executor import EpisodeRun
+from hapfi_ros.alfred.rollout import BATCH_EPISODES, CheckpointRollout
+from hapfi_ros.alfred.synth import load_scene_objects
+from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.subgoal import SubGoal
+from hapfi_ros.training.dataset import StepSequence
+
+
+@dataclass
+class Trace:
+    """One episode being collected: its run, the oracle, what the planner saw and did, the labels."""
+
+    run: EpisodeRun
+    oracle: Oracle
+    labels: list[SubGoal] = field(default_factory=list)
+    executed: list[SubGoal] = field(default_factory=list)
+    recovery: list[bool] = field(default_factory=list)
+    images: list = field(default_factory=list)
+    detections: list[dict] = field(default_factory=list)
+
+    def record(self, label: SubGoal, subgoal: SubGoal) -> None:
+        """Step n: the frame seen, the oracle's label, the planner's sub-goal (then executed). A recovery step is
+        one off the expert's path (world or place) or right after an injected failure."""
+        run = self.run
+        observation = run.observation()
+        struck = bool(run.failures) and run.failures[-1]["step"] == run.steps - 1
+        self.recovery.append(struck or not self.oracle.path.on_path(run.executor))
+        self.labels.append(label)
+        self.executed.append(subgoal)
+        self.images.append(observation.image)
+        self.detections.append(observation.detections)
+        run.execute(subgoal)
+
+    def sequence(self) -> StepSequence:
+        episode = self.run.episode
+        return StepSequence(episode.episode_id, episode.task_type, episode.instruction, self.labels, self.recovery,
+                            self.images, self.detections, history=self.executed)
+
+
+@dataclass
+class Collection:
+    """What ``collect`` gathered: one sequence per episode, how many episodes the oracle cut, the time taken."""
+
+    sequences: list[StepSequence]
+    episodes: int
+    cut: int
+    seconds: float
+
+    @property
+    def states(self) -> int:
+        return sum(len(sequence.subgoals) for sequence in self.sequences)
+
+
+def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int = 0, failure_rate: float = 0.5,
+            scene_objects: dict[str, list[str]] | None = None, batch_episodes: int = BATCH_EPISODES,
+            progress: bool = False) -> Collection:
+    """Roll ``planner`` out closed loop on ``episodes`` (frames at its image size) and label every state it reaches."""
+    started = time.time()
+    scene_objects = load_scene_objects() if scene_objects is None else scene_objects
+    size = planner.config.image_size
+    sequences, cut = [], 0
+    with tqdm(total=len(episodes), desc=f"closed loop {planner.name}", unit="episode", disable=not progress) as bar:
+        for start in range(0, len(episodes), batch_episodes):
+            chunk = episodes[start:start + batch_episodes]
+            traces = [Trace(EpisodeRun(episode, seed, failure_rate, scene_objects, size),
+                            Oracle(ExpertPath.of(episode, seed, scene_objects))) for episode in chunk]
+            planner.begin(chunk)
+            active = list(range(len(traces)))
+            while active:
+                labels = {index: traces[index].oracle.label(traces[index].run.executor) for index in active}
+                cut += sum(label is None for label in labels.values())
+                active = [index for index in active if labels[index] is not None]
+                if not active:
+                    break
+                subgoals = planner.plan(active, [traces[index].run for index in active])
+                for index, subgoal in zip(active, subgoals, strict=True):
+                    traces[index].record(labels[index], subgoal)
+                    planner.executed(index, subgoal)
+                active = [index for index in active if not traces[index].run.done]
+            sequences += [trace.sequence() for trace in traces if trace.labels]
+            bar.update(len(chunk))
+    return Collection(sequences, len(episodes), cut, time.time() - started)

@@ -1,0 +1,75 @@
+"""DAgger: closed-loop states of a checkpoint labelled by the oracle, their history in batches, in training."""
+
+import json
+
+import pytest
+import torch
+
+from hapfi_ros.alfred.rollout import CheckpointRollout
+from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.paths import find_shipped_model
+from hapfi_ros.subgoal import SubGoal
+from hapfi_ros.training.dagger import collect
+from hapfi_ros.training.dataset import StepSequence, make_batch
+
+from .conftest import FIXTURE_ALFRED
+from .test_executor import ROOM
+from .test_model import tiny_model, tiny_tokenizer
+from .test_training import VISUAL_TINY, options
+
+
+@pytest.fixture(scope="module")
+def planner():
+    torch.set_num_threads(1)
+    return CheckpointRollout(str(find_shipped_model("hapfi-full")))
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return load_episodes(FIXTURE_ALFRED, "train")[:3]
+
+
+def test_a_history_gives_the_subgoal_inputs_and_the_labels_the_targets() -> None:
+    tokenizer = tiny_tokenizer()
+    config = tiny_model("lang", tokenizer).config
+    labels = [SubGoal("Navigate", "Fridge"), SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Apple")]
+    history = [SubGoal("Navigate", "Cabinet"), SubGoal("PickupObject", "Apple"), SubGoal("Navigate", "CounterTop")]
+    closed_loop = make_batch([StepSequence("a", "t", "take the apple", labels, history=history)], config, tokenizer)
+    teacher_forced = make_batch([StepSequence("a", "t", "take the apple", history)], config, tokenizer)
+    assert torch.equal(closed_loop.subgoal_ids, teacher_forced.subgoal_ids)
+    assert closed_loop.targets.tolist() == [list(subgoal.indices) for subgoal in labels]
+    assert not torch.equal(closed_loop.subgoal_ids, make_batch(
+        [StepSequence("a", "t", "take the apple", labels)], config, tokenizer).subgoal_ids)
+    with pytest.raises(ValueError, match="executed sub-goals"):
+        StepSequence("a", "t", "x", labels, history=history[:2])
+
+
+def test_collection_keeps_what_the_planner_saw_and_did_and_the_oracles_labels(planner, episodes) -> None:
+    scenes = {episode.floor_plan: ROOM for episode in episodes}
+    collection = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes)
+    assert collection.episodes == len(collection.sequences) == 3 and 0 <= collection.cut <= 3
+    assert collection.states == sum(len(sequence.subgoals) for sequence in collection.sequences) > 0
+    for sequence, episode in zip(collection.sequences, episodes, strict=False):
+        steps = len(sequence.subgoals)
+        assert len(sequence.history) == len(sequence.recovery) == len(sequence.images) == len(sequence.detections)
+        assert len(sequence.history) == steps
+        assert sequence.images[0].shape == (112, 112, 3) and sequence.detections[0]["width"] == 112
+        assert sequence.subgoals[0] == episode.subgoals[0] and not sequence.recovery[0]
+    assert any(flag for sequence in collection.sequences for flag in sequence.recovery), "failures at rate 1"
+    batch = make_batch(collection.sequences, planner.config, planner.tokenizer)
+    assert batch.steps == collection.states and batch.rgb.shape[0] == collection.states
+    again = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes)
+    assert [s.subgoals for s in again.sequences] == [s.subgoals for s in collection.sequences]
+
+
+def test_training_appends_the_closed_loop_states_and_records_the_options(tmp_path, capsys) -> None:
+    from hapfi_ros.model.checkpoint import load_checkpoint
+    from hapfi_ros.training.trainer import train
+
+    overrides = json.dumps({**json.loads(VISUAL_TINY), "freeze_rgb": True})
+    train(options(tmp_path / "full", row="full", overrides=overrides, closed_loop_episodes=2,
+                  closed_loop_from=str(find_shipped_model("hapfi-full"))))
+    assert "closed loop: " in capsys.readouterr().out
+    _, _, metadata = load_checkpoint(tmp_path / "full")
+    training = metadata["training"]
+    assert training["closed_loop_episodes"] == 2 and training["closed_loop_failure_rate"] == 0.5
