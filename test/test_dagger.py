@@ -62,6 +62,19 @@ def test_collection_keeps_what_the_planner_saw_and_did_and_the_oracles_labels(pl
     assert [s.subgoals for s in again.sequences] == [s.subgoals for s in collection.sequences]
 
 
+def test_added_sequences_follow_the_episodes_in_the_source_and_its_batches(episodes) -> None:
+    from hapfi_ros.training.dataset import episode_batches
+    from hapfi_ros.training.trainer import SequenceSource
+
+    source = SequenceSource(episodes, rendered=False, image_size=28, failure_rate=0.0)
+    added = StepSequence("closed", "t", "x", [SubGoal("Stop")] * 4, history=[SubGoal("Stop")] * 4)
+    source.add([added])
+    assert len(source) == len(episodes) + 1 and source.steps[-1] == 4
+    assert [s.episode_id for s in source.sequences([len(episodes), 1], seed=0)] == [episodes[1].episode_id, "closed"]
+    batches = episode_batches(len(source), source.steps, 8, None)
+    assert sorted(index for batch in batches for index in batch) == list(range(len(episodes) + 1))
+
+
 def test_training_appends_the_closed_loop_states_and_records_the_options(tmp_path, capsys) -> None:
     from hapfi_ros.model.checkpoint import load_checkpoint
     from hapfi_ros.training.trainer import train
@@ -73,3 +86,22 @@ def test_training_appends_the_closed_loop_states_and_records_the_options(tmp_pat
     _, _, metadata = load_checkpoint(tmp_path / "full")
     training = metadata["training"]
     assert training["closed_loop_episodes"] == 2 and training["closed_loop_failure_rate"] == 0.5
+
+
+def test_a_resumed_closed_loop_run_collects_the_same_states(tmp_path, monkeypatch) -> None:
+    from hapfi_ros.training import trainer
+
+    from .test_training import assert_same_weights
+
+    closed_loop = dict(row="full", epochs=2, overrides=json.dumps({**json.loads(VISUAL_TINY), "freeze_rgb": True}),
+                       closed_loop_episodes=2, closed_loop_from=str(find_shipped_model("hapfi-full")))
+    trainer.train(options(tmp_path / "straight", **closed_loop))
+
+    def interrupt(*_args) -> None:
+        raise KeyboardInterrupt
+    monkeypatch.setattr(trainer, "plot_log", interrupt)  # called after the epoch's state is saved
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train(options(tmp_path / "resumed", **closed_loop))
+    monkeypatch.undo()
+    trainer.train(options(tmp_path / "resumed", resume=True, **closed_loop))
+    assert_same_weights(tmp_path / "straight", tmp_path / "resumed", atol=1e-6, rtol=1e-5)
