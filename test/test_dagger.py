@@ -9,7 +9,7 @@ from hapfi_ros.alfred.rollout import CheckpointRollout
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.paths import find_shipped_model
 from hapfi_ros.subgoal import SubGoal
-from hapfi_ros.training.dagger import collect
+from hapfi_ros.training.dagger import MAX_DISAGREEMENTS, collect
 from hapfi_ros.training.dataset import StepSequence, make_batch
 
 from .conftest import FIXTURE_ALFRED
@@ -60,6 +60,34 @@ def test_collection_keeps_what_the_planner_saw_and_did_and_the_oracles_labels(pl
     assert batch.steps == collection.states and batch.rgb.shape[0] == collection.states
     again = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes)
     assert [s.subgoals for s in again.sequences] == [s.subgoals for s in collection.sequences]
+    for sequence in collection.sequences:  # a run ends after MAX_DISAGREEMENTS steps in a row off the label
+        differs = [label != done for label, done in zip(sequence.subgoals, sequence.history, strict=True)]
+        streaks = "".join("x" if flag else "." for flag in differs).split(".")
+        assert max(len(streak) for streak in streaks) <= MAX_DISAGREEMENTS
+
+
+class StuckPlanner:
+    """Says PickupObject Apple at every step, whatever it sees."""
+
+    name, uses_frames = "stuck", True
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def begin(self, episodes) -> None:
+        pass
+
+    def plan(self, indices, runs) -> list[SubGoal]:
+        return [SubGoal("PickupObject", "Apple") for _ in indices]
+
+    def executed(self, index, subgoal) -> None:
+        pass
+
+
+def test_a_planner_stuck_on_a_refused_subgoal_adds_at_most_max_disagreements_states(planner, episodes) -> None:
+    scenes = {episode.floor_plan: ROOM for episode in episodes}
+    collection = collect(StuckPlanner(planner.config), episodes, seed=2, scene_objects=scenes)
+    assert all(len(sequence.subgoals) <= MAX_DISAGREEMENTS for sequence in collection.sequences)
 
 
 def test_added_sequences_follow_the_episodes_in_the_source_and_its_batches(episodes) -> None:

@@ -9,7 +9,9 @@ every state it reaches with the correct next sub-goal from the world state and t
 (``correction.Oracle``). Each episode becomes a ``StepSequence`` of the frames and detections the planner
 saw, the sub-goals it executed as its history and the oracle's labels as targets, to be trained on beside
 the expert episodes. An episode ends at the planner's Stop, at its step limit, or where the oracle cannot
-label the world (the planner changed it off the expert's path).
+label the world (the planner changed it off the expert's path), or after ``MAX_DISAGREEMENTS`` steps in a row
+where the planner did not do what the oracle said (a planner stuck repeating a refused sub-goal would add
+near-copies of one state, its history one refused sub-goal longer each time).
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import StepSequence
 
+#: Consecutive steps where the planner's sub-goal differs from the label after which an episode's collection ends.
+MAX_DISAGREEMENTS = 3
+
 
 @dataclass
 class Trace:
@@ -40,6 +45,12 @@ class Trace:
     recovery: list[bool] = field(default_factory=list)
     images: list = field(default_factory=list)
     detections: list[dict] = field(default_factory=list)
+    #: Steps in a row, up to the last, where the planner did not do the label.
+    disagreements: int = 0
+
+    @property
+    def done(self) -> bool:
+        return self.run.done or self.disagreements >= MAX_DISAGREEMENTS
 
     def record(self, label: SubGoal, subgoal: SubGoal) -> None:
         """Step n: the frame seen, the oracle's label, the planner's sub-goal (then executed). A recovery step is
@@ -52,6 +63,7 @@ class Trace:
         self.executed.append(subgoal)
         self.images.append(observation.image)
         self.detections.append(observation.detections)
+        self.disagreements = self.disagreements + 1 if subgoal != label else 0
         run.execute(subgoal)
 
     def sequence(self) -> StepSequence:
@@ -99,7 +111,7 @@ def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int =
                 for index, subgoal in zip(active, subgoals, strict=True):
                     traces[index].record(labels[index], subgoal)
                     planner.executed(index, subgoal)
-                active = [index for index in active if not traces[index].run.done]
+                active = [index for index in active if not traces[index].done]
             sequences += [trace.sequence() for trace in traces if trace.labels]
             bar.update(len(chunk))
     return Collection(sequences, len(episodes), cut, time.time() - started)
