@@ -112,6 +112,19 @@ def test_rollout_command_prints_a_table_and_json_last(tmp_path, capsys) -> None:
         assert key in result
 
 
+def test_rollout_on_the_train_holdout_runs_only_its_trajectories(tmp_path, capsys) -> None:
+    from hapfi_ros.training.dataset import in_holdout
+
+    scene_file = tmp_path / "scene_objects.json"
+    scene_file.write_text(json.dumps({"FloorPlan1": ROOM}))
+    held = [e for e in load_episodes(FIXTURE_ALFRED, "train") if in_holdout(e.episode_id, 0.5)]
+    assert 0 < len(held) < len(load_episodes(FIXTURE_ALFRED, "train"))
+    code = cli.main(["rollout", "--planner", "expert", "--alfred-dir", str(FIXTURE_ALFRED), "--split", "train",
+                     "--size", "32", "--scene-objects", str(scene_file), "--train-holdout", "0.5", "--json"])
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0 and result["episodes"] == len(held) and result["train_holdout"] == 0.5
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--planner", "expert", "--failure-rate", "2"], "failure rate must be between 0 and 1"),
     (["--planner", "expert", "--classifier", "x"], "--classifier applies to --planner film only"),

@@ -11,6 +11,8 @@ from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_j
 from hapfi_ros.commands.synth import spread_over_task_types
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.outcomes import format_summary, summarize
+from hapfi_ros.training.dataset import in_holdout
+from hapfi_ros.training.trainer import TrainOptions
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,6 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          help="share of episodes with injected failures, as for hapfi synth (default 0)")
     command.add_argument("--seed", type=int, default=0, help="world, frame and failure seed (default 0)")
     command.add_argument("--limit", type=int, help="only N episodes, spread over the seven task types")
+    command.add_argument("--train-holdout", type=float, nargs="?", const=TrainOptions.holdout_fraction,
+                         metavar="FRACTION",
+                         help="only the trajectories that hapfi train holds out for selection (its --holdout, "
+                              f"default {TrainOptions.holdout_fraction}): to compare checkpoints closed loop "
+                              "without valid_seen")
     command.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
     command.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
     add_navigate_arg(command, default_help="location; the Navigate convention of the expert plan replayed")
@@ -53,7 +60,10 @@ def run_rollout(args: argparse.Namespace) -> int:
                            "convention, the templates navigate to each interaction's target)")
     scene_objects = load_scene_objects(args.scene_objects)
     planner = make_planner(args.checkpoint, args.planner, args.classifier, args.device, args.history_length)
-    episodes = spread_over_task_types(load_episodes(args.alfred_dir, args.split, args.navigate_target), args.limit)
+    episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
+    if args.train_holdout is not None:
+        episodes = [episode for episode in episodes if in_holdout(episode.episode_id, args.train_holdout)]
+    episodes = spread_over_task_types(episodes, args.limit)
     if not episodes:
         raise InvalidInput(f"no episodes with a plan in split {args.split!r} of {args.alfred_dir}")
     outcomes = rollout(episodes, planner, args.seed, args.failure_rate, scene_objects, args.size,
@@ -69,5 +79,5 @@ def run_rollout(args: argparse.Namespace) -> int:
     print(format_summary(planner.name, summary))
     if args.json:
         print_json_last({**summary, **identity, "split": args.split, "failure_rate": args.failure_rate,
-                         "seed": args.seed, "size": args.size})
+                         "seed": args.seed, "size": args.size, "train_holdout": args.train_holdout})
     return 0
