@@ -6,6 +6,7 @@ import contextlib
 from pathlib import Path
 
 import torch
+import torch.nn.functional as functional
 from torch import Tensor, nn
 from transformers import BertConfig, BertLayer, BertModel, ViTConfig, ViTModel
 
@@ -35,6 +36,44 @@ def bert_config(config: HAPFIConfig) -> BertConfig:
 def patch_tokens(vit: ViTModel, pixels: Tensor) -> Tensor:
     """ViT output without the [CLS] token: (N, C, H, W) -> (N, P, D)."""
     return vit(pixel_values=pixels).last_hidden_state[:, 1:]
+
+
+def embedded_patch_tokens(vit: ViTModel, patches: Tensor) -> Tensor:
+    """``patch_tokens`` from the patch embeddings (the projection's output) instead of the pixels:
+    (N, P, D) -> (N, P, D). ViTModel.forward's steps after its projection: [CLS], position embeddings,
+    dropout, layers, final LayerNorm."""
+    embeddings = vit.embeddings
+    hidden = torch.cat([embeddings.cls_token.expand(patches.shape[0], -1, -1), patches], dim=1)
+    hidden = embeddings.dropout(hidden + embeddings.position_embeddings)              # (N, 1 + P, D)
+    for layer in vit.layers:
+        hidden = layer(hidden)
+    return vit.layernorm(hidden)[:, 1:]
+
+
+class PatchTableSum(torch.autograd.Function):
+    """Each patch's sum over its pixel positions q of table[q, class at q]: (Q, C, D), (M, Q) -> (M, D).
+
+    The forward is embedding_bag's gather; the backward scatters position by position, several times
+    faster on CPU than embedding_bag's own backward, which sorts all M * Q indices.
+    """
+
+    @staticmethod
+    def forward(ctx, table: Tensor, classes: Tensor) -> Tensor:
+        # table (Q, C, D) float, classes (M, Q) int64 in 0..C-1 -> (M, D)
+        positions, n_classes, width = table.shape
+        ctx.save_for_backward(classes)
+        ctx.table_shape = table.shape
+        offsets = torch.arange(positions, device=classes.device) * n_classes
+        return functional.embedding_bag(classes + offsets, table.reshape(positions * n_classes, width), mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        # grad (M, D) -> table grad (Q, C, D)
+        (classes,) = ctx.saved_tensors
+        table_grad = grad.new_zeros(ctx.table_shape)
+        for position, column in enumerate(classes.t().contiguous()):
+            table_grad[position].index_add_(0, column, grad)
+        return table_grad, None
 
 
 class RGBEncoder(nn.Module):
@@ -79,7 +118,12 @@ class RGBEncoder(nn.Module):
 
 
 class BoxEncoder(nn.Module):
-    """B_k -> E^B: class ids embedded per pixel, then a ViT from scratch."""
+    """B_k -> E^B: class ids embedded per pixel, then a ViT from scratch.
+
+    Both the class embedding and the ViT's patch projection (a p x p conv of stride p) are linear, so a
+    patch's embedding is a sum over its p * p pixel positions q of table[q, class at q], the table being the
+    conv weight contracted with the class embedding: the same output, a fraction of the work (``embed_patches``).
+    """
 
     def __init__(self, config: HAPFIConfig):
         super().__init__()
@@ -93,7 +137,22 @@ class BoxEncoder(nn.Module):
         # boxes (N, S, S) int64 class ids -> (N, P, Dv)
         if boxes.numel() and (int(boxes.min()) < 0 or int(boxes.max()) >= self.n_classes):
             raise InvalidInput(f"box class ids must lie in 0..{self.n_classes - 1}")
-        return patch_tokens(self.vit, self.class_embedding(boxes).permute(0, 3, 1, 2))
+        return embedded_patch_tokens(self.vit, self.embed_patches(boxes))
+
+    def embed_patches(self, boxes: Tensor) -> Tensor:
+        """The ViT's patch embeddings of the class-embedded pixels, in float32: (N, S, S) -> (N, P, Dv)."""
+        projection = self.vit.embeddings.patch_embeddings.projection                  # Conv2d(K, Dv, p, stride p)
+        size, patch = self.vit.config.image_size, self.vit.config.patch_size
+        if boxes.shape[1:] != (size, size):
+            raise InvalidInput(f"box images must be {size}x{size}, got {tuple(boxes.shape[1:])}")
+        cells = size // patch
+        # (N * P, p * p): the classes of each patch's pixels, q = row * p + column within the patch
+        classes = boxes.view(-1, cells, patch, cells, patch).transpose(2, 3).reshape(-1, patch * patch)
+        with torch.autocast(boxes.device.type, enabled=False):
+            table = torch.einsum("dkq,ck->qcd", projection.weight.flatten(2),
+                                 self.class_embedding.weight)                          # (p * p, classes, Dv)
+            patches = PatchTableSum.apply(table, classes) + projection.bias              # (N * P, Dv)
+        return patches.view(boxes.shape[0], cells * cells, -1)
 
 
 class GridEncoder(nn.Module):
@@ -101,14 +160,14 @@ class GridEncoder(nn.Module):
 
     def __init__(self, config: HAPFIConfig, channels: int):
         super().__init__()
-        self.grid = config.grid_size
         self.vit = ViTModel(vit_config(config, config.stage2_layers, config.stage2_heads, config.stage2_mlp,
                                        config.grid_size, 1, channels), add_pooling_layer=False)
 
     def forward(self, tokens: Tensor) -> Tensor:
-        # tokens (B, P, C) -> grid (B, C, 14, 14) -> (B, P, Dv)
-        grid = tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], self.grid, self.grid)
-        return patch_tokens(self.vit, grid)
+        # tokens (B, P, C) -> (B, P, Dv); the 1x1 patch conv over the 14x14 grid is a linear map per token
+        projection = self.vit.embeddings.patch_embeddings.projection                  # Conv2d(C, Dv, 1)
+        patches = functional.linear(tokens, projection.weight.flatten(1), projection.bias)
+        return embedded_patch_tokens(self.vit, patches)
 
 
 class TextEncoder(nn.Module):
