@@ -1,5 +1,6 @@
-"""The box and grid encoders' fast patch embeddings against the computation they replace: the HF ViTModel
-on the class-embedded pixels (box) or on the tokens laid out as a 14x14 grid (stage 2); outputs and gradients."""
+"""The encoders' faster computations against the ones they replace, outputs and gradients: the box and grid
+patch embeddings against the HF ViTModel on the class-embedded pixels (box) or on the tokens laid out as a
+14x14 grid (stage 2), and the float32 attention under bfloat16 autocast against HF's SDPA."""
 
 from __future__ import annotations
 
@@ -9,7 +10,15 @@ from torch import Tensor, nn
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import preset_config
-from hapfi_ros.model.encoders import BoxEncoder, GridEncoder, PatchTableSum, patch_tokens
+from hapfi_ros.model.encoders import (
+    ATTENTION,
+    BoxEncoder,
+    GridEncoder,
+    PatchTableSum,
+    TextEncoder,
+    float32_cpu_attention,
+    patch_tokens,
+)
 
 torch.set_num_threads(1)
 
@@ -93,3 +102,36 @@ def test_grid_encoder_equals_the_1x1_conv_on_the_grid():
 def test_box_encoder_rejects_other_image_sizes(shape):
     with pytest.raises(InvalidInput, match="112x112"):
         BoxEncoder(CONFIG)(torch.zeros(shape, dtype=torch.int64))
+
+
+def test_attention_in_bfloat16_autocast_runs_in_float32_and_matches_sdpa():
+    """Under CPU autocast the attention gets bfloat16 query/key/value and returns bfloat16, computed in float32."""
+    torch.manual_seed(0)
+    encoder = TextEncoder(preset_config("small", "lang", dropout=0.0, text_vocab_size=50)).eval()
+    attention = encoder.bert.encoder.layer[0].attention.self
+    assert attention.config._attn_implementation == ATTENTION
+    query, key, value = (torch.randn(2, 4, 9, 32).bfloat16() for _ in range(3))
+    mask = torch.ones(2, 1, 9, 9, dtype=torch.bool)
+    mask[1, ..., 6:] = False
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        output, _ = float32_cpu_attention(attention, query, key, value, mask, dropout=0.0, scaling=32 ** -0.5)
+    reference = torch.nn.functional.scaled_dot_product_attention(query.float(), key.float(), value.float(), mask)
+    assert output.dtype == torch.bfloat16
+    torch.testing.assert_close(output.float(), reference.transpose(1, 2), rtol=1e-2, atol=1e-2)
+
+
+def test_text_encoder_attention_equals_hf_sdpa_in_float32_and_bfloat16():
+    torch.manual_seed(0)
+    encoder = TextEncoder(preset_config("small", "lang", dropout=0.0, text_vocab_size=50)).train()
+    ids = torch.randint(1, 50, (3, 11), generator=torch.Generator().manual_seed(2))
+    mask = torch.ones(3, 11, dtype=torch.bool)
+    mask[0, 7:] = False
+    for bf16 in (False, True):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            new, new_grads = output_and_gradients(encoder, lambda: encoder(ids, mask).float())
+            encoder.bert.config._attn_implementation = "sdpa"
+            old, old_grads = output_and_gradients(encoder, lambda: encoder(ids, mask).float())
+            encoder.bert.config._attn_implementation = ATTENTION
+        tolerance = {"rtol": 0.05, "atol": 0.05} if bf16 else {"rtol": 1e-5, "atol": 1e-5}
+        torch.testing.assert_close(new, old, **tolerance)
+        assert_close_gradients(new_grads, old_grads, **tolerance)

@@ -8,10 +8,34 @@ from pathlib import Path
 import torch
 import torch.nn.functional as functional
 from torch import Tensor, nn
-from transformers import BertConfig, BertLayer, BertModel, ViTConfig, ViTModel
+from transformers import AttentionInterface, BertConfig, BertLayer, BertModel, ViTConfig, ViTModel
+from transformers.integrations.sdpa_attention import sdpa_attention_forward
+from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
+
+#: The ViTs' and BERT's attention: HF's SDPA, in float32 under CPU autocast (``float32_cpu_attention``).
+ATTENTION = "sdpa_float32_cpu"
+
+
+def float32_cpu_attention(module: nn.Module, query: Tensor, key: Tensor, value: Tensor,
+                          attention_mask: Tensor | None, **kwargs) -> tuple[Tensor, Tensor | None]:
+    """HF's SDPA attention, run in float32 when given bfloat16 or float16 on CPU: there, torch 2.13's
+    low-precision SDPA kernels (flash backward) take about twice the float32 time. Elsewhere it is SDPA as is.
+    query, key, value (B, heads, T, d); the output (B, T, heads, d) in the query's dtype."""
+    if query.device.type != "cpu" or query.dtype == torch.float32:
+        return sdpa_attention_forward(module, query, key, value, attention_mask, **kwargs)
+    if attention_mask is not None and attention_mask.is_floating_point():
+        attention_mask = attention_mask.float()
+    with torch.autocast("cpu", enabled=False):
+        output, weights = sdpa_attention_forward(module, query.float(), key.float(), value.float(), attention_mask,
+                                                 **kwargs)
+    return output.to(query.dtype), weights
+
+
+AttentionInterface.register(ATTENTION, float32_cpu_attention)
+AttentionMaskInterface.register(ATTENTION, sdpa_mask)
 
 
 def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
@@ -21,7 +45,7 @@ def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_siz
     return ViTConfig(hidden_size=config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
                      intermediate_size=mlp, hidden_dropout_prob=dropout,
                      attention_probs_dropout_prob=dropout, image_size=image_size,
-                     patch_size=patch_size, num_channels=channels)
+                     patch_size=patch_size, num_channels=channels, attn_implementation=ATTENTION)
 
 
 def bert_config(config: HAPFIConfig) -> BertConfig:
@@ -30,7 +54,7 @@ def bert_config(config: HAPFIConfig) -> BertConfig:
                       intermediate_size=config.text_mlp, hidden_dropout_prob=config.dropout,
                       attention_probs_dropout_prob=config.dropout,
                       max_position_embeddings=config.max_text_tokens, pad_token_id=0,
-                      attn_implementation="sdpa")
+                      attn_implementation=ATTENTION)
 
 
 def patch_tokens(vit: ViTModel, pixels: Tensor) -> Tensor:
