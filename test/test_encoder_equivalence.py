@@ -1,6 +1,7 @@
 """The encoders' faster computations against the ones they replace, outputs and gradients: the box and grid
 patch embeddings against the HF ViTModel on the class-embedded pixels (box) or on the tokens laid out as a
-14x14 grid (stage 2), and the float32 attention under bfloat16 autocast against HF's SDPA."""
+14x14 grid (stage 2), the float32 attention under bfloat16 autocast against HF's SDPA, and the fusion's
+softmax without its explicit row-maximum shift against the one with it."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.model import fusion
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.encoders import (
     ATTENTION,
@@ -135,3 +137,34 @@ def test_text_encoder_attention_equals_hf_sdpa_in_float32_and_bfloat16():
         tolerance = {"rtol": 0.05, "atol": 0.05} if bf16 else {"rtol": 1e-5, "atol": 1e-5}
         torch.testing.assert_close(new, old, **tolerance)
         assert_close_gradients(new_grads, old_grads, **tolerance)
+
+
+def shifted_bi_attention(attention: fusion.BiAttention, vision: Tensor, text: Tensor, vision_mask: Tensor,
+                         text_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """BiAttention.forward as it was, each softmax's input shifted by its row maximum first."""
+    query = attention._split(attention.vision_query(vision)) * attention.scale
+    key = attention._split(attention.text_key(text))
+    logits = (query @ key.transpose(-1, -2)).clamp(-fusion.LOGIT_CLAMP, fusion.LOGIT_CLAMP)
+    logits_t = logits.transpose(-1, -2).masked_fill(~vision_mask[:, None, None, :], float("-inf"))
+    logits = logits.masked_fill(~text_mask[:, None, None, :], float("-inf"))
+    vision_probs = torch.softmax(logits - logits.amax(-1, keepdim=True), dim=-1)
+    text_probs = torch.softmax(logits_t - logits_t.amax(-1, keepdim=True), dim=-1)
+    to_vision = attention._merge(vision_probs @ attention._split(attention.text_value(text)))
+    to_text = attention._merge(text_probs @ attention._split(attention.vision_value(vision)))
+    return attention.vision_out(to_vision), attention.text_out(to_text)
+
+
+def test_fusion_softmax_without_the_explicit_shift_is_the_same():
+    torch.manual_seed(0)
+    attention = fusion.BiAttention(32, 24, 16, 2, dropout=0.0)
+    vision, text = torch.randn(2, 10, 32) * 10, torch.randn(2, 6, 24) * 10
+    vision_mask, text_mask = torch.ones(2, 10, dtype=torch.bool), torch.ones(2, 6, dtype=torch.bool)
+    vision_mask[0, 7:], text_mask[1, 4:] = False, False
+    def both(outputs: tuple[Tensor, Tensor]) -> Tensor:
+        return torch.cat([output.flatten() for output in outputs])
+
+    new, new_grads = output_and_gradients(attention, lambda: both(attention(vision, text, vision_mask, text_mask)))
+    old, old_grads = output_and_gradients(attention, lambda: both(shifted_bi_attention(attention, vision, text,
+                                                                                       vision_mask, text_mask)))
+    torch.testing.assert_close(new, old, rtol=1e-5, atol=1e-5)
+    assert_close_gradients(new_grads, old_grads, rtol=1e-3, atol=1e-3)

@@ -51,8 +51,8 @@ class BiAttention(nn.Module):
             logits = logits.masked_fill(~text_mask[:, None, None, :], float("-inf"))
         if vision_mask is not None:
             logits_t = logits_t.masked_fill(~vision_mask[:, None, None, :], float("-inf"))
-        vision_probs = self.dropout(torch.softmax(logits - logits.amax(-1, keepdim=True), dim=-1))
-        text_probs = self.dropout(torch.softmax(logits_t - logits_t.amax(-1, keepdim=True), dim=-1))
+        vision_probs = self.dropout(torch.softmax(logits, dim=-1))   # softmax subtracts the row maximum itself
+        text_probs = self.dropout(torch.softmax(logits_t, dim=-1))
         to_vision = self._merge(vision_probs @ self._split(self.text_value(text)))    # (B, Nv, width)
         to_text = self._merge(text_probs @ self._split(self.vision_value(vision)))    # (B, Nl, width)
         return self.vision_out(to_vision), self.text_out(to_text)
