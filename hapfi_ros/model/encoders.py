@@ -169,14 +169,15 @@ class BoxEncoder(nn.Module):
         size, patch = self.vit.config.image_size, self.vit.config.patch_size
         if boxes.shape[1:] != (size, size):
             raise InvalidInput(f"box images must be {size}x{size}, got {tuple(boxes.shape[1:])}")
-        cells = size // patch
+        count, cells = boxes.shape[0], size // patch
         # (N * P, p * p): the classes of each patch's pixels, q = row * p + column within the patch
-        classes = boxes.view(-1, cells, patch, cells, patch).transpose(2, 3).reshape(-1, patch * patch)
+        classes = (boxes.view(count, cells, patch, cells, patch).transpose(2, 3)
+                   .reshape(count * cells * cells, patch * patch))
         with torch.autocast(boxes.device.type, enabled=False):
             table = torch.einsum("dkq,ck->qcd", projection.weight.flatten(2),
                                  self.class_embedding.weight)                          # (p * p, classes, Dv)
             patches = PatchTableSum.apply(table, classes) + projection.bias              # (N * P, Dv)
-        return patches.view(boxes.shape[0], cells * cells, -1)
+        return patches.view(count, cells * cells, patches.shape[-1])
 
 
 class GridEncoder(nn.Module):
