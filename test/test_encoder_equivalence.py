@@ -1,0 +1,170 @@
+"""The encoders' faster computations against the ones they replace, outputs and gradients: the box and grid
+patch embeddings against the HF ViTModel on the class-embedded pixels (box) or on the tokens laid out as a
+14x14 grid (stage 2), the float32 attention under bfloat16 autocast against HF's SDPA, and the fusion's
+softmax without its explicit row-maximum shift against the one with it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import Tensor, nn
+
+from hapfi_ros.errors import InvalidInput
+from hapfi_ros.model import fusion
+from hapfi_ros.model.config import preset_config
+from hapfi_ros.model.encoders import (
+    ATTENTION,
+    BoxEncoder,
+    GridEncoder,
+    PatchTableSum,
+    TextEncoder,
+    float32_cpu_attention,
+    patch_tokens,
+)
+
+torch.set_num_threads(1)
+
+CONFIG = preset_config("small", "full", dropout=0.0)   # 112x112 box images, 8x8 patches, 16-channel class embedding
+
+
+def box_reference(encoder: BoxEncoder, boxes: Tensor) -> Tensor:
+    """The box encoder as it was: class embedding per pixel, then ViTModel (its patch conv) on that image."""
+    return patch_tokens(encoder.vit, encoder.class_embedding(boxes).permute(0, 3, 1, 2))
+
+
+def grid_reference(encoder: GridEncoder, tokens: Tensor) -> Tensor:
+    """The stage-2 ViT as it was: tokens (B, P, C) as a (B, C, 14, 14) grid through ViTModel (its 1x1 conv)."""
+    grid = tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], CONFIG.grid_size, CONFIG.grid_size)
+    return patch_tokens(encoder.vit, grid)
+
+
+def output_and_gradients(module: nn.Module, run, seed: int = 3) -> tuple[Tensor, dict[str, Tensor]]:
+    """``run()``'s output and the gradients of a fixed random projection of it for every parameter."""
+    module.zero_grad(set_to_none=True)
+    output = run()
+    weights = torch.randn(output.shape, generator=torch.Generator().manual_seed(seed))
+    (output * weights).sum().backward()
+    return output.detach(), {name: p.grad.clone() for name, p in module.named_parameters()}
+
+
+def assert_close_gradients(new: dict[str, Tensor], old: dict[str, Tensor], rtol: float, atol: float) -> None:
+    assert new.keys() == old.keys()
+    for name in old:
+        torch.testing.assert_close(new[name], old[name], rtol=rtol, atol=atol, msg=lambda text, n=name: f"{n}: {text}")
+
+
+def random_boxes(count: int, seed: int = 1) -> Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    return torch.randint(0, CONFIG.n_box_classes, (count, CONFIG.image_size, CONFIG.image_size), generator=generator)
+
+
+def test_patch_table_sum_gradient_is_exact():
+    generator = torch.Generator().manual_seed(0)
+    table = torch.randn(4, 5, 3, dtype=torch.float64, generator=generator, requires_grad=True)
+    classes = torch.randint(0, 5, (7, 4), generator=generator)
+    assert torch.autograd.gradcheck(lambda t: PatchTableSum.apply(t, classes), (table,))
+
+
+def test_box_encoder_equals_class_embedding_then_patch_conv():
+    torch.manual_seed(0)
+    encoder = BoxEncoder(CONFIG).train()
+    boxes = random_boxes(3)
+    new, new_grads = output_and_gradients(encoder, lambda: encoder(boxes))
+    old, old_grads = output_and_gradients(encoder, lambda: box_reference(encoder, boxes))
+    torch.testing.assert_close(new, old, rtol=1e-4, atol=1e-4)
+    assert_close_gradients(new_grads, old_grads, rtol=1e-3, atol=1e-4)
+
+
+def test_box_encoder_in_bfloat16_autocast_stays_close_to_float32():
+    """The patch embedding runs in float32 under autocast (oneDNN's bfloat16 conv with a 16-channel input gives
+    wrong outputs on some CPUs, torch 2.13); the ViT layers after it round to bfloat16 as before."""
+    torch.manual_seed(0)
+    encoder = BoxEncoder(CONFIG).eval()
+    boxes = random_boxes(2)
+    with torch.no_grad():
+        reference = box_reference(encoder, boxes)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            patches = encoder.embed_patches(boxes)
+            output = encoder(boxes).float()
+    assert patches.dtype == torch.float32
+    torch.testing.assert_close(output, reference, rtol=0.05, atol=0.05)
+
+
+def test_grid_encoder_equals_the_1x1_conv_on_the_grid():
+    torch.manual_seed(0)
+    encoder = GridEncoder(CONFIG, 2 * CONFIG.vision_width).train()
+    tokens = torch.randn(3, CONFIG.num_patches, 2 * CONFIG.vision_width)
+    new, new_grads = output_and_gradients(encoder, lambda: encoder(tokens))
+    old, old_grads = output_and_gradients(encoder, lambda: grid_reference(encoder, tokens))
+    torch.testing.assert_close(new, old, rtol=1e-4, atol=1e-4)
+    assert_close_gradients(new_grads, old_grads, rtol=1e-3, atol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(2, 112, 111), (2, 56, 56)])
+def test_box_encoder_rejects_other_image_sizes(shape):
+    with pytest.raises(InvalidInput, match="112x112"):
+        BoxEncoder(CONFIG)(torch.zeros(shape, dtype=torch.int64))
+
+
+def test_attention_in_bfloat16_autocast_runs_in_float32_and_matches_sdpa():
+    """Under CPU autocast the attention gets bfloat16 query/key/value and returns bfloat16, computed in float32."""
+    torch.manual_seed(0)
+    encoder = TextEncoder(preset_config("small", "lang", dropout=0.0, text_vocab_size=50)).eval()
+    attention = encoder.bert.encoder.layer[0].attention.self
+    assert attention.config._attn_implementation == ATTENTION
+    query, key, value = (torch.randn(2, 4, 9, 32).bfloat16() for _ in range(3))
+    mask = torch.ones(2, 1, 9, 9, dtype=torch.bool)
+    mask[1, ..., 6:] = False
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        output, _ = float32_cpu_attention(attention, query, key, value, mask, dropout=0.0, scaling=32 ** -0.5)
+    reference = torch.nn.functional.scaled_dot_product_attention(query.float(), key.float(), value.float(), mask)
+    assert output.dtype == torch.bfloat16
+    torch.testing.assert_close(output.float(), reference.transpose(1, 2), rtol=1e-2, atol=1e-2)
+
+
+def test_text_encoder_attention_equals_hf_sdpa_in_float32_and_bfloat16():
+    torch.manual_seed(0)
+    encoder = TextEncoder(preset_config("small", "lang", dropout=0.0, text_vocab_size=50)).train()
+    ids = torch.randint(1, 50, (3, 11), generator=torch.Generator().manual_seed(2))
+    mask = torch.ones(3, 11, dtype=torch.bool)
+    mask[0, 7:] = False
+    for bf16 in (False, True):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            new, new_grads = output_and_gradients(encoder, lambda: encoder(ids, mask).float())
+            encoder.bert.config._attn_implementation = "sdpa"
+            old, old_grads = output_and_gradients(encoder, lambda: encoder(ids, mask).float())
+            encoder.bert.config._attn_implementation = ATTENTION
+        tolerance = {"rtol": 0.05, "atol": 0.05} if bf16 else {"rtol": 1e-5, "atol": 1e-5}
+        torch.testing.assert_close(new, old, **tolerance)
+        assert_close_gradients(new_grads, old_grads, **tolerance)
+
+
+def shifted_bi_attention(attention: fusion.BiAttention, vision: Tensor, text: Tensor, vision_mask: Tensor,
+                         text_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """BiAttention.forward as it was, each softmax's input shifted by its row maximum first."""
+    query = attention._split(attention.vision_query(vision)) * attention.scale
+    key = attention._split(attention.text_key(text))
+    logits = (query @ key.transpose(-1, -2)).clamp(-fusion.LOGIT_CLAMP, fusion.LOGIT_CLAMP)
+    logits_t = logits.transpose(-1, -2).masked_fill(~vision_mask[:, None, None, :], float("-inf"))
+    logits = logits.masked_fill(~text_mask[:, None, None, :], float("-inf"))
+    vision_probs = torch.softmax(logits - logits.amax(-1, keepdim=True), dim=-1)
+    text_probs = torch.softmax(logits_t - logits_t.amax(-1, keepdim=True), dim=-1)
+    to_vision = attention._merge(vision_probs @ attention._split(attention.text_value(text)))
+    to_text = attention._merge(text_probs @ attention._split(attention.vision_value(vision)))
+    return attention.vision_out(to_vision), attention.text_out(to_text)
+
+
+def test_fusion_softmax_without_the_explicit_shift_is_the_same():
+    torch.manual_seed(0)
+    attention = fusion.BiAttention(32, 24, 16, 2, dropout=0.0)
+    vision, text = torch.randn(2, 10, 32) * 10, torch.randn(2, 6, 24) * 10
+    vision_mask, text_mask = torch.ones(2, 10, dtype=torch.bool), torch.ones(2, 6, dtype=torch.bool)
+    vision_mask[0, 7:], text_mask[1, 4:] = False, False
+    def both(outputs: tuple[Tensor, Tensor]) -> Tensor:
+        return torch.cat([output.flatten() for output in outputs])
+
+    new, new_grads = output_and_gradients(attention, lambda: both(attention(vision, text, vision_mask, text_mask)))
+    old, old_grads = output_and_gradients(attention, lambda: both(shifted_bi_attention(attention, vision, text,
+                                                                                       vision_mask, text_mask)))
+    torch.testing.assert_close(new, old, rtol=1e-5, atol=1e-5)
+    assert_close_gradients(new_grads, old_grads, rtol=1e-3, atol=1e-3)
