@@ -49,7 +49,9 @@ def test_a_wrong_navigation_is_answered_with_the_same_navigate(episodes, scenes)
         if run.failures:
             assert oracle.label(run.executor) == subgoal and subgoal.action == "Navigate"
             break
-    assert not ExpertPath.of(episode, 0, scenes).on_path(run.executor), "a wrong place is off the expert's path"
+    else:
+        pytest.fail("no injected failure")
+    assert not oracle.path.on_path(run.executor), "a wrong place is off the expert's path"
 
 
 def test_a_drop_is_answered_with_the_pickup_again(episodes, scenes) -> None:
@@ -61,6 +63,8 @@ def test_a_drop_is_answered_with_the_pickup_again(episodes, scenes) -> None:
         if run.failures:
             assert subgoal.action == "PickupObject" and oracle.label(run.executor) == subgoal
             break
+    else:
+        pytest.fail("no injected failure")
 
 
 def test_a_planners_wrong_first_navigate_is_answered_with_the_right_one(episodes, scenes) -> None:

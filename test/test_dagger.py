@@ -87,7 +87,25 @@ class StuckPlanner:
 def test_a_planner_stuck_on_a_refused_subgoal_adds_at_most_max_disagreements_states(planner, episodes) -> None:
     scenes = {episode.floor_plan: ROOM for episode in episodes}
     collection = collect(StuckPlanner(planner.config), episodes, seed=2, scene_objects=scenes)
+    assert collection.sequences
     assert all(len(sequence.subgoals) <= MAX_DISAGREEMENTS for sequence in collection.sequences)
+
+
+@pytest.mark.parametrize("episodes_, teacher, out, message", [
+    (2, "", "new", "needs both"),
+    (0, "shipped", "new", "needs both"),
+    (2, "no/such/folder", "new", "not a checkpoint folder"),
+    (2, "shipped", "shipped", "must not be --out"),
+])
+def test_closed_loop_options_are_checked_before_any_work(episodes_, teacher, out, message, tmp_path) -> None:
+    from hapfi_ros.errors import InvalidInput
+    from hapfi_ros.training.trainer import check_closed_loop
+
+    shipped = str(find_shipped_model("hapfi-full"))
+    chosen = {"shipped": shipped, "new": str(tmp_path / "new")}
+    with pytest.raises(InvalidInput, match=message):
+        check_closed_loop(options(chosen[out], closed_loop_episodes=episodes_,
+                                  closed_loop_from=chosen.get(teacher, teacher)))
 
 
 def test_added_sequences_follow_the_episodes_in_the_source_and_its_batches(episodes) -> None:

@@ -125,6 +125,11 @@ def test_rollout_on_the_train_holdout_runs_only_its_trajectories(tmp_path, capsy
     assert code == 0 and result["episodes"] == len(held) and result["train_holdout"] == 0.5
 
 
+def test_the_train_holdout_needs_the_train_split(capsys) -> None:
+    code = cli.main(["rollout", "--planner", "expert", "--alfred-dir", str(FIXTURE_ALFRED), "--train-holdout"])
+    assert code == 2 and "give --split train" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--planner", "expert", "--failure-rate", "2"], "failure rate must be between 0 and 1"),
     (["--planner", "expert", "--classifier", "x"], "--classifier applies to --planner film only"),

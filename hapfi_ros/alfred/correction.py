@@ -11,11 +11,12 @@ the last one (a plan that puts an object back where it lay revisits a world; a p
 back, searched from the start). The label is the block's interaction where its preconditions hold now
 (``Executor.check``) and the agent has navigated since the world became this one as often as the expert did in
 the block (else the expert's next Navigate of the block: the expert's own step on its path, also where it
-navigates to the place it stands at); where they fail, the Navigate the expert plan took to the interaction
-(the last one before it). Stop once the world is the final one. So a silent wrong navigation is answered with
-the same Navigate again, a dropped object with its PickupObject again, as ``hapfi synth`` labels recoveries.
-Where the world matches no expert step (a planner picked up or put down what the expert never did) the
-oracle cannot say: None.
+navigates to the place it stands at); where they fail, or where the agent does not stand where the expert did
+for that interaction (another instance of the class may lie within reach elsewhere: picking it up would leave
+the expert's path), the Navigate the expert plan took to the interaction (the last one before it). Stop once
+the world is the final one. So a silent wrong navigation is answered with the same Navigate again, a dropped
+object with its PickupObject again, as ``hapfi synth`` labels recoveries. Where the world matches no expert
+step (a planner picked up or put down what the expert never did) the oracle cannot say: None.
 """
 
 from __future__ import annotations
@@ -99,7 +100,8 @@ class Oracle:
         if self.steps is None:
             return None
         plan, last = self.path.plan, self.steps[-1]
-        if executor.check(plan[last]):
+        elsewhere = plan[last].action != "Stop" and executor.state.place != self.path.places[last]
+        if elsewhere or executor.check(plan[last]):
             return self.path.navigate_before(last)
         navigates = [index for index in self.steps[:-1] if plan[index].action == "Navigate"]
         done = executor.executed["Navigate"] - self.navigations

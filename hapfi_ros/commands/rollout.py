@@ -11,8 +11,7 @@ from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_j
 from hapfi_ros.commands.synth import spread_over_task_types
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.outcomes import format_summary, summarize
-from hapfi_ros.training.dataset import in_holdout
-from hapfi_ros.training.trainer import TrainOptions
+from hapfi_ros.training.dataset import HOLDOUT_FRACTION, in_holdout
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,11 +31,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          help="share of episodes with injected failures, as for hapfi synth (default 0)")
     command.add_argument("--seed", type=int, default=0, help="world, frame and failure seed (default 0)")
     command.add_argument("--limit", type=int, help="only N episodes, spread over the seven task types")
-    command.add_argument("--train-holdout", type=float, nargs="?", const=TrainOptions.holdout_fraction,
-                         metavar="FRACTION",
-                         help="only the trajectories that hapfi train holds out for selection (its --holdout, "
-                              f"default {TrainOptions.holdout_fraction}): to compare checkpoints closed loop "
-                              "without valid_seen")
+    command.add_argument("--train-holdout", type=float, nargs="?", const=HOLDOUT_FRACTION, metavar="FRACTION",
+                         help="with --split train: only the trajectories that hapfi train holds out for "
+                              f"selection (its --holdout, default {HOLDOUT_FRACTION}), to compare checkpoints "
+                              "closed loop without valid_seen")
     command.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
     command.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
     add_navigate_arg(command, default_help="location; the Navigate convention of the expert plan replayed")
@@ -53,6 +51,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_rollout(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
+    if args.train_holdout is not None and args.split != "train":
+        raise InvalidInput(f"--train-holdout selects train trajectories: give --split train (not {args.split!r})")
+    if args.train_holdout is not None and not 0 < args.train_holdout < 1:
+        raise InvalidInput(f"--train-holdout takes a fraction between 0 and 1, got {args.train_holdout}")
     if args.classifier and args.planner != "film":
         raise InvalidInput("--classifier applies to --planner film only")
     if args.navigate_target != "location" and args.planner != "expert":
@@ -79,5 +81,6 @@ def run_rollout(args: argparse.Namespace) -> int:
     print(format_summary(planner.name, summary))
     if args.json:
         print_json_last({**summary, **identity, "split": args.split, "failure_rate": args.failure_rate,
-                         "seed": args.seed, "size": args.size, "train_holdout": args.train_holdout})
+                         "seed": args.seed, "size": args.size,
+                         **({"train_holdout": args.train_holdout} if args.train_holdout is not None else {})})
     return 0

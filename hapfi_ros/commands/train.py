@@ -6,6 +6,7 @@ import argparse
 
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg
 from hapfi_ros.model.config import ROWS
+from hapfi_ros.training.dataset import HOLDOUT_FRACTION
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,7 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="use N train episodes drawn at random with the seed (default all)")
     parser.add_argument("--synthetic", action="store_true",
                         help="language row: train on rendered episodes with failures, as the visual rows do")
-    parser.add_argument("--holdout", type=float, default=0.05, help="fraction of train trajectories held out")
+    parser.add_argument("--holdout", type=float, default=HOLDOUT_FRACTION,
+                        help=f"fraction of train trajectories held out (default {HOLDOUT_FRACTION})")
     parser.add_argument("--failure-rate", type=float, default=0.3,
                         help="probability that a rendered episode gets injected failures (visual rows and "
                              "--synthetic; default 0.3)")

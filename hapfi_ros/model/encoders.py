@@ -67,6 +67,8 @@ def embedded_patch_tokens(vit: ViTModel, patches: Tensor) -> Tensor:
     (N, P, D) -> (N, P, D). ViTModel.forward's steps after its projection: [CLS], position embeddings,
     dropout, layers, final LayerNorm."""
     embeddings = vit.embeddings
+    if patches.shape[1] != embeddings.patch_embeddings.num_patches:
+        raise InvalidInput(f"{patches.shape[1]} patches where the ViT has {embeddings.patch_embeddings.num_patches}")
     hidden = torch.cat([embeddings.cls_token.expand(patches.shape[0], -1, -1), patches], dim=1)
     hidden = embeddings.dropout(hidden + embeddings.position_embeddings)              # (N, 1 + P, D)
     for layer in vit.layers:
@@ -121,6 +123,7 @@ class RGBEncoder(nn.Module):
             raise InvalidInput(f"pretrained_vit {folder} is not a local ViT folder (no config.json); "
                                "give a folder saved with ViTModel.save_pretrained, or none to train from scratch")
         vit = ViTModel.from_pretrained(folder, add_pooling_layer=False, local_files_only=True,
+                                       attn_implementation=ATTENTION,
                                        hidden_dropout_prob=wanted.hidden_dropout_prob,
                                        attention_probs_dropout_prob=wanted.attention_probs_dropout_prob)
         fields = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size",

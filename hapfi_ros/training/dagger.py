@@ -88,11 +88,12 @@ class Collection:
 
 def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int = 0, failure_rate: float = 0.5,
             scene_objects: dict[str, list[str]] | None = None, batch_episodes: int = BATCH_EPISODES,
-            progress: bool = False) -> Collection:
-    """Roll ``planner`` out closed loop on ``episodes`` (frames at its image size) and label every state it reaches."""
+            size: int | None = None, progress: bool = False) -> Collection:
+    """Roll ``planner`` out closed loop on ``episodes`` (frames of ``size`` pixels, default the planner's image
+    size) and label every state it reaches."""
     started = time.time()
     scene_objects = load_scene_objects() if scene_objects is None else scene_objects
-    size = planner.config.image_size
+    size = planner.config.image_size if size is None else size
     sequences, cut = [], 0
     with tqdm(total=len(episodes), desc=f"closed loop {planner.name}", unit="episode", disable=not progress) as bar:
         for start in range(0, len(episodes), batch_episodes):

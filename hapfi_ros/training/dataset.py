@@ -74,7 +74,11 @@ def history_strings(subgoals: Sequence[SubGoal], words: bool = False) -> list[st
     return [history_string(subgoals[:n], words) for n in range(len(subgoals))]
 
 
-def in_holdout(episode_id: str, fraction: float) -> bool:
+#: Share of ALFRED train trajectories that ``hapfi train`` holds out for selection by default.
+HOLDOUT_FRACTION = 0.05
+
+
+def in_holdout(episode_id: str, fraction: float = HOLDOUT_FRACTION) -> bool:
     """Whether an episode's trajectory belongs to the train hold-out (stable across runs and machines)."""
     trial = episode_id.rsplit(":", 1)[0]
     return zlib.crc32(trial.encode()) % 10_000 < fraction * 10_000

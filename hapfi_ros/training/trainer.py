@@ -32,6 +32,7 @@ from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import subgoal_loss
 from hapfi_ros.model.tokenizer import train_tokenizer
 from hapfi_ros.training.dataset import (
+    HOLDOUT_FRACTION,
     Batch,
     StepSequence,
     cache_frames,
@@ -71,7 +72,7 @@ class TrainOptions:
     weight_decay: float = 0.01
     seed: int = 0
     resume: bool = False
-    holdout_fraction: float = 0.05
+    holdout_fraction: float = HOLDOUT_FRACTION
     limit: int = 0                  # use N training episodes drawn at random with the seed (0 = all)
     synthetic: bool = False         # language row on rendered episodes (with failures), as the visual rows
     failure_rate: float = 0.3       # synthetic episodes of the visual rows
@@ -185,15 +186,28 @@ def selection_score(holdout: dict) -> float:
     return holdout["total"]
 
 
-def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], cache_model: HAPFI | None,
-                          device: str, progress: bool) -> list[StepSequence]:
+def check_closed_loop(options: TrainOptions) -> None:
+    """The DAgger options make sense together: a teacher checkpoint that exists and is not ``--out`` itself (a
+    resumed run would roll out what the interrupted one wrote), and a number of episodes."""
+    if bool(options.closed_loop_from) != bool(options.closed_loop_episodes):
+        raise InvalidInput("DAgger needs both --closed-loop-from CHECKPOINT and --closed-loop-episodes N")
+    if not options.closed_loop_from:
+        return
+    teacher = Path(options.closed_loop_from)
+    if not (teacher / "model.safetensors").is_file():
+        raise InvalidInput(f"--closed-loop-from {teacher} is not a checkpoint folder (no model.safetensors)")
+    if teacher.resolve() == Path(options.out).resolve():
+        raise InvalidInput("--closed-loop-from must not be --out: copy the checkpoint to roll out elsewhere first")
+
+
+def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], image_size: int,
+                          cache_model: HAPFI | None, device: str, progress: bool) -> list[StepSequence]:
     """DAgger (``dagger``): the states ``closed_loop_from`` reaches on ``closed_loop_episodes`` of the train
-    episodes drawn with the seed, labelled by the oracle, their frames cached when ``cache_model`` is given."""
+    episodes drawn with the seed, frames rendered at ``image_size`` (the trained model's, as its other
+    episodes), labelled by the oracle, their frames cached when ``cache_model`` is given."""
     from hapfi_ros.alfred.rollout import CheckpointRollout
     from hapfi_ros.training.dagger import collect
 
-    if not options.closed_loop_from:
-        raise InvalidInput("closed-loop episodes need the checkpoint to roll out (--closed-loop-from)")
     planner = CheckpointRollout(options.closed_loop_from, device)
     if planner.config.navigate_target != options.navigate_target:
         raise InvalidInput(f"{options.closed_loop_from} plans under the {planner.config.navigate_target!r} Navigate "
@@ -201,7 +215,7 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], ca
     count = min(options.closed_loop_episodes, len(episodes))
     chosen = np.random.default_rng([options.seed, CLOSED_LOOP_STREAM]).choice(len(episodes), count, replace=False)
     collection = collect(planner, [episodes[index] for index in sorted(chosen)], options.seed,
-                         options.closed_loop_failure_rate, progress=progress)
+                         options.closed_loop_failure_rate, size=image_size, progress=progress)
     if is_main():
         print(f"closed loop: {collection.states} states of {options.closed_loop_from} on {count} train episodes "
               f"({collection.cut} cut by the oracle) in {collection.seconds:.0f} s")
@@ -332,7 +346,11 @@ def train(options: TrainOptions) -> dict:
     """Train one row; writes the best checkpoint, train_log.jsonl and training.png into ``options.out``."""
     if options.row not in ROWS:
         raise ValueError(f"row must be one of {ROWS}")
+    check_closed_loop(options)
     rank, world, device = setup_distributed(options.device)
+    if options.closed_loop_episodes and world > 1:
+        raise InvalidInput("closed-loop states (--closed-loop-episodes) are collected in one process: "
+                           "run without torchrun")
     out = Path(options.out)
     torch.manual_seed(options.seed)
     episodes = load_episodes(options.alfred_dir, "train", options.navigate_target)
@@ -373,7 +391,8 @@ def train(options: TrainOptions) -> dict:
     train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
                                   cache_model, cache_seed=options.seed, progress=progress)
     if options.closed_loop_episodes:
-        train_source.add(closed_loop_sequences(options, train_episodes, cache_model, device, progress))
+        train_source.add(closed_loop_sequences(options, train_episodes, config.image_size, cache_model, device,
+                                                     progress))
     holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.holdout_failure_rate,
                                     cache_model, cache_seed=HOLDOUT_SEED, progress=progress)
     batches_per_epoch = sum(1 for _ in episode_batches(len(train_source), train_source.steps,
