@@ -49,7 +49,7 @@ class Planner(Protocol):
 
     def reset(self, instruction: str) -> None: ...
 
-    def executed(self, subgoal: SubGoal) -> None: ...
+    def executed(self, subgoal: SubGoal, success: bool = True) -> None: ...
 
     def step(self, rgb: np.ndarray | None = None, detections: list[dict] | None = None,
              width: int | None = None, height: int | None = None) -> Any: ...
@@ -117,7 +117,8 @@ class PlanningSession:
         return self._plan_all(self.assembler.add_detections(detections), now_ns)
 
     def on_executed(self, report: ExecutedReport, now_ns: int) -> list[dict[str, Any]]:
-        """The robot finished a sub-goal: it joins the history, and the next step is asked for.
+        """The robot finished a sub-goal: the planner learns of it and whether it succeeded (a refused one does
+        not join the history), and the next step is asked for.
 
         A report that names its step is checked against the session's count: one for a step already
         done is a repeat (counted, ignored); one past the current step means reports were lost (counted),
@@ -146,7 +147,7 @@ class PlanningSession:
         self.failed_reports += not report.success
         # A step still open is answered (stale) before the report joins the sub-goal history.
         replies = self._plan_all([item for item in ready if item.step != self.assembler.step], now_ns)
-        self.planner.executed(report.subgoal)
+        self.planner.executed(report.subgoal, report.success)
         return replies + self._plan_all([item for item in ready if item.step == self.assembler.step], now_ns)
 
     def poll(self, now_ns: int) -> list[dict[str, Any]]:

@@ -8,7 +8,7 @@ l is (E.T. re-encodes its whole history every step). The instruction is encoded 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,7 +19,7 @@ from torch import Tensor
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.hapfi import HAPFI
-from hapfi_ros.model.heads import HEADS, decode
+from hapfi_ros.model.heads import HEADS, decode_avoiding
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string
@@ -27,18 +27,19 @@ from hapfi_ros.subgoal import SubGoal, history_string
 
 @dataclass
 class Prediction:
-    """The predicted sub-goal (``heads.decode``: argmax of each head), the softmax probability of each argmax,
-    the logits."""
+    """The predicted sub-goal (``heads.decode``: argmax of each head, or ``heads.decode_avoiding`` the refused
+    sub-goals), the softmax probability of each of its classes, the logits."""
 
     subgoal: SubGoal
     scores: dict[str, float]
     logits: dict[str, Tensor] = field(default_factory=dict, repr=False)  # (n_classes,) per head
 
     @classmethod
-    def from_logits(cls, logits: Mapping[str, Tensor], row: int = 0) -> Prediction:
-        """The prediction for batch row ``row`` of the model's logits."""
+    def from_logits(cls, logits: Mapping[str, Tensor], row: int = 0,
+                    refused: Collection[SubGoal] = frozenset()) -> Prediction:
+        """The prediction for batch row ``row`` of the model's logits, none of the ``refused`` sub-goals."""
         row_logits = {name: logits[name][row] for name in HEADS}
-        subgoal = decode({name: value[None] for name, value in row_logits.items()})[0]
+        subgoal = decode_avoiding(row_logits, refused)
         scores = {name: float(torch.softmax(row_logits[name].float(), dim=-1)[index])
                   for name, index in zip(HEADS, subgoal.indices, strict=True)}
         return cls(subgoal, scores, {name: value.detach().cpu() for name, value in row_logits.items()})
@@ -54,19 +55,34 @@ class HistoryBuffer:
         self._frames: deque[Tensor] = deque()
         self._sum: Tensor | None = None  # float64, as HAPFI.history_means sums
         self._subgoals: list[SubGoal] = []
+        self._before_add: tuple[Tensor | None, Tensor | None] | None = None  # (sum, evicted frame) for withdraw_frame
 
     def clear(self) -> None:
         self._frames.clear()
         self._sum = None
         self._subgoals.clear()
+        self._before_add = None
 
     def add_frame(self, embedding: Tensor) -> None:
         """Keep one frame's embedding (P, D); the oldest leaves once l are kept."""
         embedding = embedding.to(torch.float64)
-        self._sum = embedding.clone() if self._sum is None else self._sum + embedding
+        previous = self._sum
+        self._sum = embedding.clone() if previous is None else previous + embedding  # a new tensor: previous kept
         self._frames.append(embedding)
-        if len(self._frames) > self.history_length:
-            self._sum -= self._frames.popleft()
+        evicted = self._frames.popleft() if len(self._frames) > self.history_length else None
+        if evicted is not None:
+            self._sum -= evicted
+        self._before_add = (previous, evicted)
+
+    def withdraw_frame(self) -> None:
+        """Undo the last ``add_frame`` (exactly: the sum and the evicted frame come back); no-op if already undone."""
+        if self._before_add is None:
+            return
+        self._sum, evicted = self._before_add
+        self._frames.pop()
+        if evicted is not None:
+            self._frames.appendleft(evicted)
+        self._before_add = None
 
     def frame_mean(self) -> tuple[Tensor | None, int]:
         """(mean of the kept embeddings (P, D) float64 or None when empty, how many are kept)."""
@@ -86,7 +102,13 @@ class HistoryBuffer:
 
 
 class StreamingPlanner:
-    """One episode at a time: ``reset(instruction)``, then ``step(frame)`` / ``executed(subgoal)`` in turn."""
+    """One episode at a time: ``reset(instruction)``, then ``step(frame)`` / ``executed(subgoal, success)`` in turn.
+
+    A refused sub-goal (``success`` False: a precondition failed, the world is unchanged) leaves no trace in the
+    history, neither its sub-goal nor the frame it was planned from (the next step's frame shows that same state;
+    as in training, every history entry is a sub-goal that was carried out, with the frame it started from). It
+    joins ``refused``, which ``step`` avoids until a sub-goal succeeds.
+    """
 
     def __init__(self, model: HAPFI, tokenizer: Tokenizer, history_length: int | None = None,
                  device: str = "cpu", score_threshold: float = 0.0):
@@ -97,6 +119,7 @@ class StreamingPlanner:
         self.buffer = HistoryBuffer(history_length if history_length is not None else model.config.history_length)
         self._instruction: tuple[Tensor, Tensor] | None = None  # E^I (1, T, Dt), mask (1, T)
         self._steps = 0
+        self.refused: set[SubGoal] = set()
 
     @property
     def history_length(self) -> int:
@@ -117,10 +140,17 @@ class StreamingPlanner:
             self._instruction = (self.model.encode_instruction(ids, mask), mask)
         self.buffer.clear()
         self._steps = 0
+        self.refused.clear()
 
-    def executed(self, subgoal: SubGoal) -> None:
-        """The executor reports sub-goal n-1 done: it joins S_<n."""
-        self.buffer.add_subgoal(subgoal)
+    def executed(self, subgoal: SubGoal, success: bool = True) -> None:
+        """The executor reports sub-goal n-1 done: it joins S_<n; refused (``success`` False), it is only
+        remembered in ``refused`` and the frame it was planned from leaves the history (class docstring)."""
+        if success:
+            self.buffer.add_subgoal(subgoal)
+            self.refused.clear()
+        else:
+            self.refused.add(subgoal)
+            self.buffer.withdraw_frame()
 
     def _frame_inputs(self, rgb: np.ndarray | None, detections: Sequence[Mapping] | None,
                       width: int | None, height: int | None) -> tuple[Tensor | None, Tensor | None]:
@@ -210,7 +240,7 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Frame])
         instruction_mask = _stack_padded([planner._instruction[1] for planner in planners])
         logits = model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
                        history_count, instruction_embedding=instruction)
-    predictions = [Prediction.from_logits(logits, row) for row in range(len(planners))]
+    predictions = [Prediction.from_logits(logits, row, planner.refused) for row, planner in enumerate(planners)]
     for row, planner in enumerate(planners):
         if config.uses_visual_history:
             planner.buffer.add_frame(current[row])

@@ -84,9 +84,9 @@ class RecordedRollout(CheckpointRollout):
         super().begin(episodes)
         self.executed_subgoals: list[list[SubGoal]] = [[] for _ in episodes]
 
-    def executed(self, index: int, subgoal: SubGoal) -> None:
+    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
         self.executed_subgoals[index].append(subgoal)
-        super().executed(index, subgoal)
+        super().executed(index, subgoal, success)
 
 
 def by_episode(messages: list[tuple[str, dict]]) -> dict[str, dict[str, list[dict]]]:

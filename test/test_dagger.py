@@ -80,7 +80,7 @@ class StuckPlanner:
     def plan(self, indices, runs) -> list[SubGoal]:
         return [SubGoal("PickupObject", "Apple") for _ in indices]
 
-    def executed(self, index, subgoal) -> None:
+    def executed(self, index, subgoal, success) -> None:
         pass
 
 

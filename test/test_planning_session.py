@@ -44,7 +44,7 @@ class FakePlanner:
         self.history = []
         self.calls.append(("reset", instruction))
 
-    def executed(self, subgoal: SubGoal) -> None:
+    def executed(self, subgoal: SubGoal, success: bool = True) -> None:
         self.history.append(subgoal)
         self.calls.append(("executed", subgoal.action))
 

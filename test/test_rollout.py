@@ -89,8 +89,7 @@ def test_checkpoints_run_closed_loop_batched_as_one_at_a_time(name, episodes, sc
             seen = run.observation()
             message = seen.detections
             subgoal = streaming.step(seen.image, message["detections"], message["width"], message["height"]).subgoal
-            run.execute(subgoal)
-            streaming.executed(subgoal)
+            streaming.executed(subgoal, run.execute(subgoal)["success"])
         alone = run.outcome()
         assert (alone["steps"], alone["success"], alone["failures"]) == (
             together["steps"], together["success"], together["failures"])

@@ -9,10 +9,10 @@ import torch
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import ROWS, preset_config
 from hapfi_ros.model.hapfi import HAPFI
-from hapfi_ros.model.heads import HEADS
+from hapfi_ros.model.heads import HEADS, decode, decode_avoiding, ranked_candidates, subgoal_of
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts
-from hapfi_ros.streaming import HistoryBuffer, Prediction, StreamingPlanner
+from hapfi_ros.streaming import Frame, HistoryBuffer, Prediction, StreamingPlanner, step_together
 from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
@@ -187,3 +187,79 @@ def test_paper_preset_builds_and_runs_a_step():
     assert {name: tuple(t.shape) for name, t in prediction.logits.items()} == {
         "action": (9,), "object": (len(OBJECTS),), "receptacle": (38,)}
     assert len(planner.buffer) == 1
+
+
+def test_history_buffer_withdraws_its_last_frame_exactly():
+    buffer = HistoryBuffer(history_length=3)
+    buffer.withdraw_frame()  # nothing added: nothing to undo
+    frames = [torch.full((2, 2), float(value)) for value in (1, 2, 3, 10)]
+    for frame in frames[:3]:
+        buffer.add_frame(frame)
+    before = buffer.frame_mean()
+    buffer.add_frame(frames[3])  # evicts the first
+    buffer.withdraw_frame()
+    after = buffer.frame_mean()
+    assert torch.equal(before[0], after[0]) and before[1] == after[1] == len(buffer) == 3
+    buffer.withdraw_frame()  # only the last add is undone
+    assert torch.equal(buffer.frame_mean()[0], before[0])
+
+
+def test_candidates_are_the_top_three_per_head_ranked_by_summed_log_probability():
+    torch.manual_seed(0)
+    logits = {"action": torch.randn(len(ACTIONS)), "object": torch.randn(len(OBJECTS)),
+              "receptacle": torch.randn(len(RECEPTACLES))}
+    candidates = ranked_candidates(logits)
+    log_probs = [torch.log_softmax(logits[name], -1) for name in HEADS]
+    totals = [sum(float(log_probs[head][index]) for head, index in enumerate(triple)) for triple in candidates]
+    assert len(set(candidates)) == 27 and totals == sorted(totals, reverse=True)
+    best = decode({name: value[None] for name, value in logits.items()})[0]
+    assert subgoal_of(candidates[0]) == best == decode_avoiding(logits, set())
+    assert decode_avoiding(logits, {best}) == subgoal_of(candidates[1])
+    assert decode_avoiding(logits, {subgoal_of(triple) for triple in candidates}) == best  # all refused
+
+
+def test_a_refused_subgoal_is_avoided_and_leaves_no_history():
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer)
+    images, detections = episode_frames(2)
+    planner, control = StreamingPlanner(model, tokenizer), StreamingPlanner(model, tokenizer)
+    for each in (planner, control):
+        each.reset(TEXTS[1])
+    first = planner.step(images[0], detections[0])
+    planner.executed(first.subgoal, success=False)
+    assert planner.refused == {first.subgoal} and planner.buffer.subgoals == () and len(planner.buffer) == 0
+    again = planner.step(images[0], detections[0])  # the world did not change: the same frame
+    assert again.subgoal != first.subgoal
+    assert all(torch.equal(again.logits[name], first.logits[name]) for name in HEADS)
+    assert again.subgoal == decode_avoiding(again.logits, {first.subgoal})
+    assert again.scores == {name: float(torch.softmax(again.logits[name], -1)[index])
+                            for name, index in zip(HEADS, again.subgoal.indices, strict=True)}
+    planner.executed(again.subgoal)
+    assert planner.refused == set() and planner.buffer.subgoals == (again.subgoal,) and len(planner.buffer) == 1
+    # the refusal left nothing behind: the same as a planner that was never refused, bit for bit
+    control.step(images[0], detections[0])
+    control.executed(again.subgoal)
+    after, expected = planner.step(images[1], detections[1]), control.step(images[1], detections[1])
+    assert after.subgoal == expected.subgoal and after.scores == expected.scores
+    assert all(torch.equal(after.logits[name], expected.logits[name]) for name in HEADS)
+    planner.executed(after.subgoal, success=False)
+    planner.reset(TEXTS[1])
+    assert planner.refused == set()
+
+
+def test_step_together_avoids_each_planners_refused_subgoals():
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer)
+    images, detections = episode_frames(1)
+    planners = [StreamingPlanner(model, tokenizer) for _ in range(2)]
+    for planner in planners:
+        planner.reset(TEXTS[0])
+    frames = [Frame(images[0], detections[0]), Frame(images[0], detections[0])]
+    first = step_together(planners, frames)
+    planners[0].executed(first[0].subgoal, success=False)
+    planners[1].executed(first[1].subgoal)
+    together = step_together(planners, frames)
+    alone = [Prediction.from_logits({name: value[None] for name, value in prediction.logits.items()}, 0,
+                                    planner.refused) for prediction, planner in zip(together, planners, strict=True)]
+    assert together[0].subgoal != first[0].subgoal
+    assert [p.subgoal for p in together] == [p.subgoal for p in alone]

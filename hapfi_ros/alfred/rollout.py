@@ -45,8 +45,8 @@ class RolloutPlanner(Protocol):
     def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
         """The next sub-goal of each episode ``indices[k]``, whose run is ``runs[k]``."""
 
-    def executed(self, index: int, subgoal: SubGoal) -> None:
-        """Episode ``index`` executed ``subgoal`` (whatever its outcome)."""
+    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
+        """Episode ``index`` executed ``subgoal``; ``success`` False: it was refused (a precondition failed)."""
 
 
 @dataclass
@@ -65,7 +65,7 @@ class PlanReplay:
         return [self.plans[index][run.steps] if run.steps < len(self.plans[index]) else STOP
                 for index, run in zip(indices, runs, strict=True)]
 
-    def executed(self, index: int, subgoal: SubGoal) -> None:
+    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
         """A fixed plan does not listen."""
 
 
@@ -107,8 +107,8 @@ class CheckpointRollout:
                 frames.append(Frame())
         return [prediction.subgoal for prediction in step_together([self.planners[i] for i in indices], frames)]
 
-    def executed(self, index: int, subgoal: SubGoal) -> None:
-        self.planners[index].executed(subgoal)
+    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
+        self.planners[index].executed(subgoal, success)
 
 
 def make_planner(checkpoint: str | None = None, planner: str | None = None, classifier: str | None = None,
@@ -145,8 +145,7 @@ def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0,
             while active:
                 subgoals = planner.plan(active, [runs[index] for index in active])
                 for index, subgoal in zip(active, subgoals, strict=True):
-                    runs[index].execute(subgoal)
-                    planner.executed(index, subgoal)
+                    planner.executed(index, subgoal, runs[index].execute(subgoal)["success"])
                 active = [index for index in active if not runs[index].done]
                 bar.update(len(subgoals) - len(active))
             outcomes.extend(run.outcome() for run in runs)

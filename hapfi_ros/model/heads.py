@@ -3,8 +3,10 @@ evaluation and the planner."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
+from itertools import product
 
+import torch
 import torch.nn.functional as functional
 from torch import Tensor
 
@@ -12,6 +14,8 @@ from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
 HEADS: tuple[str, ...] = ("action", "object", "receptacle")
+#: Classes per head combined into the candidates of ``decode_avoiding`` (3 -> 27 sub-goals).
+CANDIDATES_PER_HEAD = 3
 
 
 def subgoal_loss(logits: Mapping[str, Tensor], targets: Tensor, normaliser: float | None = None,
@@ -37,3 +41,29 @@ def decode(logits: Mapping[str, Tensor]) -> list[SubGoal]:
     return [SubGoal(ACTIONS[a], OBJECTS[o], RECEPTACLES[r])
             for a, o, r in zip(actions, objects, receptacles, strict=True)]
 
+
+
+def subgoal_of(indices: tuple[int, int, int]) -> SubGoal:
+    """The sub-goal of class indices (action, object, receptacle)."""
+    action, object_, receptacle = indices
+    return SubGoal(ACTIONS[action], OBJECTS[object_], RECEPTACLES[receptacle])
+
+
+def ranked_candidates(logits: Mapping[str, Tensor], top: int = CANDIDATES_PER_HEAD) -> list[tuple[int, int, int]]:
+    """One row's logits (n_classes,) per head: the top-``top`` classes of every head combined, as class indices,
+    the most probable first (summed log-softmax; ties keep the heads' own order)."""
+    heads = []
+    for name in HEADS:
+        best = torch.topk(functional.log_softmax(logits[name].float(), dim=-1), min(top, logits[name].numel()))
+        heads.append(list(zip(best.values.tolist(), best.indices.tolist(), strict=True)))
+    ranked = sorted(product(*heads), key=lambda triple: -sum(value for value, _ in triple))
+    return [tuple(index for _, index in triple) for triple in ranked]
+
+
+def decode_avoiding(logits: Mapping[str, Tensor], refused: Collection[SubGoal]) -> SubGoal:
+    """One row's sub-goal that is not in ``refused``: ``decode`` when nothing is refused, else the most probable
+    of ``ranked_candidates`` not refused (the most probable of them if all are)."""
+    if not refused:
+        return decode({name: value[None] for name, value in logits.items()})[0]
+    candidates = [subgoal_of(indices) for indices in ranked_candidates(logits)]
+    return next((subgoal for subgoal in candidates if subgoal not in refused), candidates[0])

@@ -52,9 +52,9 @@ class Trace:
     def done(self) -> bool:
         return self.run.done or self.disagreements >= MAX_DISAGREEMENTS
 
-    def record(self, label: SubGoal, subgoal: SubGoal) -> None:
-        """Step n: the frame seen, the oracle's label, the planner's sub-goal (then executed). A recovery step is
-        one off the expert's path (world or place) or right after an injected failure."""
+    def record(self, label: SubGoal, subgoal: SubGoal) -> dict:
+        """Step n: the frame seen, the oracle's label, the planner's sub-goal (then executed: the run's report).
+        A recovery step is one off the expert's path (world or place) or right after an injected failure."""
         run = self.run
         observation = run.observation()
         struck = bool(run.failures) and run.failures[-1]["step"] == run.steps - 1
@@ -64,7 +64,7 @@ class Trace:
         self.images.append(observation.image)
         self.detections.append(observation.detections)
         self.disagreements = self.disagreements + 1 if subgoal != label else 0
-        run.execute(subgoal)
+        return run.execute(subgoal)
 
     def sequence(self) -> StepSequence:
         episode = self.run.episode
@@ -110,8 +110,7 @@ def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int =
                     break
                 subgoals = planner.plan(active, [traces[index].run for index in active])
                 for index, subgoal in zip(active, subgoals, strict=True):
-                    traces[index].record(labels[index], subgoal)
-                    planner.executed(index, subgoal)
+                    planner.executed(index, subgoal, traces[index].record(labels[index], subgoal)["success"])
                 active = [index for index in active if not traces[index].done]
             sequences += [trace.sequence() for trace in traces if trace.labels]
             bar.update(len(chunk))
