@@ -38,6 +38,7 @@ class FakePlanner:
         self.score_threshold = 0.0
         self.history: list[SubGoal] = []
         self.calls: list[tuple] = []
+        self.successes: list[bool] = []
         self.fail_next = False
 
     def reset(self, instruction: str) -> None:
@@ -46,6 +47,7 @@ class FakePlanner:
 
     def executed(self, subgoal: SubGoal, success: bool = True) -> None:
         self.history.append(subgoal)
+        self.successes.append(success)
         self.calls.append(("executed", subgoal.action))
 
     def step(self, rgb=None, detections=None, width=None, height=None) -> Prediction:
@@ -218,12 +220,13 @@ def test_bad_input_and_failed_steps_are_counted_and_warned_about_once_per_topic_
 
 
 def test_diagnostics_count_steps_failed_reports_and_latency():
-    planning, _ = session()
+    planning, planner = session()
     assert not planning.degraded
     planning.on_instruction(INSTRUCTION, 0)
     frame(planning, 1 * S)
     planning.on_executed(report(2 * S, success=False), 0)
     frame(planning, 3 * S)
+    assert planner.successes == [False]  # the planner learns of the refusal
     values = planning.diagnostics()
     assert {key: values[key] for key in ("steps_planned", "failed_reports", "step", "waiting_for_frame",
                                          "frames_received", "inputs_rejected")} == {
