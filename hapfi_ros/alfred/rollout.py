@@ -2,8 +2,9 @@
 
 Planners (``make_planner``):
 - a HAPFI checkpoint, closed loop: at each step it gets the frame and detections that the executor rendered
-  of the state its own sub-goals led to, and its sub-goal history is what it chose itself (whatever became
-  of it), through ``streaming.StreamingPlanner`` as on the robot; the episodes of a batch share one forward
+  of the state its own sub-goals led to, and its sub-goal history is what it chose itself and the executor
+  carried out (a refused sub-goal stays out of it and is not proposed again until one succeeds), through
+  ``streaming.StreamingPlanner`` as on the robot; the episodes of a batch share one forward
   per step (``streaming.step_together``). Language-only rows read no frames (none are rendered for them);
 - ``film`` / ``oracle-template``: FILM's template plan (``baselines.template_plan``) of the classifier's
   / ALFRED's task arguments, executed in order and never re-planned (Stop past its end);
