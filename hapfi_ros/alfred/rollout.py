@@ -2,8 +2,9 @@
 
 Planners (``make_planner``):
 - a HAPFI checkpoint, closed loop: at each step it gets the frame and detections that the executor rendered
-  of the state its own sub-goals led to, and its sub-goal history is what it chose itself (whatever became
-  of it), through ``streaming.StreamingPlanner`` as on the robot; the episodes of a batch share one forward
+  of the state its own sub-goals led to, and its sub-goal history is what it chose itself and the executor
+  carried out (a refused sub-goal stays out of it and is not proposed again until one succeeds), through
+  ``streaming.StreamingPlanner`` as on the robot; the episodes of a batch share one forward
   per step (``streaming.step_together``). Language-only rows read no frames (none are rendered for them);
 - ``film`` / ``oracle-template``: FILM's template plan (``baselines.template_plan``) of the classifier's
   / ALFRED's task arguments, executed in order and never re-planned (Stop past its end);
@@ -45,8 +46,8 @@ class RolloutPlanner(Protocol):
     def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
         """The next sub-goal of each episode ``indices[k]``, whose run is ``runs[k]``."""
 
-    def executed(self, index: int, subgoal: SubGoal) -> None:
-        """Episode ``index`` executed ``subgoal`` (whatever its outcome)."""
+    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
+        """Episode ``index`` executed ``subgoal``; ``success`` False: it was refused (a precondition failed)."""
 
 
 @dataclass
@@ -65,7 +66,7 @@ class PlanReplay:
         return [self.plans[index][run.steps] if run.steps < len(self.plans[index]) else STOP
                 for index, run in zip(indices, runs, strict=True)]
 
-    def executed(self, index: int, subgoal: SubGoal) -> None:
+    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
         """A fixed plan does not listen."""
 
 
@@ -107,8 +108,8 @@ class CheckpointRollout:
                 frames.append(Frame())
         return [prediction.subgoal for prediction in step_together([self.planners[i] for i in indices], frames)]
 
-    def executed(self, index: int, subgoal: SubGoal) -> None:
-        self.planners[index].executed(subgoal)
+    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
+        self.planners[index].executed(subgoal, success)
 
 
 def make_planner(checkpoint: str | None = None, planner: str | None = None, classifier: str | None = None,
@@ -145,8 +146,7 @@ def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0,
             while active:
                 subgoals = planner.plan(active, [runs[index] for index in active])
                 for index, subgoal in zip(active, subgoals, strict=True):
-                    runs[index].execute(subgoal)
-                    planner.executed(index, subgoal)
+                    planner.executed(index, subgoal, runs[index].execute(subgoal)["success"])
                 active = [index for index in active if not runs[index].done]
                 bar.update(len(subgoals) - len(active))
             outcomes.extend(run.outcome() for run in runs)
