@@ -42,7 +42,6 @@ def decode(logits: Mapping[str, Tensor]) -> list[SubGoal]:
             for a, o, r in zip(actions, objects, receptacles, strict=True)]
 
 
-
 def subgoal_of(indices: tuple[int, int, int]) -> SubGoal:
     """The sub-goal of class indices (action, object, receptacle)."""
     action, object_, receptacle = indices
