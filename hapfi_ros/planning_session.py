@@ -147,7 +147,7 @@ class PlanningSession:
         self.failed_reports += not report.success
         # A step still open is answered (stale) before the report joins the sub-goal history.
         replies = self._plan_all([item for item in ready if item.step != self.assembler.step], now_ns)
-        self.planner.executed(report.subgoal, report.success)
+        self.planner.executed(report.subgoal, not report.refused)
         return replies + self._plan_all([item for item in ready if item.step == self.assembler.step], now_ns)
 
     def poll(self, now_ns: int) -> list[dict[str, Any]]:

@@ -216,16 +216,19 @@ def detections_from_vision_msg(msg: Any, label_map: Mapping[str, str]) -> Detect
 @dataclass(frozen=True)
 class ExecutedReport:
     """A ``hapfi/executed`` report: the sub-goal the robot finished, whether it thinks it worked, when, and
-    (when the robot says) the number of the step it completes."""
+    (when the robot says) the number of the step it completes. ``refused``: success false with a ``reason``,
+    the robot did not start the sub-goal (a precondition failed, nothing changed); success false without
+    one is a sub-goal tried that failed."""
 
     subgoal: SubGoal
     success: bool
     stamp_ns: int
     step: int | None = None
+    refused: bool = False
 
 
 def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
-    """Parse ``{"action", "object", "receptacle", "success", "stamp"}`` and the optional ``"step"``."""
+    """Parse ``{"action", "object", "receptacle", "success", "stamp"}`` and the optional ``"step"`` and ``"reason"``."""
     data = _load_json(text, limit, "executed report")
     if not isinstance(data, dict):
         raise InvalidInput("executed report must be a JSON object {action, object, receptacle, success, stamp}")
@@ -236,7 +239,11 @@ def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
     step = data.get("step")
     if step is not None and (not isinstance(step, int) or isinstance(step, bool) or step < 0):
         raise InvalidInput(f"executed report step must be a non-negative integer, got {step!r:.80}")
-    return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"), step)
+    reason = data.get("reason", "")
+    if not isinstance(reason, str):
+        raise InvalidInput(f"executed report reason must be a string, got {reason!r:.80}")
+    return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"), step,
+                          refused=not success and bool(reason))
 
 
 def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> str:

@@ -75,8 +75,9 @@ def boxes(stamp_ns: int, labels: tuple[str, ...] = ("Apple",), size: tuple[int, 
                       tuple({"label": label, "score": 0.9, "bbox": [1.0, 2.0, 3.0, 4.0]} for label in labels))
 
 
-def report(stamp_ns: int, subgoal: SubGoal = PICKUP, success: bool = True, step: int | None = None) -> ExecutedReport:
-    return ExecutedReport(subgoal, success, stamp_ns, step)
+def report(stamp_ns: int, subgoal: SubGoal = PICKUP, success: bool = True, step: int | None = None,
+           refused: bool = False) -> ExecutedReport:
+    return ExecutedReport(subgoal, success, stamp_ns, step, refused)
 
 
 def session(**options) -> tuple[PlanningSession, FakePlanner]:
@@ -219,6 +220,14 @@ def test_bad_input_and_failed_steps_are_counted_and_warned_about_once_per_topic_
     assert values["latency_p50_ms"] == "" and planning.degraded
 
 
+def test_a_refused_report_tells_the_planner_it_was_not_carried_out():
+    planning, planner = session()
+    planning.on_instruction(INSTRUCTION, 0)
+    frame(planning, 1 * S)
+    planning.on_executed(report(2 * S, success=False, refused=True), 0)
+    assert planner.successes == [False]
+
+
 def test_diagnostics_count_steps_failed_reports_and_latency():
     planning, planner = session()
     assert not planning.degraded
@@ -226,7 +235,7 @@ def test_diagnostics_count_steps_failed_reports_and_latency():
     frame(planning, 1 * S)
     planning.on_executed(report(2 * S, success=False), 0)
     frame(planning, 3 * S)
-    assert planner.successes == [False]  # the planner learns of the refusal
+    assert planner.successes == [True]  # a sub-goal tried that failed joins the history (its recovery follows)
     values = planning.diagnostics()
     assert {key: values[key] for key in ("steps_planned", "failed_reports", "step", "waiting_for_frame",
                                          "frames_received", "inputs_rejected")} == {

@@ -176,6 +176,9 @@ def test_executed_report_round_trip():
     report = parse_executed(text)
     assert report == ExecutedReport(subgoal, False, 7_000_000_123, step=2)
     assert parse_executed(subgoal.to_json(stamp=ns_to_stamp(1))).step is None  # the step is optional
+    refused = parse_executed(subgoal.to_json(success=False, stamp=ns_to_stamp(1), reason="Fridge is closed"))
+    assert refused.refused and not report.refused  # success false with a reason: not started
+    assert not parse_executed(subgoal.to_json(success=True, stamp=ns_to_stamp(1), reason="x")).refused
 
 
 @pytest.mark.parametrize("data, message", [
@@ -186,6 +189,7 @@ def test_executed_report_round_trip():
     ({"action": "Stop", "stamp": {"sec": 1}, "step": "3"}, "step must be"),
     ({"action": "Stop", "stamp": {"sec": 1}, "step": True}, "step must be"),
     ({"action": "Stop", "stamp": {"sec": 1}, "step": 2.0}, "step must be"),
+    ({"action": "Stop", "stamp": {"sec": 1}, "success": False, "reason": 3}, "reason must be a string"),
 ])
 def test_bad_executed_reports_are_rejected(data, message):
     with pytest.raises(InvalidInput, match=message):
