@@ -151,3 +151,45 @@ def test_a_resumed_closed_loop_run_collects_the_same_states(tmp_path, monkeypatc
     monkeypatch.undo()
     trainer.train(options(tmp_path / "resumed", resume=True, **closed_loop))
     assert_same_weights(tmp_path / "straight", tmp_path / "resumed", atol=1e-6, rtol=1e-5)
+
+
+class RefusedFirstPlanner:
+    """Says PickupObject Sofa (always refused: a sofa cannot be picked up) at its first step, then the expert plan."""
+
+    name, uses_frames = "refused-first", True
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def begin(self, episodes) -> None:
+        self.episodes, self.done, self.tried = list(episodes), [0] * len(episodes), [False] * len(episodes)
+
+    def plan(self, indices, runs) -> list[SubGoal]:
+        plans = []
+        for index in indices:
+            plans.append(SubGoal("PickupObject", "Sofa") if not self.tried[index]
+                         else self.episodes[index].subgoals[self.done[index]])
+            self.tried[index] = True
+        return plans
+
+    def executed(self, index, subgoal, success) -> None:
+        self.done[index] += success and subgoal.object != "Sofa"
+
+
+def test_a_refused_subgoal_is_overwritten_by_the_next_step_of_the_same_state(planner, episodes) -> None:
+    scenes = {episode.floor_plan: ROOM for episode in episodes}
+    collection = collect(RefusedFirstPlanner(planner.config), episodes, seed=2, failure_rate=0.0,
+                         scene_objects=scenes)
+    for sequence, episode in zip(collection.sequences, episodes, strict=True):
+        assert SubGoal("PickupObject", "Sofa") not in sequence.history
+        assert sequence.history == sequence.subgoals == episode.subgoals[:len(sequence.history)]
+        assert len(sequence.images) == len(sequence.history)
+    stuck = collect(StuckOnSofa(planner.config), episodes, seed=2, scene_objects=scenes)
+    assert [sequence.history for sequence in stuck.sequences] == [[SubGoal("PickupObject", "Sofa")]] * len(episodes)
+
+
+class StuckOnSofa(RefusedFirstPlanner):
+    """Says PickupObject Sofa at every step: refused every time."""
+
+    def plan(self, indices, runs) -> list[SubGoal]:
+        return [SubGoal("PickupObject", "Sofa") for _ in indices]

@@ -10,8 +10,9 @@ every state it reaches with the correct next sub-goal from the world state and t
 saw, the sub-goals it executed as its history and the oracle's labels as targets, to be trained on beside
 the expert episodes. An episode ends at the planner's Stop, at its step limit, or where the oracle cannot
 label the world (the planner changed it off the expert's path), or after ``MAX_DISAGREEMENTS`` steps in a row
-where the planner did not do what the oracle said (a planner stuck repeating a refused sub-goal would add
-near-copies of one state, its history one refused sub-goal longer each time).
+where the planner did not do what the oracle said (a planner that wanders off its label). A refused sub-goal
+(a precondition failed: the world is unchanged) leaves the history as ``StreamingPlanner`` leaves it: the state it
+was planned in is kept once, overwritten by the next step, so every history is one that the planner can have.
 """
 
 from __future__ import annotations
@@ -47,6 +48,8 @@ class Trace:
     detections: list[dict] = field(default_factory=list)
     #: Steps in a row, up to the last, where the planner did not do the label.
     disagreements: int = 0
+    #: The last step recorded was refused: the next one, the same state, takes its place.
+    refused: bool = False
 
     @property
     def done(self) -> bool:
@@ -54,8 +57,14 @@ class Trace:
 
     def record(self, label: SubGoal, subgoal: SubGoal) -> dict:
         """Step n: the frame seen, the oracle's label, the planner's sub-goal (then executed: the run's report).
-        A recovery step is one off the expert's path (world or place) or right after an injected failure."""
+        A recovery step is one off the expert's path (world or place) or right after an injected failure.
+
+        A refused sub-goal (a report with a reason) joins no history, as in ``StreamingPlanner``: the state it
+        was planned in is recorded once, overwritten by the next step (the same world, frame and history)."""
         run = self.run
+        if self.refused:
+            for kept in (self.recovery, self.labels, self.executed, self.images, self.detections):
+                kept.pop()
         observation = run.observation()
         struck = bool(run.failures) and run.failures[-1]["step"] == run.steps - 1
         self.recovery.append(struck or not self.oracle.path.on_path(run.executor))
@@ -64,7 +73,9 @@ class Trace:
         self.images.append(observation.image)
         self.detections.append(observation.detections)
         self.disagreements = self.disagreements + 1 if subgoal != label else 0
-        return run.execute(subgoal)
+        report = run.execute(subgoal)
+        self.refused = "reason" in report
+        return report
 
     def sequence(self) -> StepSequence:
         episode = self.run.episode
