@@ -111,6 +111,26 @@ def test_rollout_command_prints_a_table_and_json_last(tmp_path, capsys) -> None:
         assert key in result
 
 
+def test_rollout_trace_has_every_step_of_every_episode(tmp_path, capsys) -> None:
+    scene_file = tmp_path / "scene_objects.json"
+    scene_file.write_text(json.dumps({"FloorPlan1": ROOM}))
+    trace = tmp_path / "out" / "trace.jsonl"
+    code = cli.main(["rollout", "--planner", "expert", "--alfred-dir", str(FIXTURE_ALFRED), "--split", "train",
+                     "--failure-rate", "1", "--seed", "3", "--size", "32", "--scene-objects", str(scene_file),
+                     "--limit", "4", "--trace", str(trace), "--json"])
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    runs = [json.loads(line) for line in trace.read_text().splitlines()]
+    assert code == 0 and len(runs) == result["episodes"] == 4
+    for run in runs:
+        steps = run["steps"]
+        assert [step["step"] for step in steps] == list(range(run["outcome"]["steps"]))
+        assert [step["subgoal"] for step in steps] == run["expert_plan"][:len(steps)]
+        injected = [step["step"] for step in steps if "failure" in step]
+        assert injected == [failure["step"] for failure in run["outcome"]["failures"]]
+        assert all({"place", "held", "success"} <= set(step) for step in steps)
+    assert sum(len(run["outcome"]["failures"]) for run in runs) > 0
+
+
 def test_rollout_on_the_train_holdout_runs_only_its_trajectories(tmp_path, capsys) -> None:
     from hapfi_ros.training.dataset import in_holdout
 

@@ -275,6 +275,8 @@ class EpisodeRun:
         self.stopped = False
         self.failures: list[dict] = []
         self.precondition_failures = 0
+        #: Every step executed: where the agent stood and what it held before, the sub-goal and its report.
+        self.steps_taken: list[dict] = []
         self._observation: Observation | None = None
 
     @property
@@ -302,6 +304,7 @@ class EpisodeRun:
         if self.done:
             raise InvalidInput(f"episode {self.episode.episode_id} is over (call reset() to run it again)")
         step = self.steps
+        before = {"place": self.executor.state.place, "held": self.executor.state.held}
         if subgoal.action == "Stop":
             self.stopped, result = True, Result(True)
         else:
@@ -314,7 +317,15 @@ class EpisodeRun:
         report = {"step": step, "success": result.success, "done": self.done}
         if result.reason:
             report["reason"] = result.reason
+        self.steps_taken.append({**before, "subgoal": subgoal.words(), **report,
+                                 **({"failure": result.failure} if result.failure is not None else {})})
         return report
+
+    def trace(self) -> dict:
+        """The run for reading back: the instruction, the expert's plan, every step taken and the outcome."""
+        return {"episode": self.episode.episode_id, "instruction": self.episode.instruction,
+                "expert_plan": [subgoal.words() for subgoal in self.episode.subgoals],
+                "steps": list(self.steps_taken), "outcome": self.outcome()}
 
     def outcome(self) -> dict:
         """The ``alfred/outcome`` JSON: success (every goal condition met at Stop), the goal-condition ratio, steps."""

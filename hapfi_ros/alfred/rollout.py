@@ -132,8 +132,10 @@ def make_planner(checkpoint: str | None = None, planner: str | None = None, clas
 
 def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0, failure_rate: float = 0.0,
             scene_objects: dict[str, list[str]] | None = None, size: int = 300,
-            batch_episodes: int = BATCH_EPISODES, progress: bool = True) -> list[dict]:
-    """Run every episode closed loop to Stop or its step limit; the ``EpisodeRun.outcome`` of each."""
+            batch_episodes: int = BATCH_EPISODES, progress: bool = True,
+            finished: Callable[[EpisodeRun], None] | None = None) -> list[dict]:
+    """Run every episode closed loop to Stop or its step limit; the ``EpisodeRun.outcome`` of each.
+    ``finished`` is given every run once it is over (e.g. to write its ``trace``)."""
     if batch_episodes < 1:
         raise InvalidInput(f"episodes per batch must be at least 1, got {batch_episodes}")
     outcomes = []
@@ -150,4 +152,6 @@ def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0,
                 active = [index for index in active if not runs[index].done]
                 bar.update(len(subgoals) - len(active))
             outcomes.extend(run.outcome() for run in runs)
+            for run in runs if finished is not None else ():
+                finished(run)
     return outcomes

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+from pathlib import Path
+from typing import TextIO
 
 from hapfi_ros.alfred.rollout import BATCH_EPISODES, PLANNERS, make_planner, rollout
 from hapfi_ros.alfred.synth import load_scene_objects
@@ -45,6 +49,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     command.add_argument("--batch-episodes", type=int, default=BATCH_EPISODES,
                          help=f"episodes run side by side, one forward per step (default {BATCH_EPISODES})")
     command.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
+    command.add_argument("--trace", type=Path, metavar="FILE",
+                         help="write every episode's closed loop to FILE, one JSON object per line: instruction, "
+                              "expert plan, each step (place and held object before it, the sub-goal, success, "
+                              "the refusal's reason, the failure injected) and the outcome")
     command.set_defaults(func=run_rollout)
 
 
@@ -68,8 +76,10 @@ def run_rollout(args: argparse.Namespace) -> int:
     episodes = spread_over_task_types(episodes, args.limit)
     if not episodes:
         raise InvalidInput(f"no episodes with a plan in split {args.split!r} of {args.alfred_dir}")
-    outcomes = rollout(episodes, planner, args.seed, args.failure_rate, scene_objects, args.size,
-                       args.batch_episodes)
+    with open_trace(args.trace) as trace:
+        outcomes = rollout(episodes, planner, args.seed, args.failure_rate, scene_objects, args.size,
+                           args.batch_episodes,
+                           finished=None if trace is None else lambda run: print(json.dumps(run.trace()), file=trace))
     summary = summarize(outcomes)
     identity = {"checkpoint": args.checkpoint} if args.checkpoint else {"planner": args.planner}
     if args.checkpoint:
@@ -84,3 +94,14 @@ def run_rollout(args: argparse.Namespace) -> int:
                          "seed": args.seed, "size": args.size,
                          **({"train_holdout": args.train_holdout} if args.train_holdout is not None else {})})
     return 0
+
+
+def open_trace(path: Path | None) -> contextlib.AbstractContextManager[TextIO | None]:
+    """The trace file opened for writing (its folder made), or nothing without ``--trace``."""
+    if path is None:
+        return contextlib.nullcontext()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path.open("w", encoding="utf-8")
+    except OSError as error:
+        raise InvalidInput(f"cannot write the trace {path}: {error.strerror}") from None
