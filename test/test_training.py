@@ -296,3 +296,15 @@ def test_a_run_that_does_not_beat_the_checkpoint_in_its_folder_leaves_it_and_its
     log = [json.loads(line) for line in (out / "train_log.not_kept.jsonl").read_text().splitlines()]
     assert len(log) == 1 and (out / "training.not_kept.png").is_file()
     assert json.loads((out / "config.json").read_text())["metadata"]["training"]["replaced"] is None
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_is_used_only_where_the_cpu_has_it(native, tmp_path, capsys, monkeypatch) -> None:
+    from hapfi_ros.model.checkpoint import load_checkpoint
+    from hapfi_ros.training import trainer
+
+    assert trainer.native_bf16("cuda:0")
+    monkeypatch.setattr(trainer, "native_bf16", lambda device: native)
+    train(options(tmp_path / "run", bf16=True))
+    assert ("--bf16 ignored" in capsys.readouterr().err) == (not native)
+    assert load_checkpoint(tmp_path / "run")[2]["training"]["bf16"] == native

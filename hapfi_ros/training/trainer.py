@@ -12,6 +12,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -342,12 +343,22 @@ def setup_distributed(device: str) -> tuple[int, int, str]:
     return rank, world, device
 
 
+def native_bf16(device: str) -> bool:
+    """Whether bfloat16 autocast is fast on ``device``: always on a GPU, on a CPU only with AVX512-BF16 or AMX."""
+    return not device.startswith("cpu") or torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 def train(options: TrainOptions) -> dict:
     """Train one row; writes the best checkpoint, train_log.jsonl and training.png into ``options.out``."""
     if options.row not in ROWS:
         raise ValueError(f"row must be one of {ROWS}")
     check_closed_loop(options)
     rank, world, device = setup_distributed(options.device)
+    bf16 = options.bf16 and native_bf16(device)
+    if options.bf16 and not bf16 and is_main():
+        print("warning: --bf16 ignored: this CPU has no native bfloat16 (AVX512-BF16 or AMX), where bfloat16 "
+              "autocast runs several times slower than float32 (measured about 10x on an AVX2 machine); "
+              "training in float32", file=sys.stderr)
     if options.closed_loop_episodes and world > 1:
         raise InvalidInput("closed-loop states (--closed-loop-episodes) are collected in one process: "
                            "run without torchrun")
@@ -431,7 +442,7 @@ def train(options: TrainOptions) -> dict:
                    unit="batch")
         for batch, global_steps in bar:
             batch = batch.to(device)
-            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=options.bf16):
+            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=bf16):
                 logits = trainable(batch)
             logits = {name: value.float() for name, value in logits.items()}
             weights = None
@@ -462,8 +473,8 @@ def train(options: TrainOptions) -> dict:
             if holdout["selection"] > best:
                 best = holdout["selection"]
                 save_checkpoint(out, model, tokenizer, metadata={
-                    "training": {**asdict(options), "epoch": epoch + 1, "holdout": holdout, "replaced": replaced,
-                                 "world_size": world, "object_classes": len(OBJECTS)}})
+                    "training": {**asdict(options), "bf16": bf16, "epoch": epoch + 1, "holdout": holdout,
+                                 "replaced": replaced, "world_size": world, "object_classes": len(OBJECTS)}})
                 if not kept:  # this run's log now describes the checkpoint in out
                     other_log.replace(kept_log)
                     (out / NOT_KEPT_PLOT).unlink(missing_ok=True)
