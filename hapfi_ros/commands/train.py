@@ -49,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--bf16", action="store_true",
                         help="forward passes in bfloat16 autocast (weights and updates stay float32): faster "
                              "on CPUs with AMX and on GPUs; ignored, with a warning, on a CPU without native "
-                             "bfloat16 (AVX2 only), where it would be about 10x slower")
+                             "bfloat16 (AVX2 only), where it would be 5x or more slower")
     parser.add_argument("--init-from", default="", metavar="CHECKPOINT",
                         help="start from this checkpoint's tokenizer and language side (e.g. a visual row "
                              "from models/hapfi-lang); matching tensors are copied")

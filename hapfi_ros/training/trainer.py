@@ -357,7 +357,7 @@ def train(options: TrainOptions) -> dict:
     bf16 = options.bf16 and native_bf16(device)
     if options.bf16 and not bf16 and is_main():
         print("warning: --bf16 ignored: this CPU has no native bfloat16 (AVX512-BF16 or AMX), where bfloat16 "
-              "autocast runs several times slower than float32 (measured about 10x on an AVX2 machine); "
+              "autocast runs several times slower than float32 (5x or more, measured on an AVX2 machine); "
               "training in float32", file=sys.stderr)
     if options.closed_loop_episodes and world > 1:
         raise InvalidInput("closed-loop states (--closed-loop-episodes) are collected in one process: "
