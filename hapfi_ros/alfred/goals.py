@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import FIXTURES, STANDALONE, WorldState, is_fixed_receptacle
@@ -87,11 +88,16 @@ class Goal:
             raise InvalidInput(f"a {self.task.task_type} goal needs pddl_params.object_target")
 
     @classmethod
-    def from_episode(cls, episode: Episode) -> Goal:
-        """The goal of ``episode`` from its task type and ``pddl_params`` (as ALFRED's ``get_targets``)."""
-        toggle = str(episode.pddl_params.get("toggle_target") or "")
-        return cls(TaskArguments.from_pddl_params(episode.task_type, episode.pddl_params),
+    def from_pddl_params(cls, task_type: str, params: dict[str, Any]) -> Goal:
+        """The goal of a task type and its ``pddl_params`` (as ALFRED's ``get_targets``)."""
+        toggle = str(params.get("toggle_target") or "")
+        return cls(TaskArguments.from_pddl_params(task_type, params),
                    CANONICAL_NAME.get(toggle.lower(), toggle) if toggle else EMPTY)
+
+    @classmethod
+    def from_episode(cls, episode: Episode) -> Goal:
+        """The goal of ``episode`` from its task type and ``pddl_params``."""
+        return cls.from_pddl_params(episode.task_type, episode.pddl_params)
 
     @property
     def object_target(self) -> str:
