@@ -26,15 +26,19 @@ class CheckpointError(InvalidInput):
 def save_checkpoint(folder: str | Path, model: HAPFI, tokenizer: Tokenizer,
                     metadata: dict[str, Any] | None = None) -> None:
     """Write the four checkpoint files into ``folder`` (created if needed); the folder loads on its own
-    (a pretrained ViT it started from is named in the metadata only)."""
+    (a pretrained ViT it started from is named in the metadata only). The training-only task heads are left
+    out: the checkpoint is the planner without them (their loss weight is named in the metadata only)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tensors = {name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()}
+    tensors = {name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()
+               if not name.startswith("task_heads.")}
     save_file(tensors, folder / WEIGHTS)
     metadata = dict(metadata or {})
     if model.config.pretrained_vit is not None:  # its weights are in model.safetensors: keep no path to it
         metadata["pretrained_vit"] = model.config.pretrained_vit
-    config = {**model.config.to_dict(), "pretrained_vit": None, "metadata": metadata}
+    if model.config.aux_task_weight:
+        metadata["aux_task_weight"] = model.config.aux_task_weight
+    config = {**model.config.to_dict(), "pretrained_vit": None, "aux_task_weight": 0.0, "metadata": metadata}
     (folder / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     tokenizer.save(str(folder / TOKENIZER))
     (folder / VOCAB).write_text(json.dumps(vocabulary(), indent=1) + "\n")

@@ -66,6 +66,9 @@ class HAPFIConfig:
     pretrained_vit: str | None = None  # local folder for ViTModel.from_pretrained (RGB encoder); never a download
     freeze_rgb: bool = False         # the RGB ViT is not trained (no dropout, no gradient; its output can be cached)
     subgoal_words: bool = False      # the sub-goal history's class names as words ("salt shaker", not "SaltShaker")
+    # training only: loss weight of task heads that predict ALFRED's task_type and pddl_params from the
+    # instruction's [CLS] (0 = no task heads); never used at inference, never saved in a checkpoint
+    aux_task_weight: float = 0.0
     dropout: float = 0.1
 
     def __post_init__(self) -> None:
@@ -84,6 +87,8 @@ class HAPFIConfig:
             if getattr(self, width) % getattr(self, heads):
                 raise InvalidInput(f"{width} {getattr(self, width)} is not divisible by "
                                    f"{heads} {getattr(self, heads)}")
+        if self.aux_task_weight < 0:
+            raise InvalidInput(f"aux_task_weight must not be negative, got {self.aux_task_weight}")
         if self.history_length < 1:
             raise InvalidInput(f"history_length must be at least 1, got {self.history_length}")
         if self.max_instruction_tokens < 2 or self.max_subgoal_tokens < 2:

@@ -18,7 +18,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.encoders import BoxEncoder, GridEncoder, RGBEncoder, TextEncoder, TextLayer
 from hapfi_ros.model.fusion import FusionBlock
-from hapfi_ros.model.heads import HEADS
+from hapfi_ros.model.heads import HEADS, TASK_FIELDS
 
 
 class MLPHead(nn.Module):
@@ -73,6 +73,10 @@ class HAPFI(nn.Module):
         self.heads = nn.ModuleDict({name: MLPHead(feature_width, config.head_hidden, classes[name],
                                                   config.dropout) for name in HEADS})
         self.text_stage2.apply(self._init_weights)  # BERT's init; heads keep PyTorch's default
+        # built last, so the other parameters start as without them
+        self.task_heads = (nn.ModuleDict({name: MLPHead(config.text_width, config.head_hidden, classes,
+                                                        config.dropout) for name, classes in TASK_FIELDS.items()})
+                           if config.aux_task_weight > 0 else None)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -106,6 +110,12 @@ class HAPFI(nn.Module):
     def encode_instruction(self, ids: Tensor, mask: Tensor) -> Tensor:
         """E^I: (B, T) ids and bool mask -> (B, T, Dt), zero at padding."""
         return self.text(ids, mask)
+
+    def task_logits(self, instruction: Tensor) -> dict[str, Tensor]:
+        """Training only: logits of the ``TASK_FIELDS`` from E^I's [CLS] token, (B, Ti, Dt) -> (B, n_classes)."""
+        if self.task_heads is None:
+            raise InvalidInput("this model has no task heads (aux_task_weight 0)")
+        return {name: head(instruction[:, 0]) for name, head in self.task_heads.items()}
 
     def forward(self, instruction_ids: Tensor | None, instruction_mask: Tensor,
                 subgoal_ids: Tensor | None = None, subgoal_mask: Tensor | None = None,

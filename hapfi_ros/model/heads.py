@@ -1,5 +1,5 @@
 """The three heads' outputs: the one loss and the one logits-to-sub-goal decoder, shared by training,
-evaluation and the planner."""
+evaluation and the planner; and the training-only task heads' fields and loss (``aux_task_weight``)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,14 @@ import torch.nn.functional as functional
 from torch import Tensor
 
 from hapfi_ros.subgoal import SubGoal
-from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
+from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES, TASK_TYPES
 
 HEADS: tuple[str, ...] = ("action", "object", "receptacle")
+#: The task heads' fields (ALFRED's ``task_type`` and ``pddl_params``) and their classes: the task types, the
+#: object classes (``empty`` where a task has no such argument) for the four targets, false/true for sliced.
+TASK_FIELDS: dict[str, int] = {"task_type": len(TASK_TYPES), "object_target": len(OBJECTS),
+                               "parent_target": len(OBJECTS), "mrecep_target": len(OBJECTS),
+                               "toggle_target": len(OBJECTS), "object_sliced": 2}
 #: Classes per head combined into the candidates of ``decode_avoiding`` (3 -> 27 sub-goals).
 CANDIDATES_PER_HEAD = 3
 
@@ -33,6 +38,20 @@ def subgoal_loss(logits: Mapping[str, Tensor], targets: Tensor, normaliser: floa
     if weights is not None:
         per_step = per_step * weights
     return per_step.sum() / (float(len(HEADS)) * normaliser)
+
+
+def task_loss(logits: Mapping[str, Tensor], targets: Tensor, episode_of_step: Tensor,
+              normaliser: float | None = None) -> Tensor:
+    """The task heads' loss on the scale of ``subgoal_loss``: each episode's mean cross-entropy over the
+    ``TASK_FIELDS``, counted once per step of the episode, summed over ``normaliser`` (default: the steps).
+
+    logits (E, n_classes) per field; targets (E, len(TASK_FIELDS)) class indices; episode_of_step (N,).
+    """
+    if normaliser is None:
+        normaliser = episode_of_step.shape[0]
+    per_episode = sum(functional.cross_entropy(logits[name], targets[:, column], reduction="none")
+                      for column, name in enumerate(TASK_FIELDS))
+    return per_episode[episode_of_step].sum() / (float(len(TASK_FIELDS)) * normaliser)
 
 
 def decode(logits: Mapping[str, Tensor]) -> list[SubGoal]:

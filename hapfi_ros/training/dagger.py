@@ -69,7 +69,8 @@ class Trace:
     def sequence(self) -> StepSequence:
         episode = self.run.episode
         return StepSequence(episode.episode_id, episode.task_type, episode.instruction, self.labels, self.recovery,
-                            self.images, self.detections, history=self.executed)
+                            self.images, self.detections, history=self.executed,
+                            pddl_params=episode.pddl_params)
 
 
 @dataclass

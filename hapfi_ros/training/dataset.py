@@ -10,17 +10,21 @@ reports it did), or for a sequence collected closed loop (``dagger``) the sub-go
 from __future__ import annotations
 
 import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
 
+from hapfi_ros.alfred.goals import Goal
 from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string
+from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
 
 
 @dataclass
@@ -28,7 +32,7 @@ class StepSequence:
     """One episode as the model sees it: instruction, expert sub-goals and (for visual rows) frames.
 
     ``history`` is what was executed before each step (step n has ``history[:n]``); None is teacher forcing
-    (the expert's sub-goals).
+    (the expert's sub-goals). ``pddl_params`` (ALFRED's) are for the training-only task heads.
     """
 
     episode_id: str
@@ -42,6 +46,7 @@ class StepSequence:
     rgb_embedding: torch.Tensor | None = None
     box_masks: torch.Tensor | None = None
     history: list[SubGoal] | None = None
+    pddl_params: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.recovery:
@@ -58,7 +63,8 @@ class StepSequence:
 
 def from_episode(episode: Episode) -> StepSequence:
     """A json_2.1.0 episode (no frames) as a step sequence."""
-    return StepSequence(episode.episode_id, episode.task_type, episode.instruction, episode.subgoals)
+    return StepSequence(episode.episode_id, episode.task_type, episode.instruction, episode.subgoals,
+                        pddl_params=episode.pddl_params)
 
 
 def from_synthetic(episode) -> StepSequence:
@@ -66,12 +72,25 @@ def from_synthetic(episode) -> StepSequence:
     return StepSequence(
         episode.metadata["episode"], episode.metadata.get("task_type", ""), episode.instruction,
         [step.expert for step in episode.steps], [step.recovery for step in episode.steps],
-        [step.image for step in episode.steps], [step.detections for step in episode.steps])
+        [step.image for step in episode.steps], [step.detections for step in episode.steps],
+        pddl_params=episode.metadata.get("pddl_params", {}))
 
 
 def history_strings(subgoals: Sequence[SubGoal], words: bool = False) -> list[str]:
     """S_<n for every step n of one episode (``words``: class names as words)."""
     return [history_string(subgoals[:n], words) for n in range(len(subgoals))]
+
+
+def task_targets(task_type: str, pddl_params: Mapping[str, Any]) -> list[int]:
+    """The task heads' targets: class indices of ``heads.TASK_FIELDS`` from ALFRED's task type and
+    ``pddl_params`` (as ``goals.Goal`` reads them; ``empty`` where a task has no such argument)."""
+    goal = Goal.from_pddl_params(task_type, dict(pddl_params))
+    task = goal.task
+    names = (task.object_target, task.parent_target, task.mrecep_target, goal.toggle_target)
+    unknown = [name for name in names if name not in OBJECT_INDEX]
+    if unknown:
+        raise InvalidInput(f"pddl_params name(s) {', '.join(unknown)} are no object class")
+    return [TASK_TYPES.index(task_type), *(OBJECT_INDEX[name] for name in names), int(task.sliced)]
 
 
 #: Share of ALFRED train trajectories that ``hapfi train`` holds out for selection by default.
@@ -99,6 +118,7 @@ class Batch:
     targets: torch.Tensor              # (N, 3) action, object, receptacle
     recovery: torch.Tensor             # (N,) bool
     rgb_embedding: torch.Tensor | None = None  # (N, P, Dv) cached E^O in place of rgb
+    task_targets: torch.Tensor | None = None   # (E, 6) heads.TASK_FIELDS, where the config has task heads
 
     @property
     def steps(self) -> int:
@@ -138,8 +158,10 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
                 boxes = torch.cat([frame_box_masks(sequence, config.image_size) for sequence in sequences])
     targets = torch.tensor([subgoal.indices for sequence in sequences for subgoal in sequence.subgoals])
     recovery = torch.tensor([flag for sequence in sequences for flag in sequence.recovery], dtype=torch.bool)
+    task = (torch.tensor([task_targets(sequence.task_type, sequence.pddl_params) for sequence in sequences])
+            if config.aux_task_weight > 0 else None)
     return Batch(instruction_ids, instruction_mask, episode_of_step, lengths, subgoal_ids, subgoal_mask,
-                 rgb, boxes, targets, recovery, rgb_embedding)
+                 rgb, boxes, targets, recovery, rgb_embedding, task)
 
 
 def frame_box_masks(sequence: StepSequence, size: int) -> torch.Tensor:

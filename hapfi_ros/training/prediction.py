@@ -17,8 +17,9 @@ CHUNK_STEPS = 64
 
 
 def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None,
-                 chunk_steps: int = CHUNK_STEPS) -> dict[str, torch.Tensor]:
-    """Logits for every step of a batch of episodes; each frame encoded once, the instruction once per episode.
+                 chunk_steps: int = CHUNK_STEPS, instruction: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Logits for every step of a batch of episodes; each frame encoded once, the instruction once per episode
+    (or given, E^I (E, Ti, Dt) of ``encode_instruction``).
 
     The steps run through the fusion and language layers in chunks of ``chunk_steps`` of similar text
     length (instruction or sub-goal history, the longer), each trimmed to its own longest: padding
@@ -27,7 +28,8 @@ def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None,
     config = model.config
     length = history_length or config.history_length
     steps = batch.episode_of_step
-    instruction = model.encode_instruction(batch.instruction_ids, batch.instruction_mask)  # (E, Ti, Dt)
+    if instruction is None:
+        instruction = model.encode_instruction(batch.instruction_ids, batch.instruction_mask)  # (E, Ti, Dt)
     current = history = counts = None
     if config.uses_vision:
         current = model.encode_frames(batch.rgb, batch.boxes, batch.rgb_embedding)          # (N, P, Dv)
@@ -56,14 +58,18 @@ def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None,
 
 
 class StepModel(torch.nn.Module):
-    """``batch_logits`` as one module call, so DistributedDataParallel sees the whole forward."""
+    """``batch_logits`` as one module call, so DistributedDataParallel sees the whole forward; with task heads
+    (training only) their logits per episode too (``HAPFI.task_logits``, keys ``heads.TASK_FIELDS``)."""
 
     def __init__(self, model: HAPFI):
         super().__init__()
         self.model = model
 
     def forward(self, batch: Batch) -> dict[str, torch.Tensor]:
-        return batch_logits(self.model, batch)
+        if self.model.task_heads is None:
+            return batch_logits(self.model, batch)
+        instruction = self.model.encode_instruction(batch.instruction_ids, batch.instruction_mask)
+        return {**batch_logits(self.model, batch, instruction=instruction), **self.model.task_logits(instruction)}
 
 
 @torch.no_grad()

@@ -29,7 +29,7 @@ from hapfi_ros.evaluation.metrics import Scorer
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.model.config import ROWS, preset_config
 from hapfi_ros.model.hapfi import HAPFI
-from hapfi_ros.model.heads import subgoal_loss
+from hapfi_ros.model.heads import subgoal_loss, task_loss
 from hapfi_ros.model.tokenizer import train_tokenizer
 from hapfi_ros.training.dataset import (
     HOLDOUT_FRACTION,
@@ -426,7 +426,7 @@ def train(options: TrainOptions) -> dict:
         loader = torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
                                              num_workers=1 if rendered and train_source.cached is None else 0)
         model.train()
-        started, seen, loss_sum = time.time(), 0, 0.0
+        started, seen, loss_sum, task_sum = time.time(), 0, 0.0, 0.0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", disable=not (options.progress and is_main()),
                    unit="batch")
         for batch, global_steps in bar:
@@ -438,6 +438,10 @@ def train(options: TrainOptions) -> dict:
             if options.recovery_weight != 1.0:
                 weights = 1.0 + (options.recovery_weight - 1.0) * batch.recovery.to(torch.float32)
             loss = subgoal_loss(logits, batch.targets, global_steps / world, weights)
+            if config.aux_task_weight:
+                auxiliary = task_loss(logits, batch.task_targets, batch.episode_of_step, global_steps / world)
+                task_sum += auxiliary.item() * global_steps / world
+                loss = loss + config.aux_task_weight * auxiliary
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -451,6 +455,8 @@ def train(options: TrainOptions) -> dict:
             holdout = validate(model, tokenizer, holdout_source, seed=HOLDOUT_SEED, device=device)
             record = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen / world, 1),
                       "samples_per_s": seen / elapsed, "epoch_s": elapsed, "holdout": holdout}
+            if config.aux_task_weight:  # train_loss includes it times the weight
+                record["train_task_loss"] = task_sum / max(seen / world, 1)
             with (kept_log if kept else other_log).open("a") as log:
                 log.write(json.dumps(record) + "\n")
             recovery = (f", recovery {holdout['recovery_total']:.2f} % of {holdout['recovery_steps']}"
