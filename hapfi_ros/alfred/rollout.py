@@ -152,6 +152,7 @@ def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0,
                 active = [index for index in active if not runs[index].done]
                 bar.update(len(subgoals) - len(active))
             outcomes.extend(run.outcome() for run in runs)
-            for run in runs if finished is not None else ():
-                finished(run)
+            if finished is not None:
+                for run in runs:
+                    finished(run)
     return outcomes
