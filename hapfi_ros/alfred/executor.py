@@ -271,13 +271,26 @@ class EpisodeRun:
     def reset(self) -> None:
         """The episode from its first step, its world as at the start."""
         self.executor = Executor(self.episode, self.seed, self.failure_rate, self.scene_objects, self.size)
-        self.steps = 0
         self.stopped = False
-        self.failures: list[dict] = []
-        self.precondition_failures = 0
-        #: Every step executed: where the agent stood and what it held before, the sub-goal and its report.
+        #: Every step executed: where the agent stood and what it held before, the sub-goal, its report and
+        #: the failure injected into it.
         self.steps_taken: list[dict] = []
         self._observation: Observation | None = None
+
+    @property
+    def steps(self) -> int:
+        """Sub-goals executed so far."""
+        return len(self.steps_taken)
+
+    @property
+    def failures(self) -> list[dict]:
+        """The injected failures that struck, each with its ``step``."""
+        return [{"step": taken["step"], **taken["failure"]} for taken in self.steps_taken if "failure" in taken]
+
+    @property
+    def precondition_failures(self) -> int:
+        """Sub-goals refused so far (a precondition failed)."""
+        return sum("reason" in taken for taken in self.steps_taken)
 
     @property
     def done(self) -> bool:
@@ -309,16 +322,16 @@ class EpisodeRun:
             self.stopped, result = True, Result(True)
         else:
             result = self.executor.execute(subgoal)
-        if result.failure is not None:
-            self.failures.append({"step": step, **result.failure})
-        self.precondition_failures += bool(result.reason)
-        self.steps += 1
         self._observation = None
+        taken = {**before, "subgoal": subgoal.words(), "step": step, "success": result.success}
+        if result.reason:
+            taken["reason"] = result.reason
+        if result.failure is not None:
+            taken["failure"] = result.failure
+        self.steps_taken.append(taken)
         report = {"step": step, "success": result.success, "done": self.done}
         if result.reason:
             report["reason"] = result.reason
-        self.steps_taken.append({**before, "subgoal": subgoal.words(), **report,
-                                 **({"failure": result.failure} if result.failure is not None else {})})
         return report
 
     def trace(self) -> dict:
@@ -334,5 +347,5 @@ class EpisodeRun:
                 "success": self.stopped and met == total, "goal_conditions": met / total,
                 "conditions_met": met, "conditions": total, "steps": self.steps,
                 "expert_steps": len(self.episode.steps), "step_limit": self.step_limit, "stopped": self.stopped,
-                "failures_injected": len(self.failures), "failures": list(self.failures),
+                "failures_injected": len(self.failures), "failures": self.failures,
                 "failures_planned": len(self.executor.failures), "precondition_failures": self.precondition_failures}

@@ -48,8 +48,6 @@ class Trace:
     detections: list[dict] = field(default_factory=list)
     #: Steps in a row, up to the last, where the planner did not do the label.
     disagreements: int = 0
-    #: The last step recorded was refused: the next one, the same state, takes its place.
-    refused: bool = False
 
     @property
     def done(self) -> bool:
@@ -62,20 +60,18 @@ class Trace:
         A refused sub-goal (a report with a reason) joins no history, as in ``StreamingPlanner``: the state it
         was planned in is recorded once, overwritten by the next step (the same world, frame and history)."""
         run = self.run
-        if self.refused:
+        if run.steps_taken and "reason" in run.steps_taken[-1]:  # the last step was refused: this one replaces it
             for kept in (self.recovery, self.labels, self.executed, self.images, self.detections):
                 kept.pop()
         observation = run.observation()
-        struck = bool(run.failures) and run.failures[-1]["step"] == run.steps - 1
+        struck = bool(run.steps_taken) and "failure" in run.steps_taken[-1]
         self.recovery.append(struck or not self.oracle.path.on_path(run.executor))
         self.labels.append(label)
         self.executed.append(subgoal)
         self.images.append(observation.image)
         self.detections.append(observation.detections)
         self.disagreements = self.disagreements + 1 if subgoal != label else 0
-        report = run.execute(subgoal)
-        self.refused = "reason" in report
-        return report
+        return run.execute(subgoal)
 
     def sequence(self) -> StepSequence:
         episode = self.run.episode
