@@ -93,6 +93,25 @@ def test_a_world_off_the_experts_path_has_no_label_and_the_final_world_stops(epi
     assert oracle.label(run.executor) == SubGoal("Stop")
 
 
+def test_a_receptacle_opened_on_a_detour_is_tolerated_where_the_rest_of_the_plan_never_needs_it(
+        episodes, scenes) -> None:
+    episode = episodes["pick_and_place_simple"]  # CounterTop, Apple, Fridge: no Cabinet
+    run, oracle = start(episode, scenes)
+    for subgoal in [*episode.subgoals[:2], SubGoal("Navigate", "Cabinet"), SubGoal("OpenObject", "Cabinet")]:
+        oracle.label(run.executor)
+        run.execute(subgoal)
+    assert "Cabinet" in run.executor.state.opened
+    assert oracle.label(run.executor) == episode.subgoals[2]
+    while not run.done:
+        run.execute(oracle.label(run.executor))
+    assert run.outcome()["success"]
+    run, oracle = start(episode, scenes)  # the fridge opened too early: the plan opens it later, no label
+    for subgoal in [SubGoal("Navigate", "Fridge"), SubGoal("OpenObject", "Fridge")]:
+        oracle.label(run.executor)
+        run.execute(subgoal)
+    assert oracle.label(run.executor) is None
+
+
 def test_the_oracle_closed_loop_succeeds_through_injected_failures(episodes, scenes) -> None:
     for episode in episodes.values():
         for seed in range(3):

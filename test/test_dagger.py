@@ -60,7 +60,7 @@ def test_collection_keeps_what_the_planner_saw_and_did_and_the_oracles_labels(pl
     assert batch.steps == collection.states and batch.rgb.shape[0] == collection.states
     again = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes)
     assert [s.subgoals for s in again.sequences] == [s.subgoals for s in collection.sequences]
-    for sequence in collection.sequences:  # a run ends after MAX_DISAGREEMENTS steps in a row off the label
+    for sequence in collection.sequences:  # after MAX_DISAGREEMENTS steps in a row off the label, the label
         differs = [label != done for label, done in zip(sequence.subgoals, sequence.history, strict=True)]
         streaks = "".join("x" if flag else "." for flag in differs).split(".")
         assert max(len(streak) for streak in streaks) <= MAX_DISAGREEMENTS
@@ -84,11 +84,14 @@ class StuckPlanner:
         pass
 
 
-def test_a_planner_stuck_on_a_refused_subgoal_adds_at_most_max_disagreements_states(planner, episodes) -> None:
+def test_a_planner_stuck_off_its_labels_is_taken_over_by_the_oracle_and_its_run_goes_on(planner, episodes) -> None:
     scenes = {episode.floor_plan: ROOM for episode in episodes}
     collection = collect(StuckPlanner(planner.config), episodes, seed=2, scene_objects=scenes)
-    assert collection.sequences
-    assert all(len(sequence.subgoals) <= MAX_DISAGREEMENTS for sequence in collection.sequences)
+    assert len(collection.sequences) == len(episodes)
+    for sequence, episode in zip(collection.sequences, episodes, strict=True):
+        taken_over = [done for label, done in zip(sequence.subgoals, sequence.history, strict=True) if done == label]
+        assert len(sequence.subgoals) > MAX_DISAGREEMENTS and taken_over, episode.episode_id
+        assert taken_over[0] == episode.subgoals[0], "the label executed in the planner's place"
 
 
 @pytest.mark.parametrize("episodes_, teacher, out, message", [
@@ -185,7 +188,9 @@ def test_a_refused_subgoal_is_overwritten_by_the_next_step_of_the_same_state(pla
         assert sequence.history == sequence.subgoals == episode.subgoals[:len(sequence.history)]
         assert len(sequence.images) == len(sequence.history)
     stuck = collect(StuckOnSofa(planner.config), episodes, seed=2, scene_objects=scenes)
-    assert [sequence.history for sequence in stuck.sequences] == [[SubGoal("PickupObject", "Sofa")]] * len(episodes)
+    for sequence, episode in zip(stuck.sequences, episodes, strict=True):  # refused, overwritten, taken over
+        assert sequence.history[0] == episode.subgoals[0]
+        assert SubGoal("PickupObject", "Sofa") not in sequence.history[:-1]
 
 
 class StuckOnSofa(RefusedFirstPlanner):

@@ -4,7 +4,10 @@
 episode and seed (the same room), and keeps the world before each expert step (``world_key``: what lies where
 with its heated / cooled / cleaned marks, the held object, what is open, on, sliced; not where the agent
 stands) and the place the expert faced there. Navigates change no world, so the expert steps with one world
-form a block: the Navigates that lead to an interaction (or to Stop), then that interaction.
+form a block: the Navigates that lead to an interaction (or to Stop), then that interaction. A world also
+matches an expert world that differs from it only in what is open or closed among the receptacles the rest
+of the plan never names, stands at or takes an object from (a cabinet a planner opened on a detour, a fridge
+it left open): those change nothing the remaining plan needs, so the expert's path goes on from there.
 
 ``Oracle`` follows one closed-loop run. Its position is the block of the current world, searched forward from
 the last one (a plan that puts an object back where it lay revisits a world; a planner that undoes a step goes
@@ -60,15 +63,33 @@ class ExpertPath:
         return cls(tuple(episode.subgoals), tuple(worlds), tuple(places))
 
     def block(self, world: WorldKey, start: int) -> range | None:
-        """The steps of the first block with this world from step ``start`` on, else from the first step."""
-        for begin in (start, 0):
-            first = next((index for index in range(begin, len(self.plan)) if self.worlds[index] == world), None)
-            if first is not None:
-                last = first
-                while last + 1 < len(self.plan) and self.worlds[last + 1] == world:
-                    last += 1
-                return range(first, last + 1)
+        """The steps of the first block whose world is this one from step ``start`` on, else from the first
+        step; failing both, the same for a block whose world differs only in what the rest of the plan needs
+        not be open or closed (``matches``)."""
+        for exact in (True, False):
+            for begin in (start, 0):
+                first = next((index for index in range(begin, len(self.plan))
+                              if self.worlds[index] == world or not exact and self.matches(world, index)), None)
+                if first is not None:
+                    last = first
+                    while last + 1 < len(self.plan) and self.worlds[last + 1] == self.worlds[first]:
+                        last += 1
+                    return range(first, last + 1)
         return None
+
+    def matches(self, world: WorldKey, index: int) -> bool:
+        """``world`` is the one before step ``index`` up to what is open or closed among receptacles that the
+        plan from ``index`` on never names, stands at, or takes an object from."""
+        objects, opened, toggled_on, sliced = world
+        expert_objects, expert_opened, expert_toggled_on, expert_sliced = self.worlds[index]
+        if (objects, toggled_on, sliced) != (expert_objects, expert_toggled_on, expert_sliced):
+            return False
+        needed = set(self.places[index:])
+        for subgoal in self.plan[index:]:
+            needed |= {subgoal.object, subgoal.receptacle}
+        while (inside := {where for name, where, _ in objects if name in needed} - needed):
+            needed |= inside  # the containers of what the plan takes, out to the fixed receptacle
+        return not (opened ^ expert_opened) & needed
 
     def on_path(self, executor: Executor) -> bool:
         """The executor's world and place are those before some expert step (where the expert itself was)."""

@@ -9,8 +9,10 @@ every state it reaches with the correct next sub-goal from the world state and t
 (``correction.Oracle``). Each episode becomes a ``StepSequence`` of the frames and detections the planner
 saw, the sub-goals it executed as its history and the oracle's labels as targets, to be trained on beside
 the expert episodes. An episode ends at the planner's Stop, at its step limit, or where the oracle cannot
-label the world (the planner changed it off the expert's path), or after ``MAX_DISAGREEMENTS`` steps in a row
-where the planner did not do what the oracle said (a planner that wanders off its label). A refused sub-goal
+label the world (the planner changed it off the expert's path). After ``MAX_DISAGREEMENTS`` steps in a row
+where the planner did not do what the oracle said, the oracle's label is executed in the planner's place
+(DAgger's mixture of expert and learner): the run goes on, so the states after a planner's own detour (a
+wrong first Navigate, a receptacle opened on the way) are collected, not only its first steps. A refused sub-goal
 (a precondition failed: the world is unchanged) leaves the history as ``StreamingPlanner`` leaves it: the state it
 was planned in is kept once, overwritten by the next step, so every history is one that the planner can have.
 """
@@ -31,7 +33,7 @@ from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import StepSequence
 
-#: Consecutive steps where the planner's sub-goal differs from the label after which an episode's collection ends.
+#: Consecutive steps where the planner's sub-goal differs from the label after which the label is executed instead.
 MAX_DISAGREEMENTS = 3
 
 
@@ -49,12 +51,9 @@ class Trace:
     #: Steps in a row, up to the last, where the planner did not do the label.
     disagreements: int = 0
 
-    @property
-    def done(self) -> bool:
-        return self.run.done or self.disagreements >= MAX_DISAGREEMENTS
-
     def record(self, label: SubGoal, subgoal: SubGoal) -> dict:
-        """Step n: the frame seen, the oracle's label, the planner's sub-goal (then executed: the run's report).
+        """Step n: the frame seen, the oracle's label and the sub-goal executed (the planner's, or the label
+        after ``MAX_DISAGREEMENTS`` steps in a row off it), then executed: the run's report.
         A recovery step is one off the expert's path (world or place) or right after an injected failure.
 
         A refused sub-goal (a report with a reason) joins no history, as in ``StreamingPlanner``: the state it
@@ -63,6 +62,8 @@ class Trace:
         if run.steps_taken and "reason" in run.steps_taken[-1]:  # the last step was refused: this one replaces it
             for kept in (self.recovery, self.labels, self.executed, self.images, self.detections):
                 kept.pop()
+        if self.disagreements >= MAX_DISAGREEMENTS:
+            subgoal = label
         observation = run.observation()
         struck = bool(run.steps_taken) and "failure" in run.steps_taken[-1]
         self.recovery.append(struck or not self.oracle.path.on_path(run.executor))
@@ -118,8 +119,10 @@ def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int =
                     break
                 subgoals = planner.plan(active, [traces[index].run for index in active])
                 for index, subgoal in zip(active, subgoals, strict=True):
-                    planner.executed(index, subgoal, traces[index].record(labels[index], subgoal)["success"])
-                active = [index for index in active if not traces[index].done]
+                    trace = traces[index]
+                    success = trace.record(labels[index], subgoal)["success"]
+                    planner.executed(index, trace.executed[-1], success)
+                active = [index for index in active if not traces[index].run.done]
             sequences += [trace.sequence() for trace in traces if trace.labels]
             bar.update(len(chunk))
     return Collection(sequences, len(episodes), cut, time.time() - started)
