@@ -111,13 +111,14 @@ SHIPPED_FULL = {"dropout": 0.0, "freeze_rgb": True, "fusion_layer_scale": 0.1}
 def measure_full_recipes(quick: bool) -> dict:
     """Samples/s of the small full row's update, before (dropout 0.1, RGB ViT trained, float32, frames
     rendered and converted per batch) and after (no dropout, frozen RGB ViT whose output is cached with
-    the box masks once per render, bfloat16 autocast), timed round-robin on the same episodes."""
+    the box masks once per render, bfloat16 autocast where the CPU has it natively, as ``hapfi train --bf16``
+    decides), timed round-robin on the same episodes."""
     from hapfi_ros.alfred.trajectories import load_episodes
     from hapfi_ros.model.config import preset_config
     from hapfi_ros.model.hapfi import HAPFI
     from hapfi_ros.model.tokenizer import train_tokenizer
     from hapfi_ros.training.dataset import cache_frames, episode_batches, make_batch
-    from hapfi_ros.training.trainer import SequenceSource
+    from hapfi_ros.training.trainer import SequenceSource, native_bf16
 
     episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
     tokenizer = train_tokenizer(sorted({episode.instruction for episode in episodes}))
@@ -125,7 +126,7 @@ def measure_full_recipes(quick: bool) -> dict:
     rounds = 2 if quick else 6
     groups = list(episode_batches(len(episodes), source.steps, 64, np.random.default_rng(0)))[:rounds + 1]
     recipes = {}
-    for name, overrides, bf16 in (("before", {}, False), ("after", SHIPPED_FULL, True)):
+    for name, overrides, bf16 in (("before", {}, False), ("after", SHIPPED_FULL, native_bf16("cpu"))):
         torch.manual_seed(0)
         config = preset_config("small", "full", text_vocab_size=tokenizer.get_vocab_size(), **overrides)
         model = HAPFI(config).train()
@@ -149,6 +150,7 @@ def measure_full_recipes(quick: bool) -> dict:
     result = {name: {"samples_per_s": round(steps / sum(recipe["seconds"]), 2),
                      "cache_s_per_step": round(recipe["cache_s"] / sum(b.steps for b in recipe["batches"]), 5)}
               for name, recipe in recipes.items()}
+    result["after"]["bf16"] = recipes["after"]["bf16"]  # as ``hapfi train --bf16`` would run on this CPU
     result["speedup"] = round(result["after"]["samples_per_s"] / result["before"]["samples_per_s"], 2)
     result["goal_after_100_samples_per_s"] = result["after"]["samples_per_s"] >= 100
     return result
