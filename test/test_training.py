@@ -67,8 +67,13 @@ def test_train_writes_checkpoint_log_and_plot_and_is_deterministic(tmp_path) -> 
     assert log[0]["holdout"]["steps"] > 0 and 0 <= result["best_holdout_selection"] <= 150
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["row"] == "lang" and config["navigate_target"] == "location"
-    train(options(tmp_path / "b", epochs=2))
+    train(options(tmp_path / "b", epochs=2, save_epochs=True))
     assert_same_weights(tmp_path / "a", tmp_path / "b", atol=0, rtol=0)
+    kept = json.loads((tmp_path / "b" / "config.json").read_text())["metadata"]["training"]["epoch"]
+    for epoch in (1, 2):  # every epoch's checkpoint beside the kept one, loadable, the kept one among them
+        folder = tmp_path / "b.epochs" / f"epoch-{epoch}"
+        assert json.loads((folder / "config.json").read_text())["metadata"]["training"]["epoch"] == epoch
+    assert_same_weights(tmp_path / "b", tmp_path / "b.epochs" / f"epoch-{kept}", atol=0, rtol=0)
 
 
 def test_resume_after_an_interruption_gives_the_uninterrupted_result(tmp_path, monkeypatch) -> None:

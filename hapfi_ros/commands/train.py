@@ -30,6 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (default 5e-4)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--resume", action="store_true", help="continue from the last finished epoch in --out")
+    parser.add_argument("--save-epochs", action="store_true",
+                        help="also keep every epoch's checkpoint, kept or not, in OUT.epochs/epoch-N "
+                             "(e.g. to start another run from an epoch that was not the best)")
     parser.add_argument("--limit", type=int, default=0,
                         help="use N train episodes drawn at random with the seed (default all)")
     parser.add_argument("--synthetic", action="store_true",
@@ -116,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
         overrides=args.overrides, holdout_failure_rate=args.holdout_failure_rate,
         recovery_weight=args.recovery_weight, vision_lr=args.vision_lr, bf16=args.bf16,
         closed_loop_from=args.closed_loop_from, closed_loop_episodes=args.closed_loop_episodes,
-        closed_loop_failure_rate=args.closed_loop_failure_rate, progress=not args.no_progress))
+        closed_loop_failure_rate=args.closed_loop_failure_rate, save_epochs=args.save_epochs,
+        progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
     return 0

@@ -58,6 +58,11 @@ def state_folder(out: Path) -> Path:
     return out.with_name(out.name + ".resume")
 
 
+def epoch_folder(out: Path, epoch: int) -> Path:
+    """Where ``--save-epochs`` keeps the checkpoint of each epoch (beside the kept one, never in it)."""
+    return out.with_name(out.name + ".epochs") / f"epoch-{epoch}"
+
+
 @dataclass
 class TrainOptions:
     """Everything ``hapfi train`` takes."""
@@ -87,6 +92,7 @@ class TrainOptions:
     closed_loop_from: str = ""      # DAgger: checkpoint rolled out closed loop on train episodes (``dagger``)
     closed_loop_episodes: int = 0   # train episodes it runs, drawn with the seed (0 = no closed-loop states)
     closed_loop_failure_rate: float = 0.5  # share of those episodes with injected failures
+    save_epochs: bool = False       # also keep every epoch's checkpoint (``epoch_folder``), kept or not
     progress: bool = True
 
 
@@ -476,11 +482,13 @@ def train(options: TrainOptions) -> dict:
                   f"hold-out total {holdout['total']:.2f} % (actions {holdout['actions']:.2f}, "
                   f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f}){recovery}, "
                   f"selection {holdout['selection']:.2f}")
+            metadata = {"training": {**asdict(options), "bf16": bf16, "epoch": epoch + 1, "holdout": holdout,
+                                     "replaced": replaced, "world_size": world, "object_classes": len(OBJECTS)}}
+            if options.save_epochs:
+                save_checkpoint(epoch_folder(out, epoch + 1), model, tokenizer, metadata)
             if holdout["selection"] > best:
                 best = holdout["selection"]
-                save_checkpoint(out, model, tokenizer, metadata={
-                    "training": {**asdict(options), "bf16": bf16, "epoch": epoch + 1, "holdout": holdout,
-                                 "replaced": replaced, "world_size": world, "object_classes": len(OBJECTS)}})
+                save_checkpoint(out, model, tokenizer, metadata)
                 if not kept:  # this run's log now describes the checkpoint in out
                     other_log.replace(kept_log)
                     (out / NOT_KEPT_PLOT).unlink(missing_ok=True)
