@@ -69,7 +69,7 @@ class ExpertPath:
         for exact in (True, False):
             for begin in (start, 0):
                 first = next((index for index in range(begin, len(self.plan))
-                              if self.worlds[index] == world or not exact and self.matches(world, index)), None)
+                              if (self.worlds[index] == world if exact else self.matches(world, index))), None)
                 if first is not None:
                     last = first
                     while last + 1 < len(self.plan) and self.worlds[last + 1] == self.worlds[first]:
