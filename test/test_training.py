@@ -256,6 +256,13 @@ def test_init_from_keeps_the_source_tokenizer(tmp_path) -> None:
     assert (tmp_path / "lang" / "tokenizer.json").read_text() == (tmp_path / "full" / "tokenizer.json").read_text()
 
 
+def test_init_from_spells_the_history_as_the_source_learned_it(tmp_path) -> None:
+    words = json.dumps({**json.loads(TINY), "subgoal_words": True})
+    train(options(tmp_path / "lang", overrides=words))
+    train(options(tmp_path / "full", row="full", overrides=VISUAL_TINY, init_from=str(tmp_path / "lang")))
+    assert json.loads((tmp_path / "full" / "config.json").read_text())["subgoal_words"] is True
+
+
 @pytest.mark.parametrize("row", ["lang", "current", "rgb-history", "full"])
 def test_batch_logits_in_chunks_of_similar_length_equal_one_padded_chunk(row) -> None:
     """Chunking the steps by text length (each chunk trimmed to its own longest) changes no logit."""

@@ -383,6 +383,8 @@ def train(options: TrainOptions) -> dict:
         if source.config.navigate_target != options.navigate_target:
             raise InvalidInput(f"{options.init_from} learned the {source.config.navigate_target!r} Navigate "
                                f"convention, this run trains {options.navigate_target!r}")
+        if "subgoal_words" not in overrides:
+            config.subgoal_words = source.config.subgoal_words  # the history spelled as its text side learned it
     else:
         tokenizer = train_tokenizer(sorted({episode.instruction for episode in train_episodes}))
     config.text_vocab_size = tokenizer.get_vocab_size()
