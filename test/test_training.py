@@ -320,3 +320,21 @@ def test_bf16_is_used_only_where_the_cpu_has_it(native, tmp_path, capsys, monkey
     train(options(tmp_path / "run", bf16=True))
     assert ("--bf16 ignored" in capsys.readouterr().err) == (not native)
     assert load_checkpoint(tmp_path / "run")[2]["training"]["bf16"] == native
+
+
+def test_average_of_checkpoints_is_the_mean_of_their_weights(tmp_path, capsys) -> None:
+    first = train(options(tmp_path / "a", seed=3))
+    train(options(tmp_path / "b", seed=3, epochs=2))
+    capsys.readouterr()
+    assert main(["average", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "soup"),
+                 "--weights", "0.25", "0.75", "--alfred-dir", str(FIXTURE_ALFRED), "--holdout", "0.3"]) == 0
+    a, b, soup = weights(tmp_path / "a"), weights(tmp_path / "b"), weights(tmp_path / "soup")
+    for name in soup:
+        if soup[name].is_floating_point():
+            assert torch.allclose(soup[name], 0.25 * a[name] + 0.75 * b[name], atol=1e-6), name
+    scores = [line for line in capsys.readouterr().out.splitlines() if "hold-out total" in line]
+    assert len(scores) == 3  # the average, then each input, on the run's hold-out
+    assert scores[1].endswith(f"selection {first['best_holdout_selection']:.2f}")  # as hapfi train scored it
+    narrower = json.dumps({**json.loads(TINY), "head_hidden": 16})
+    train(options(tmp_path / "other", overrides=narrower))  # another config: not one model
+    assert main(["average", str(tmp_path / "a"), str(tmp_path / "other"), "--out", str(tmp_path / "bad")]) == 2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg
 from hapfi_ros.model.config import ROWS
@@ -70,6 +71,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
     register_pretrain(subparsers)
+    register_average(subparsers)
 
 
 def register_pretrain(subparsers: argparse._SubParsersAction) -> None:
@@ -122,4 +124,45 @@ def run(args: argparse.Namespace) -> int:
         closed_loop_failure_rate=args.closed_loop_failure_rate, save_epochs=args.save_epochs,
         progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
+    return 0
+
+
+def register_average(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "average", help="average the weights of checkpoints of one model (a model soup)",
+        description="Write the weighted mean of the weights of two or more checkpoints of one model (same "
+                    "config and tokenizer, e.g. runs fine-tuned from one start). With --alfred-dir, score the "
+                    "average and each input on the train hold-out of a hapfi train run (same --limit, --seed, "
+                    "--holdout, --holdout-failure-rate), so that it is kept only where it beats them there.")
+    parser.add_argument("checkpoints", nargs="+", metavar="CHECKPOINT", help="checkpoint folders to average")
+    parser.add_argument("--out", required=True, help="checkpoint folder to write")
+    parser.add_argument("--weights", type=float, nargs="+", default=None,
+                        help="one weight per checkpoint, summing to 1 (default equal)")
+    parser.add_argument("--alfred-dir", default="",
+                        help="ALFRED json folder or .tar.xz: also score on the train hold-out of a run")
+    parser.add_argument("--limit", type=int, default=0, help="the run's --limit (default all)")
+    parser.add_argument("--seed", type=int, default=0, help="the run's --seed (default 0)")
+    parser.add_argument("--holdout", type=float, default=HOLDOUT_FRACTION,
+                        help=f"the run's --holdout (default {HOLDOUT_FRACTION})")
+    parser.add_argument("--holdout-failure-rate", type=float, default=0.5,
+                        help="the run's --holdout-failure-rate (default 0.5)")
+    parser.add_argument("--synthetic", action="store_true", help="the run's --synthetic (language rows)")
+    parser.set_defaults(func=run_average)
+
+
+def run_average(args: argparse.Namespace) -> int:
+    from hapfi_ros.model.checkpoint import average_checkpoints, save_checkpoint
+    from hapfi_ros.training.trainer import run_episodes, score_replaced
+
+    model, tokenizer, metadata = average_checkpoints(args.checkpoints, args.weights)
+    save_checkpoint(args.out, model, tokenizer, metadata)
+    print(f"average of {', '.join(args.checkpoints)} in {args.out}")
+    if not args.alfred_dir:
+        return 0
+    _, holdout = run_episodes(args.alfred_dir, model.config.navigate_target, args.limit, args.seed, args.holdout)
+    rendered = model.config.uses_vision or args.synthetic
+    for folder in [args.out, *args.checkpoints]:
+        score = score_replaced(Path(folder), holdout, rendered, args.holdout_failure_rate, "cpu")
+        recovery = f", recovery {score['recovery_total']:.2f} %" if score.get("recovery_steps") else ""
+        print(f"{folder}: hold-out total {score['total']:.2f} %{recovery}, selection {score['selection']:.2f}")
     return 0

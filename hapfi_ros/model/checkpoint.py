@@ -107,3 +107,27 @@ def load_checkpoint(folder: str | Path, device: str = "cpu") -> tuple[HAPFI, Tok
                               + "; ".join(problems))
     model.load_state_dict(tensors, strict=True)
     return model.to(device).eval(), tokenizer, metadata
+
+
+def average_checkpoints(folders: list[str | Path], weights: list[float] | None = None
+                        ) -> tuple[HAPFI, Tokenizer, dict[str, Any]]:
+    """The weighted mean of the weights of checkpoints of one model (same config and tokenizer, e.g. runs
+    fine-tuned from one start: a "model soup"); the metadata of the first, with what was averaged."""
+    if len(folders) < 2:
+        raise InvalidInput("averaging needs two checkpoints or more")
+    weights = weights or [1.0 / len(folders)] * len(folders)
+    if len(weights) != len(folders) or any(weight < 0 for weight in weights) or abs(sum(weights) - 1) > 1e-6:
+        raise InvalidInput(f"give one non-negative weight per checkpoint, summing to 1 (got {weights})")
+    loaded = [load_checkpoint(folder) for folder in folders]
+    model, tokenizer, metadata = loaded[0]
+    for folder, (other, other_tokenizer, _) in zip(folders[1:], loaded[1:], strict=True):
+        if other.config.to_dict() != model.config.to_dict():
+            raise InvalidInput(f"{folder} has another config than {folders[0]}: only one model's checkpoints average")
+        if other_tokenizer.to_str() != tokenizer.to_str():
+            raise InvalidInput(f"{folder} has another tokenizer than {folders[0]}")
+    states = [other.state_dict() for other, _, _ in loaded]
+    averaged = {name: sum(weight * state[name].double() for weight, state in zip(weights, states, strict=True))
+                .to(value.dtype) if value.is_floating_point() else value for name, value in states[0].items()}
+    model.load_state_dict(averaged)
+    metadata = {**metadata, "averaged_from": [str(folder) for folder in folders], "averaged_weights": weights}
+    return model, tokenizer, metadata

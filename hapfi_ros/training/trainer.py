@@ -107,6 +107,16 @@ def split_episodes(episodes: Sequence[Episode], fraction: float) -> tuple[list[E
     return train, holdout
 
 
+def run_episodes(alfred_dir: str, navigate_target: str, limit: int, seed: int,
+                 holdout_fraction: float) -> tuple[list[Episode], list[Episode]]:
+    """(training, hold-out) episodes of a run: ALFRED train, ``limit`` of them drawn with the seed (0 = all)."""
+    episodes = load_episodes(alfred_dir, "train", navigate_target)
+    if limit and limit < len(episodes):
+        chosen = np.random.default_rng(seed).choice(len(episodes), limit, replace=False)
+        episodes = [episodes[index] for index in sorted(chosen)]
+    return split_episodes(episodes, holdout_fraction)
+
+
 class SequenceSource:
     """Step sequences for the episodes of a split: plain for the language row, rendered for visual rows.
 
@@ -370,11 +380,8 @@ def train(options: TrainOptions) -> dict:
                            "run without torchrun")
     out = Path(options.out)
     torch.manual_seed(options.seed)
-    episodes = load_episodes(options.alfred_dir, "train", options.navigate_target)
-    if options.limit and options.limit < len(episodes):
-        chosen = np.random.default_rng(options.seed).choice(len(episodes), options.limit, replace=False)
-        episodes = [episodes[index] for index in sorted(chosen)]
-    train_episodes, holdout_episodes = split_episodes(episodes, options.holdout_fraction)
+    train_episodes, holdout_episodes = run_episodes(options.alfred_dir, options.navigate_target, options.limit,
+                                                    options.seed, options.holdout_fraction)
     overrides = json.loads(options.overrides) if options.overrides else {}
     config = preset_config(options.preset, options.row, navigate_target=options.navigate_target, **overrides)
     source = None
