@@ -165,77 +165,44 @@ def test_ros2_launch_replays_and_records_an_episode_that_hapfi_score_scores(ros_
     assert table_row(score.stdout) == live
 
 
-LIFECYCLE_PROBE = """
-import rclpy
-from rclpy.lifecycle import LifecycleNode
-
-rclpy.init()
-node = LifecycleNode("hapfi_lifecycle_probe")
-node.get_logger().info("probe up")
-try:
-    rclpy.spin(node)
-except KeyboardInterrupt:
-    pass
-"""
-
-
-def test_lifecycle_helpers_drive_a_lifecycle_node(ros_tools, tmp_path):
-    """The helpers the planner's own lifecycle tests use, on a bare rclpy LifecycleNode."""
-    env = shell_env(tmp_path, next(DOMAINS))
-    script, log = tmp_path / "probe.py", tmp_path / "probe.log"
-    script.write_text(LIFECYCLE_PROBE)
-    probe = start_sourced(["python", script], env, log, cwd=tmp_path)
-    node = "/hapfi_lifecycle_probe"
-    try:
-        wait_for_text(log, "probe up", 60, probe)
-        assert lifecycle_get(env, node) == "unconfigured"
-        for transition, state in (("configure", "inactive"), ("activate", "active")):
-            result = lifecycle_set(env, transition, node)
-            assert result.returncode == 0 and "Transitioning successful" in result.stdout, result.stdout
-            assert lifecycle_get(env, node) == state
-        refused = lifecycle_set(env, "configure", node)  # not a transition out of active
-        assert refused.returncode != 0 and "Unknown transition requested" in refused.stdout, refused.stdout
-    finally:
-        stop_group(probe)
-
-
 def test_ros2_lifecycle_drives_the_planner(ros_tools, tmp_path):
     """``autostart:=false``: the planner comes up unconfigured and ``ros2 lifecycle set`` walks it through
-    configure (a bad checkpoint fails it), activate (it plans), deactivate and cleanup."""
+    configure (a bad checkpoint fails it), activate (it plans; a transition not out of active is refused),
+    deactivate and cleanup. Each transition is taken only from the state before it, so a successful one
+    also proves the state the previous one left."""
     domain = next(DOMAINS)
     env = shell_env(tmp_path, domain)
     log = tmp_path / "planner.log"
     process = start_sourced(["ros2", "run", "hapfi_ros", "planner", "--ros-args", "--params-file", PARAMS_FILE,
-                             "-p", "autostart:=false"], env, log)
+                             "-p", "autostart:=false", "-p", f"checkpoint:={tmp_path / 'no-such-model'}"], env, log)
 
-    def step(transition: str, state: str) -> None:
+    def step(transition: str) -> None:
         result = lifecycle_set(env, transition)
         assert result.returncode == 0 and "Transitioning successful" in result.stdout, result.stdout + log.read_text()
-        assert lifecycle_get(env) == state
 
     robot = None
     try:
         assert lifecycle_get(env) == "unconfigured"
-        bad = run_sourced(["ros2", "param", "set", "--no-daemon", "--timeout", str(NODE_TIMEOUT_S), "/hapfi_planner",
-                           "checkpoint", str(tmp_path / "no-such-model")], env)
-        assert "Set parameter successful" in bad.stdout, bad.stdout
         failed = lifecycle_set(env, "configure")
         assert "Transitioning successful" not in failed.stdout, failed.stdout
-        assert lifecycle_get(env) == "unconfigured"
         assert "no-such-model" in log.read_text()
         reset = run_sourced(["ros2", "param", "set", "--no-daemon", "--timeout", str(NODE_TIMEOUT_S),
                              "/hapfi_planner", "checkpoint", ""], env)
         assert "Set parameter successful" in reset.stdout, reset.stdout
-        step("configure", "inactive")
-        step("activate", "active")
+        step("configure")  # still unconfigured after the failed one
+        step("activate")
+        assert lifecycle_get(env) == "active"
+        refused = lifecycle_set(env, "configure")
+        assert refused.returncode != 0 and "Unknown transition requested" in refused.stdout, refused.stdout
         robot = Robot(domain)
         robot.wait_for_planner(60)
         robot.text(robot.instruction_pub, "Put a washed apple in the fridge.")
         rgb = np.zeros((300, 300, 3), dtype=np.uint8)
         robot.wait_until(lambda: robot.replies, 60, "sub-goal 0", resend=lambda: robot.frame(1_000_000_000, rgb))
         assert robot.replies[0]["step"] == 0
-        step("deactivate", "inactive")
-        step("cleanup", "unconfigured")
+        step("deactivate")
+        step("cleanup")
+        assert lifecycle_get(env) == "unconfigured"
     finally:
         if robot is not None:
             robot.close()
