@@ -12,7 +12,6 @@ import json
 import os
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -75,10 +74,7 @@ def replay(tmp_path, detections_format: str) -> dict:
 
 @needs_vision_msgs
 def test_a_replay_with_vision_msgs_scores_exactly_what_the_json_replay_scores(tmp_path):
-    # The two replays run side by side, each planner and player on its own domain.
-    with ThreadPoolExecutor(len(DETECTIONS_FORMATS)) as pool:
-        replays = pool.map(lambda detections_format: replay(tmp_path, detections_format), DETECTIONS_FORMATS)
-        results = dict(zip(DETECTIONS_FORMATS, replays, strict=True))
+    results = {detections_format: replay(tmp_path, detections_format) for detections_format in DETECTIONS_FORMATS}
     json_path, vision = results["json"], results["vision_msgs"]
     assert vision["plans"] == json_path["plans"]  # every step: the same sub-goal and the same scores
     assert {key: vision["score"][key] for key in SCORED} == {key: json_path["score"][key] for key in SCORED}
