@@ -9,6 +9,9 @@ FIXTURE_ALFRED = REPO / "test" / "fixtures" / "alfred"
 SHARED_ALFRED = REPO.parent / "shared" / "data" / "alfred"
 TRAIN_TAR = SHARED_ALFRED / "alfred-json_2.1.0-train.tar.xz"
 VALID_SEEN_TAR = SHARED_ALFRED / "alfred-json_2.1.0-valid_seen.tar.xz"
+#: A room for the fixture floor plans with enough receptacles for wrong navigations.
+ROOM = ["CounterTop", "Fridge", "SinkBasin", "Cabinet", "Microwave", "DiningTable", "Drawer", "Desk", "Dresser",
+        "Shelf", "SideTable", "GarbageCan", "Apple", "Egg", "Bowl", "Fork", "Spoon"]
 
 
 @pytest.fixture(scope="session")
@@ -23,6 +26,20 @@ def train_tar() -> Path:
     if not TRAIN_TAR.exists():
         pytest.skip(f"real ALFRED data not found at {SHARED_ALFRED} (CI has it beside the checkout)")
     return TRAIN_TAR
+
+
+@pytest.fixture(scope="session")
+def episodes_by_task() -> dict:
+    """The project's ALFRED fixture episodes (train), one per task type."""
+    from hapfi_ros.alfred.trajectories import load_episodes
+
+    return {episode.task_type: episode for episode in load_episodes(FIXTURE_ALFRED, "train")}
+
+
+@pytest.fixture(scope="session")
+def scenes(episodes_by_task) -> dict[str, list[str]]:
+    """Every fixture floor plan furnished as ``ROOM``."""
+    return {episode.floor_plan: ROOM for episode in episodes_by_task.values()}
 
 
 @pytest.fixture(scope="session")

@@ -31,7 +31,7 @@ from hapfi_ros.paths import find_shipped_model, find_shipped_path
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import EPISODE, EXECUTED, OUTCOME, SUBGOAL
 
-from .conftest import FIXTURE_ALFRED
+from .conftest import FIXTURE_ALFRED, ROOM
 from .ros_helpers import (
     BIN,
     DOMAINS,
@@ -45,7 +45,6 @@ from .ros_helpers import (
     stop_process,
     wait_for_text,
 )
-from .test_executor import ROOM
 from .test_vision_msgs import needs_vision_msgs
 
 SIM = BIN / "alfred_sim"

@@ -9,17 +9,6 @@ from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.subgoal import SubGoal
 
 from .conftest import FIXTURE_ALFRED
-from .test_executor import ROOM
-
-
-@pytest.fixture(scope="module")
-def episodes():
-    return {episode.task_type: episode for episode in load_episodes(FIXTURE_ALFRED, "train")}
-
-
-@pytest.fixture(scope="module")
-def scenes(episodes):
-    return {episode.floor_plan: ROOM for episode in episodes.values()}
 
 
 def start(episode, scenes, seed: int = 0, failure_rate: float = 0.0) -> tuple[EpisodeRun, Oracle]:
@@ -41,8 +30,8 @@ def test_on_the_expert_path_the_oracle_gives_the_experts_own_steps(convention, s
             run.execute(subgoal)
 
 
-def test_a_wrong_navigation_is_answered_with_the_same_navigate(episodes, scenes) -> None:
-    episode = episodes["pick_and_place_simple"]
+def test_a_wrong_navigation_is_answered_with_the_same_navigate(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]
     run, oracle = start(episode, scenes, failing_seed(episode, scenes, WRONG_NAVIGATION), 1.0)
     for subgoal in episode.subgoals:
         run.execute(subgoal)
@@ -54,8 +43,8 @@ def test_a_wrong_navigation_is_answered_with_the_same_navigate(episodes, scenes)
     assert not oracle.path.on_path(run.executor), "a wrong place is off the expert's path"
 
 
-def test_a_drop_is_answered_with_the_pickup_again(episodes, scenes) -> None:
-    episode = episodes["pick_and_place_simple"]
+def test_a_drop_is_answered_with_the_pickup_again(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]
     run, oracle = start(episode, scenes, failing_seed(episode, scenes, DROP), 1.0)
     for subgoal in episode.subgoals:
         oracle.label(run.executor)
@@ -67,8 +56,8 @@ def test_a_drop_is_answered_with_the_pickup_again(episodes, scenes) -> None:
         pytest.fail("no injected failure")
 
 
-def test_a_planners_wrong_first_navigate_is_answered_with_the_right_one(episodes, scenes) -> None:
-    episode = episodes["pick_and_place_simple"]
+def test_a_planners_wrong_first_navigate_is_answered_with_the_right_one(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]
     run, oracle = start(episode, scenes)
     first = episode.subgoals[0]
     assert oracle.label(run.executor) == first
@@ -79,8 +68,8 @@ def test_a_planners_wrong_first_navigate_is_answered_with_the_right_one(episodes
     assert oracle.label(run.executor) == episode.subgoals[1]
 
 
-def test_a_world_off_the_experts_path_has_no_label_and_the_final_world_stops(episodes, scenes) -> None:
-    episode = episodes["pick_and_place_simple"]
+def test_a_world_off_the_experts_path_has_no_label_and_the_final_world_stops(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]
     run, oracle = start(episode, scenes)
     for subgoal in [*episode.subgoals[:2], SubGoal("Navigate", "DiningTable")]:
         run.execute(subgoal)
@@ -94,8 +83,8 @@ def test_a_world_off_the_experts_path_has_no_label_and_the_final_world_stops(epi
 
 
 def test_a_receptacle_opened_on_a_detour_is_tolerated_where_the_rest_of_the_plan_never_needs_it(
-        episodes, scenes) -> None:
-    episode = episodes["pick_and_place_simple"]  # CounterTop, Apple, Fridge: no Cabinet
+        episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]  # CounterTop, Apple, Fridge: no Cabinet
     run, oracle = start(episode, scenes)
     for subgoal in [*episode.subgoals[:2], SubGoal("Navigate", "Cabinet"), SubGoal("OpenObject", "Cabinet")]:
         oracle.label(run.executor)
@@ -112,8 +101,8 @@ def test_a_receptacle_opened_on_a_detour_is_tolerated_where_the_rest_of_the_plan
     assert oracle.label(run.executor) is None
 
 
-def test_the_oracle_closed_loop_succeeds_through_injected_failures(episodes, scenes) -> None:
-    for episode in episodes.values():
+def test_the_oracle_closed_loop_succeeds_through_injected_failures(episodes_by_task, scenes) -> None:
+    for episode in episodes_by_task.values():
         for seed in range(3):
             run, oracle = start(episode, scenes, seed, 1.0)
             while not run.done:

@@ -12,8 +12,7 @@ from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dagger import MAX_DISAGREEMENTS, collect
 from hapfi_ros.training.dataset import StepSequence, make_batch
 
-from .conftest import FIXTURE_ALFRED
-from .test_executor import ROOM
+from .conftest import FIXTURE_ALFRED, ROOM
 from .test_model import tiny_model, tiny_tokenizer
 from .test_training import VISUAL_TINY, options
 

@@ -19,20 +19,6 @@ from hapfi_ros.vocab import TASK_TYPES
 
 from .conftest import FIXTURE_ALFRED
 
-#: A room for the fixture floor plans with enough receptacles for wrong navigations.
-ROOM = ["CounterTop", "Fridge", "SinkBasin", "Cabinet", "Microwave", "DiningTable", "Drawer", "Desk", "Dresser",
-        "Shelf", "SideTable", "GarbageCan", "Apple", "Egg", "Bowl", "Fork", "Spoon"]
-
-
-@pytest.fixture(scope="module")
-def fixture_episodes():
-    return {episode.task_type: episode for episode in load_episodes(FIXTURE_ALFRED, "train")}
-
-
-@pytest.fixture(scope="module")
-def scenes(fixture_episodes):
-    return {episode.floor_plan: ROOM for episode in fixture_episodes.values()}
-
 
 def sg(action: str, obj: str = "empty", receptacle: str = "empty") -> SubGoal:
     return SubGoal(action, obj, receptacle)
@@ -48,8 +34,8 @@ def kitchen(**changes) -> WorldState:
 
 
 @pytest.fixture
-def executor(fixture_episodes, scenes):
-    executor = Executor(fixture_episodes["pick_and_place_simple"], seed=0, scene_objects=scenes)
+def executor(episodes_by_task, scenes):
+    executor = Executor(episodes_by_task["pick_and_place_simple"], seed=0, scene_objects=scenes)
     executor.state = kitchen()
     return executor
 
@@ -171,8 +157,8 @@ def test_goal_conditions_of_each_task_type() -> None:
     assert movable.conditions(room(Desk=["Cup"], Cup=["Spoon"]), Changes()) == (3, 3)
 
 
-def test_goal_from_pddl_params(fixture_episodes) -> None:
-    episode = fixture_episodes["pick_heat_then_place_in_recep"]
+def test_goal_from_pddl_params(episodes_by_task) -> None:
+    episode = episodes_by_task["pick_heat_then_place_in_recep"]
     built = Goal.from_episode(episode)
     params = episode.pddl_params
     assert built.task.task_type == episode.task_type and built.task.parent_target == params["parent_target"]
@@ -192,8 +178,8 @@ def run_plan(episode, subgoals, **kwargs) -> EpisodeRun:
     return run
 
 
-def test_expert_plans_of_the_fixtures_succeed_in_both_conventions(fixture_episodes, scenes) -> None:
-    assert sorted(fixture_episodes) == sorted(TASK_TYPES)
+def test_expert_plans_of_the_fixtures_succeed_in_both_conventions(episodes_by_task, scenes) -> None:
+    assert sorted(episodes_by_task) == sorted(TASK_TYPES)
     for convention in ("location", "object"):
         for episode in load_episodes(FIXTURE_ALFRED, "train", convention):
             run = run_plan(episode, episode.subgoals, seed=1, scene_objects=scenes)
@@ -202,8 +188,8 @@ def test_expert_plans_of_the_fixtures_succeed_in_both_conventions(fixture_episod
             assert outcome["goal_conditions"] == 1.0 and outcome["steps"] == len(episode.steps)
 
 
-def test_an_unfinished_or_overlong_episode_fails(fixture_episodes, scenes) -> None:
-    episode = fixture_episodes["pick_cool_then_place_in_recep"]
+def test_an_unfinished_or_overlong_episode_fails(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_cool_then_place_in_recep"]
     unfinished = run_plan(episode, [*episode.subgoals[:-3], SubGoal("Stop")], scene_objects=scenes).outcome()
     assert not unfinished["success"] and 0 < unfinished["goal_conditions"] < 1
     looping = run_plan(episode, [SubGoal("Navigate", "Fridge")] * 100, scene_objects=scenes)
@@ -213,8 +199,8 @@ def test_an_unfinished_or_overlong_episode_fails(fixture_episodes, scenes) -> No
         looping.execute(SubGoal("Stop"))
 
 
-def test_injected_failures_depend_on_seed_and_episode_only(fixture_episodes, scenes) -> None:
-    episodes = list(fixture_episodes.values())
+def test_injected_failures_depend_on_seed_and_episode_only(episodes_by_task, scenes) -> None:
+    episodes = list(episodes_by_task.values())
     planned = {(e.episode_id, seed): EpisodeRun(e, seed, 1.0, scenes).executor.failures
                for e in episodes for seed in range(6)}
     assert all(planned.values()), "every episode has failures at rate 1"
@@ -227,8 +213,8 @@ def test_injected_failures_depend_on_seed_and_episode_only(fixture_episodes, sce
     assert not any(EpisodeRun(e, 0, 0.0, scenes).executor.failures for e in episodes)
 
 
-def test_failures_strike_the_kth_execution_whatever_the_planner(fixture_episodes, scenes) -> None:
-    episode = fixture_episodes["pick_and_place_simple"]
+def test_failures_strike_the_kth_execution_whatever_the_planner(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]
     seed = next(s for s in range(50) if [f.kind for f in EpisodeRun(episode, s, 1.0, scenes).executor.failures]
                 == [WRONG_NAVIGATION])
     failure = EpisodeRun(episode, seed, 1.0, scenes).executor.failures[0]
@@ -244,8 +230,8 @@ def test_failures_strike_the_kth_execution_whatever_the_planner(fixture_episodes
     assert not expert.outcome()["success"], "the open-loop expert does not see a silent wrong navigation"
 
 
-def test_failures_are_silent_and_retries_recover(fixture_episodes, scenes) -> None:
-    episode = fixture_episodes["pick_and_place_simple"]
+def test_failures_are_silent_and_retries_recover(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]
     seed = next(s for s in range(50) if [f.kind for f in EpisodeRun(episode, s, 1.0, scenes).executor.failures]
                 == [DROP])
     run = EpisodeRun(episode, seed, 1.0, scenes)
@@ -259,8 +245,8 @@ def test_failures_are_silent_and_retries_recover(fixture_episodes, scenes) -> No
     assert outcome["success"] and outcome["failures_injected"] == 1
 
 
-def test_frames_are_rendered_like_synth_bags(fixture_episodes, scenes) -> None:
-    episode = fixture_episodes["pick_two_obj_and_place"]
+def test_frames_are_rendered_like_synth_bags(episodes_by_task, scenes) -> None:
+    episode = episodes_by_task["pick_two_obj_and_place"]
     run = EpisodeRun(episode, seed=2, scene_objects=scenes, size=64)
     observation = run.observation()
     assert observation is run.observation(), "one frame per step"
