@@ -14,18 +14,12 @@ from hapfi_ros.paths import find_shipped_model
 from hapfi_ros.streaming import StreamingPlanner
 from hapfi_ros.subgoal import SubGoal
 
-from .conftest import FIXTURE_ALFRED
-from .test_executor import ROOM
+from .conftest import FIXTURE_ALFRED, ROOM
 
 
 @pytest.fixture(scope="module")
 def episodes():
     return load_episodes(FIXTURE_ALFRED, "train")
-
-
-@pytest.fixture(scope="module")
-def scenes(episodes):
-    return {episode.floor_plan: ROOM for episode in episodes}
 
 
 def outcome(episode: str, success: bool, failures: int, steps: int = 5, ratio: float = 1.0) -> dict:
