@@ -37,9 +37,11 @@ def episodes_by_task() -> dict:
 
 
 @pytest.fixture(scope="session")
-def scenes(episodes_by_task) -> dict[str, list[str]]:
-    """Every fixture floor plan furnished as ``ROOM``."""
-    return {episode.floor_plan: ROOM for episode in episodes_by_task.values()}
+def scenes() -> dict[str, list[str]]:
+    """Every fixture floor plan (of all the fixture episodes) furnished as ``ROOM``."""
+    from hapfi_ros.alfred.trajectories import load_episodes
+
+    return {episode.floor_plan: ROOM for episode in load_episodes(FIXTURE_ALFRED, "train")}
 
 
 @pytest.fixture(scope="session")

@@ -225,8 +225,8 @@ def test_a_rendered_bag_runs_the_closed_loop_of_its_episode(fixture_episodes, tm
         executable_episodes([tmp_path / "empty"])
 
 
-def test_score_reports_the_task_outcomes_of_a_closed_loop_recording(fixture_episodes, tmp_path, capsys) -> None:
-    scenes = {episode.floor_plan: ROOM for episode in fixture_episodes}
+def test_score_reports_the_task_outcomes_of_a_closed_loop_recording(fixture_episodes, scenes, tmp_path,
+                                                                    capsys) -> None:
     outcomes = rollout(fixture_episodes, make_planner(planner="expert"), 1, 1.0, scenes, 32, progress=False)
     with BagWriter(tmp_path / "closed_loop") as bag:
         for time_ns, (episode, outcome) in enumerate(zip(fixture_episodes, outcomes, strict=True)):

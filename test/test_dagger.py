@@ -12,7 +12,7 @@ from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dagger import MAX_DISAGREEMENTS, collect
 from hapfi_ros.training.dataset import StepSequence, make_batch
 
-from .conftest import FIXTURE_ALFRED, ROOM
+from .conftest import FIXTURE_ALFRED
 from .test_model import tiny_model, tiny_tokenizer
 from .test_training import VISUAL_TINY, options
 
@@ -43,8 +43,7 @@ def test_a_history_gives_the_subgoal_inputs_and_the_labels_the_targets() -> None
         StepSequence("a", "t", "x", labels, history=history[:2])
 
 
-def test_collection_keeps_what_the_planner_saw_and_did_and_the_oracles_labels(planner, episodes) -> None:
-    scenes = {episode.floor_plan: ROOM for episode in episodes}
+def test_collection_keeps_what_the_planner_saw_and_did_and_the_oracles_labels(planner, episodes, scenes) -> None:
     collection = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes)
     assert collection.episodes == len(collection.sequences) == 3 and 0 <= collection.cut <= 3
     assert collection.states == sum(len(sequence.subgoals) for sequence in collection.sequences) > 0
@@ -83,8 +82,8 @@ class StuckPlanner:
         pass
 
 
-def test_a_planner_stuck_off_its_labels_is_taken_over_by_the_oracle_and_its_run_goes_on(planner, episodes) -> None:
-    scenes = {episode.floor_plan: ROOM for episode in episodes}
+def test_a_planner_stuck_off_its_labels_is_taken_over_by_the_oracle_and_its_run_goes_on(planner, episodes,
+                                                                                       scenes) -> None:
     collection = collect(StuckPlanner(planner.config), episodes, seed=2, scene_objects=scenes)
     assert len(collection.sequences) == len(episodes)
     for sequence, episode in zip(collection.sequences, episodes, strict=True):
@@ -178,8 +177,7 @@ class RefusedFirstPlanner:
         self.done[index] += success and subgoal.object != "Sofa"
 
 
-def test_a_refused_subgoal_is_overwritten_by_the_next_step_of_the_same_state(planner, episodes) -> None:
-    scenes = {episode.floor_plan: ROOM for episode in episodes}
+def test_a_refused_subgoal_is_overwritten_by_the_next_step_of_the_same_state(planner, episodes, scenes) -> None:
     collection = collect(RefusedFirstPlanner(planner.config), episodes, seed=2, failure_rate=0.0,
                          scene_objects=scenes)
     for sequence, episode in zip(collection.sequences, episodes, strict=True):
