@@ -29,6 +29,22 @@ def train_tar() -> Path:
 
 
 @pytest.fixture(scope="session")
+def valid_seen_episodes(valid_seen_tar) -> list:
+    """Every real valid_seen annotation (``location`` convention)."""
+    from hapfi_ros.alfred.trajectories import load_episodes
+
+    return load_episodes(valid_seen_tar, "valid_seen")
+
+
+@pytest.fixture(scope="session")
+def alfred_scenes(valid_seen_tar) -> dict[str, list[str]]:
+    """The object types of every real ALFRED floor plan (``scene_objects.json`` of the shared data)."""
+    from hapfi_ros.alfred.synth import load_scene_objects
+
+    return load_scene_objects(valid_seen_tar.parent / "scene_objects.json")
+
+
+@pytest.fixture(scope="session")
 def episodes_by_task() -> dict:
     """The project's ALFRED fixture episodes (train), one per task type."""
     from hapfi_ros.alfred.trajectories import load_episodes

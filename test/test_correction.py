@@ -112,21 +112,17 @@ def test_the_oracle_closed_loop_succeeds_through_injected_failures(episodes_by_t
 
 
 def test_on_valid_seen_the_oracle_agrees_with_the_expert_and_completes_every_task_through_failures(
-        valid_seen_tar) -> None:
-    from hapfi_ros.alfred.synth import load_scene_objects
-
-    scenes = load_scene_objects(valid_seen_tar.parent / "scene_objects.json")
-    episodes = load_episodes(valid_seen_tar, "valid_seen")
+        valid_seen_episodes, alfred_scenes) -> None:
     agree = steps = completed = 0
-    for episode in episodes:
-        run, oracle = start(episode, scenes, seed=0)
+    for episode in valid_seen_episodes:
+        run, oracle = start(episode, alfred_scenes, seed=0)
         for subgoal in episode.subgoals:
             agree += oracle.label(run.executor) == subgoal
             steps += 1
             run.execute(subgoal)
-        run, oracle = start(episode, scenes, seed=0, failure_rate=1.0)
+        run, oracle = start(episode, alfred_scenes, seed=0, failure_rate=1.0)
         while not run.done and (label := oracle.label(run.executor)) is not None:
             run.execute(label)
         completed += run.outcome()["success"]
     assert steps == 8897 and agree / steps >= 0.99
-    assert completed == len(episodes) == 820
+    assert completed == len(valid_seen_episodes) == 820

@@ -9,7 +9,7 @@ import pytest
 
 from hapfi_ros.alfred.executor import EpisodeRun, Executor, default_step_limit
 from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal
-from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, load_scene_objects, render_episode
+from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, with_location_targets
 from hapfi_ros.alfred.world import WorldState
 from hapfi_ros.errors import InvalidInput
@@ -265,17 +265,15 @@ def expert_outcomes(episodes, scenes) -> list[dict]:
     return [run_plan(episode, episode.subgoals, scene_objects=scenes).outcome() for episode in episodes]
 
 
-def test_expert_plans_succeed_on_valid_seen(valid_seen_tar) -> None:
-    scenes = load_scene_objects(valid_seen_tar.parent / "scene_objects.json")
-    outcomes = expert_outcomes(load_episodes(valid_seen_tar, "valid_seen"), scenes)
+def test_expert_plans_succeed_on_valid_seen(valid_seen_episodes, alfred_scenes) -> None:
+    outcomes = expert_outcomes(valid_seen_episodes, alfred_scenes)
     assert len(outcomes) == 820
     assert sum(o["success"] for o in outcomes) / len(outcomes) >= 0.99
     assert sum(o["precondition_failures"] == 0 for o in outcomes) / len(outcomes) >= 0.99
 
 
-def test_expert_plans_succeed_on_a_train_sample(train_tar) -> None:
-    scenes = load_scene_objects(train_tar.parent / "scene_objects.json")
+def test_expert_plans_succeed_on_a_train_sample(train_tar, alfred_scenes) -> None:
     episodes = random.Random(0).sample(load_episodes(train_tar, "train"), 2000)
-    outcomes = expert_outcomes(episodes, scenes)
+    outcomes = expert_outcomes(episodes, alfred_scenes)
     assert sum(o["success"] for o in outcomes) / len(outcomes) >= 0.99
     assert sum(o["precondition_failures"] == 0 for o in outcomes) / len(outcomes) >= 0.99

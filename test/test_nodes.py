@@ -18,7 +18,6 @@ import pytest
 
 from hapfi_ros.alfred.bags import read_episode_bag, write_episode_bag
 from hapfi_ros.alfred.synth import render_episode
-from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.topics import DIAGNOSTICS, EPISODE, EXECUTED, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
 
 from .ros_helpers import (
@@ -40,14 +39,13 @@ pytestmark = needs_entry_points(PLANNER, PLAYER)
 
 
 @pytest.fixture(scope="module")
-def bags(tmp_path_factory, valid_seen_tar) -> dict[str, Path]:
+def bags(tmp_path_factory, valid_seen_episodes) -> dict[str, Path]:
     """Episode bags rendered from real valid_seen episodes: a clean one, one with a failure, a long one."""
-    episodes = load_episodes(valid_seen_tar, "valid_seen", "location")
     root = tmp_path_factory.mktemp("bags")
     replay = root / "replay"
-    write_episode_bag(replay / "0_clean", render_episode(episodes[0], seed=0, size=48))
-    write_episode_bag(replay / "1_failure", render_episode(episodes[1], seed=0, size=48, failure_rate=1.0))
-    longest = max(episodes[:200], key=lambda episode: len(episode.steps))
+    write_episode_bag(replay / "0_clean", render_episode(valid_seen_episodes[0], seed=0, size=48))
+    write_episode_bag(replay / "1_failure", render_episode(valid_seen_episodes[1], seed=0, size=48, failure_rate=1.0))
+    longest = max(valid_seen_episodes[:200], key=lambda episode: len(episode.steps))
     return {"replay": replay, "long": write_episode_bag(root / "long", render_episode(longest, seed=0, size=48))}
 
 

@@ -1,52 +1,39 @@
-"""Rendered synthetic episodes: determinism, honest frames, detections, injected failures."""
+"""Rendered synthetic valid_seen_episodes: determinism, honest frames, detections, injected failures."""
 
 import json
 
 import numpy as np
-import pytest
 
 from hapfi_ros.alfred.render import Drawn, class_look, detect, place_view, render_view
 from hapfi_ros.alfred.synth import (
     REPORT_LEAD_NS,
     executed_reports,
-    load_scene_objects,
     render_episode,
     step_stamp,
 )
-from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.alfred.world import WorldState
 from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
-
-
-@pytest.fixture(scope="module")
-def episodes(valid_seen_tar):
-    return load_episodes(valid_seen_tar, "valid_seen")
-
-
-@pytest.fixture(scope="module")
-def scenes(valid_seen_tar):
-    return load_scene_objects(valid_seen_tar.parent / "scene_objects.json")
 
 
 def labels(drawn):
     return [thing.label for thing in drawn]
 
 
-def test_deterministic_for_a_seed_and_different_across_seeds(episodes, scenes):
-    episode = episodes[100]
-    first = render_episode(episode, 3, 64, 0.5, scenes)
-    again = render_episode(episode, 3, 64, 0.5, scenes)
-    other = render_episode(episode, 4, 64, 0.5, scenes)
+def test_deterministic_for_a_seed_and_different_across_seeds(valid_seen_episodes, alfred_scenes):
+    episode = valid_seen_episodes[100]
+    first = render_episode(episode, 3, 64, 0.5, alfred_scenes)
+    again = render_episode(episode, 3, 64, 0.5, alfred_scenes)
+    other = render_episode(episode, 4, 64, 0.5, alfred_scenes)
     assert first.metadata == again.metadata
     assert all(np.array_equal(a.image, b.image) and a.detections == b.detections
                for a, b in zip(first.steps, again.steps, strict=True))
     assert not all(np.array_equal(a.image, b.image) for a, b in zip(first.steps, other.steps, strict=False))
 
 
-def test_steps_images_and_detections_follow_the_contract(episodes, scenes):
+def test_steps_images_and_detections_follow_the_contract(valid_seen_episodes, alfred_scenes):
     for task_type in TASK_TYPES:
-        episode = next(e for e in episodes if e.task_type == task_type)
-        rendered = render_episode(episode, 0, 96, 0.0, scenes)
+        episode = next(e for e in valid_seen_episodes if e.task_type == task_type)
+        rendered = render_episode(episode, 0, 96, 0.0, alfred_scenes)
         assert [s.expert for s in rendered.steps] == episode.subgoals
         assert rendered.steps[-1].expert.action == "Stop"
         assert rendered.metadata["source"] == "synthetic" and rendered.metadata["episode"] == episode.episode_id
@@ -62,13 +49,13 @@ def test_steps_images_and_detections_follow_the_contract(episodes, scenes):
                 assert detection["label"] in OBJECT_INDEX and 0 < detection["score"] < 1
 
 
-def test_failures_at_the_rate_and_labelled_recovery(episodes, scenes):
-    sample = episodes[::8]
-    none = [render_episode(e, 0, 32, 0.0, scenes) for e in sample]
+def test_failures_at_the_rate_and_labelled_recovery(valid_seen_episodes, alfred_scenes):
+    sample = valid_seen_episodes[::8]
+    none = [render_episode(e, 0, 32, 0.0, alfred_scenes) for e in sample]
     assert not any(r.metadata["failures"] or any(s.recovery for s in r.steps) for r in none)
-    always = [render_episode(e, 0, 32, 1.0, scenes) for e in sample]
+    always = [render_episode(e, 0, 32, 1.0, alfred_scenes) for e in sample]
     assert all(1 <= len(r.metadata["failures"]) <= 2 for r in always)
-    half = [render_episode(e, 1, 32, 0.5, scenes) for e in sample]
+    half = [render_episode(e, 1, 32, 0.5, alfred_scenes) for e in sample]
     rate = sum(bool(r.metadata["failures"]) for r in half) / len(half)
     assert 0.35 < rate < 0.65
     kinds = set()
@@ -137,29 +124,29 @@ def test_detector_misses_small_boxes_more_than_large_ones():
     assert all(d["score"] < 0.7 for d in false_positives)
 
 
-def test_confusable_partners_lie_in_the_room_and_never_the_episode_classes(episodes, scenes):
+def test_confusable_partners_lie_in_the_room_and_never_the_episode_classes(valid_seen_episodes, alfred_scenes):
     from hapfi_ros.alfred.world import CONFUSABLE, confusable_partners, initial_world
 
     assert confusable_partners({"Knife", "Apple"}) == ["AppleSliced", "ButterKnife"]
     assert confusable_partners({"Knife", "ButterKnife"}) == []
     with_partners = placed = 0
-    for number, episode in enumerate(episodes[:300]):
+    for number, episode in enumerate(valid_seen_episodes[:300]):
         used = {name for step in episode.steps for name in (step.subgoal.object, step.subgoal.receptacle)}
         partners = [name for name in confusable_partners(used) if name in CONFUSABLE or name.endswith("Sliced")]
         if not partners:
             continue
         with_partners += 1
-        state, _ = initial_world(episode, scenes.get(episode.floor_plan, []), np.random.default_rng(number))
+        state, _ = initial_world(episode, alfred_scenes.get(episode.floor_plan, []), np.random.default_rng(number))
         lying = {name for objects in state.contents.values() for name in objects}
         placed += any(name in lying for name in partners)
     assert with_partners > 30
     assert 0.45 < placed / with_partners < 0.75  # CONFUSABLE_P = 0.6
 
 
-def test_frame_labels_say_what_is_in_front_and_in_hand(episodes, scenes):
+def test_frame_labels_say_what_is_in_front_and_in_hand(valid_seen_episodes, alfred_scenes):
     from hapfi_ros.alfred.render import LABEL_GRID, RENDER_VERSION
 
-    rendered = render_episode(episodes[7], 0, 112, 0.0, scenes)
+    rendered = render_episode(valid_seen_episodes[7], 0, 112, 0.0, alfred_scenes)
     assert rendered.metadata["render_version"] == RENDER_VERSION
     held_somewhere = False
     for step in rendered.steps:

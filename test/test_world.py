@@ -3,20 +3,8 @@
 import numpy as np
 import pytest
 
-from hapfi_ros.alfred.synth import load_scene_objects
-from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.alfred.world import SLICE_PIECES, SLICEABLE, WorldState, is_fixed_receptacle, simulate, sliced_name
 from hapfi_ros.vocab import TASK_TYPES
-
-
-@pytest.fixture(scope="module")
-def episodes(valid_seen_tar):
-    return load_episodes(valid_seen_tar, "valid_seen")
-
-
-@pytest.fixture(scope="module")
-def scenes(valid_seen_tar):
-    return load_scene_objects(valid_seen_tar.parent / "scene_objects.json")
 
 
 def one_per_task_type(episodes):
@@ -31,9 +19,9 @@ def count_anywhere(state: WorldState, name: str) -> int:
     return sum(objects.count(name) for objects in state.contents.values())
 
 
-def test_each_task_type_follows_its_plan(episodes, scenes):
-    for episode in one_per_task_type(episodes):
-        states = simulate(episode, scenes[episode.floor_plan], np.random.default_rng(1))
+def test_each_task_type_follows_its_plan(valid_seen_episodes, alfred_scenes):
+    for episode in one_per_task_type(valid_seen_episodes):
+        states = simulate(episode, alfred_scenes[episode.floor_plan], np.random.default_rng(1))
         assert len(states) == len(episode.steps) + 1
         for step, before, after in zip(episode.steps, states, states[1:], strict=False):
             action, name, receptacle = step.subgoal.action, step.subgoal.object, step.subgoal.receptacle
@@ -60,9 +48,9 @@ def test_each_task_type_follows_its_plan(episodes, scenes):
                 assert after.place == name
 
 
-def test_every_put_is_of_the_held_object_over_the_split(episodes, scenes):
-    for episode in episodes:
-        states = simulate(episode, scenes.get(episode.floor_plan, []), np.random.default_rng(0))
+def test_every_put_is_of_the_held_object_over_the_split(valid_seen_episodes, alfred_scenes):
+    for episode in valid_seen_episodes:
+        states = simulate(episode, alfred_scenes.get(episode.floor_plan, []), np.random.default_rng(0))
         for step, before in zip(episode.steps, states, strict=False):
             if step.subgoal.action == "PutObject":
                 assert before.held == step.subgoal.object, episode.episode_id
@@ -70,12 +58,12 @@ def test_every_put_is_of_the_held_object_over_the_split(episodes, scenes):
                 assert before.held is None, episode.episode_id
 
 
-def test_movable_receptacle_carries_its_contents(episodes, scenes):
-    episode = next(e for e in episodes if e.task_type == "pick_and_place_with_movable_recep"
+def test_movable_receptacle_carries_its_contents(valid_seen_episodes, alfred_scenes):
+    episode = next(e for e in valid_seen_episodes if e.task_type == "pick_and_place_with_movable_recep"
                    and any(s.subgoal.action == "PickupObject" and s.subgoal.object in ("Bowl", "Plate", "Pot", "Pan",
                                                                                          "Mug", "Cup", "Box")
                            for s in e.steps[3:]))
-    states = simulate(episode, scenes[episode.floor_plan], np.random.default_rng(0))
+    states = simulate(episode, alfred_scenes[episode.floor_plan], np.random.default_rng(0))
     for step, before, after in zip(episode.steps, states, states[1:], strict=False):
         if step.subgoal.action == "PickupObject" and step.subgoal.object in after.contents and after.contents[
                 step.subgoal.object]:
@@ -93,9 +81,9 @@ def test_closed_receptacle_hides_contents():
     assert state.visible_contents("Fridge") == ["Apple"]
 
 
-def test_simulation_is_deterministic_for_a_seed(episodes, scenes):
-    episode = episodes[40]
-    first = simulate(episode, scenes[episode.floor_plan], np.random.default_rng(7))
-    again = simulate(episode, scenes[episode.floor_plan], np.random.default_rng(7))
+def test_simulation_is_deterministic_for_a_seed(valid_seen_episodes, alfred_scenes):
+    episode = valid_seen_episodes[40]
+    first = simulate(episode, alfred_scenes[episode.floor_plan], np.random.default_rng(7))
+    again = simulate(episode, alfred_scenes[episode.floor_plan], np.random.default_rng(7))
     assert [s.contents for s in first] == [s.contents for s in again]
     assert [s.place for s in first] == [s.place for s in again]
