@@ -5,6 +5,7 @@
     autostart: true              # configure and activate at start-up; false: wait for `ros2 lifecycle set`
     checkpoint: ""               # checkpoint folder; "" = the shipped models/hapfi-full
     device: "cpu"                # torch device: cpu, cuda, cuda:0, ...
+    threads: 1                   # torch CPU threads for inference; 0 = torch's default (one per core)
     history_length: 0            # l, the number of past steps averaged; 0 = the checkpoint's own
     trigger: "executed"          # executed: plan after each hapfi/executed report; frame: on every new frame
     sync_slop_s: 0.02            # image and detections pair when their stamps differ by at most this

@@ -9,7 +9,7 @@ import pytest
 from rcl_interfaces.msg import ParameterType
 from rclpy.parameter import Parameter
 
-from hapfi_ros.nodes.planner_config import BY_NAME, PARAMETERS, RUNTIME, check, detections_input
+from hapfi_ros.nodes.planner_config import BY_NAME, PARAMETERS, RUNTIME, check, detections_input, load_planner
 from hapfi_ros.planning_session import RUNTIME_SETTINGS
 
 UNCONFIGURED, INACTIVE, ACTIVE = (False, False), (True, False), (True, True)
@@ -41,12 +41,27 @@ def test_descriptors_state_ranges_choices_and_when_each_parameter_is_read():
         assert check([Parameter(parameter.name, value=parameter.default)], *UNCONFIGURED).successful
 
 
-@pytest.mark.parametrize("name, value", [("checkpoint", "/models/other"), ("device", "cuda"), ("history_length", 3)])
+@pytest.mark.parametrize("name, value", [("checkpoint", "/models/other"), ("device", "cuda"), ("history_length", 3),
+                                         ("threads", 2)])
 def test_what_configure_reads_is_settable_only_while_unconfigured(name, value):
     assert refused(name, value, UNCONFIGURED) == ""
     for state in (INACTIVE, ACTIVE):
         assert refused(name, value, state).startswith(f"{name} is read by configure and the planner is configured: "
                                                       "deactivate, cleanup, set it, configure")
+
+
+def test_configure_runs_inference_on_the_threads_asked_for_and_zero_leaves_torch_its_default():
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        load_planner("", "cpu", 0, 0.0, threads=0)
+        assert torch.get_num_threads() == 2
+        load_planner("", "cpu", 0, 0.0, threads=1)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_what_activate_reads_is_settable_while_not_active_and_runtime_parameters_always():

@@ -69,6 +69,9 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
                      STARTUP),
     PlannerParameter("checkpoint", "", "HAPFI checkpoint folder; empty = the shipped models/hapfi-full"),
     PlannerParameter("device", "cpu", "torch device: cpu, cuda, cuda:0, ..."),
+    PlannerParameter("threads", 1, "torch CPU threads for inference; 0 = torch's default, one per core (two "
+                     "threads are no faster for the small model and 6x slower when another process holds a "
+                     "core)", bounds=(0, 1024)),
     PlannerParameter("history_length", 0, "l, the number of past steps averaged; 0 = the checkpoint's own",
                      bounds=(0, 10_000)),
     PlannerParameter("trigger", "executed", "executed: plan after each hapfi/executed report; frame: on every "
@@ -126,15 +129,20 @@ class StartupError(Exception):
     """The planner cannot start or be configured (bad parameter, bad checkpoint); the message says what to do."""
 
 
-def load_planner(checkpoint: str, device: str, history_length: int, score_threshold: float):
-    """(streaming planner, model config, folder) of a checkpoint folder ('' = the shipped default).
+def load_planner(checkpoint: str, device: str, history_length: int, score_threshold: float, threads: int = 0):
+    """(streaming planner, model config, folder) of a checkpoint folder ('' = the shipped default), inference
+    on ``threads`` CPU threads (0: torch's default).
 
     Imports the model code (torch) on the first call: the unconfigured node has not loaded it.
     """
+    import torch
+
     from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
     from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
     from hapfi_ros.streaming import StreamingPlanner
 
+    if threads:
+        torch.set_num_threads(threads)
     try:
         folder = Path(checkpoint) if checkpoint else find_shipped_model(DEFAULT_MODEL)
         model, tokenizer, _ = load_checkpoint(folder, device)
@@ -150,12 +158,12 @@ def build_session(value: Callable[[str], Any], logger: Any,
                   resolve: Callable[[str], str]) -> tuple[PlanningSession, str]:
     """What ``configure`` builds from the parameters (``value(name)``): the session, and a line for the log."""
     planner, config, folder = load_planner(value("checkpoint"), value("device"), value("history_length"),
-                                           value("score_threshold"))
+                                           value("score_threshold"), value("threads"))
     session = PlanningSession(planner, uses_vision=config.uses_vision, uses_boxes=config.uses_boxes,
                               trigger=value("trigger"), sync_slop_s=value("sync_slop_s"),
                               frame_timeout_s=value("frame_timeout_s"), logger=logger, resolve=resolve)
-    return session, (f"{folder} ({config.row} row, l={planner.history_length}) on {value('device')}, "
-                     f"trigger {value('trigger')}")
+    return session, (f"{folder} ({config.row} row, l={planner.history_length}) on {value('device')} "
+                     f"({value('threads') or 'all'} CPU threads), trigger {value('trigger')}")
 
 
 def subscription_qos(value: Callable[[str], Any]) -> tuple[QoSProfile, QoSProfile, QoSProfile]:
