@@ -45,19 +45,23 @@ def alfred_scenes(valid_seen_tar) -> dict[str, list[str]]:
 
 
 @pytest.fixture(scope="session")
-def episodes_by_task() -> dict:
-    """The project's ALFRED fixture episodes (train), one per task type."""
+def fixture_episodes() -> list:
+    """The project's ALFRED fixture episodes (train): 8 annotations of 7 trajectories."""
     from hapfi_ros.alfred.trajectories import load_episodes
 
-    return {episode.task_type: episode for episode in load_episodes(FIXTURE_ALFRED, "train")}
+    return load_episodes(FIXTURE_ALFRED, "train")
 
 
 @pytest.fixture(scope="session")
-def scenes() -> dict[str, list[str]]:
-    """Every fixture floor plan (of all the fixture episodes) furnished as ``ROOM``."""
-    from hapfi_ros.alfred.trajectories import load_episodes
+def episodes_by_task(fixture_episodes) -> dict:
+    """The fixture episodes, one per task type."""
+    return {episode.task_type: episode for episode in fixture_episodes}
 
-    return {episode.floor_plan: ROOM for episode in load_episodes(FIXTURE_ALFRED, "train")}
+
+@pytest.fixture(scope="session")
+def scenes(fixture_episodes) -> dict[str, list[str]]:
+    """Every fixture floor plan (of all the fixture episodes) furnished as ``ROOM``."""
+    return {episode.floor_plan: ROOM for episode in fixture_episodes}
 
 
 @pytest.fixture(scope="session")

@@ -53,11 +53,6 @@ pytestmark = needs_entry_points(PLANNER, SIM)
 
 
 @pytest.fixture(scope="module")
-def fixture_episodes() -> list[Episode]:
-    return load_episodes(FIXTURE_ALFRED, "train")
-
-
-@pytest.fixture(scope="module")
 def planner(tmp_path_factory):
     """The shipped planner with the default parameters, on its own domain."""
     tmp_path = tmp_path_factory.mktemp("planner")

@@ -6,13 +6,11 @@ import pytest
 import torch
 
 from hapfi_ros.alfred.rollout import CheckpointRollout
-from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.paths import find_shipped_model
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dagger import MAX_DISAGREEMENTS, collect
 from hapfi_ros.training.dataset import StepSequence, make_batch
 
-from .conftest import FIXTURE_ALFRED
 from .test_model import tiny_model, tiny_tokenizer
 from .test_training import VISUAL_TINY, options
 
@@ -24,8 +22,8 @@ def planner():
 
 
 @pytest.fixture(scope="module")
-def episodes():
-    return load_episodes(FIXTURE_ALFRED, "train")[:3]
+def episodes(fixture_episodes):
+    return fixture_episodes[:3]
 
 
 def test_a_history_gives_the_subgoal_inputs_and_the_labels_the_targets() -> None:

@@ -1,4 +1,4 @@
-"""Rendered synthetic valid_seen_episodes: determinism, honest frames, detections, injected failures."""
+"""Rendered synthetic episodes: determinism, honest frames, detections, injected failures."""
 
 import json
 

@@ -17,11 +17,6 @@ from hapfi_ros.subgoal import SubGoal
 from .conftest import FIXTURE_ALFRED, ROOM
 
 
-@pytest.fixture(scope="module")
-def episodes():
-    return load_episodes(FIXTURE_ALFRED, "train")
-
-
 def outcome(episode: str, success: bool, failures: int, steps: int = 5, ratio: float = 1.0) -> dict:
     return {"episode": episode, "task_type": "pick_and_place_simple", "success": success, "goal_conditions": ratio,
             "steps": steps, "expert_steps": 5, "stopped": True, "failures_injected": failures,
@@ -43,37 +38,37 @@ def test_summary_defines_recovery_over_episodes_with_failures() -> None:
         summarize([])
 
 
-def test_the_expert_succeeds_without_failures_and_fails_open_loop_with_them(episodes, scenes) -> None:
+def test_the_expert_succeeds_without_failures_and_fails_open_loop_with_them(fixture_episodes, scenes) -> None:
     expert = make_planner(planner="expert")
-    clean = summarize(rollout(episodes, expert, seed=1, scene_objects=scenes, size=32, progress=False))
+    clean = summarize(rollout(fixture_episodes, expert, seed=1, scene_objects=scenes, size=32, progress=False))
     assert clean["success_rate"] == 100.0 and clean["failures_injected"] == 0
     assert clean["steps_per_episode"] == clean["expert_steps_per_episode"]
-    failing = summarize(rollout(episodes, expert, 1, 1.0, scenes, 32, batch_episodes=3, progress=False))
-    assert failing["episodes_with_failures"] == len(episodes) and failing["success_rate"] < 100.0
+    failing = summarize(rollout(fixture_episodes, expert, 1, 1.0, scenes, 32, batch_episodes=3, progress=False))
+    assert failing["episodes_with_failures"] == len(fixture_episodes) and failing["success_rate"] < 100.0
 
 
 @pytest.mark.parametrize("name", ["oracle-template", "film"])
-def test_template_planners_run_their_plan_without_replanning(name, episodes, scenes) -> None:
+def test_template_planners_run_their_plan_without_replanning(name, fixture_episodes, scenes) -> None:
     templates = make_planner(planner=name)
-    outcomes = rollout(episodes, templates, seed=0, scene_objects=scenes, size=32, progress=False)
+    outcomes = rollout(fixture_episodes, templates, seed=0, scene_objects=scenes, size=32, progress=False)
     assert all(o["stopped"] for o in outcomes)
-    templates.begin(episodes)
+    templates.begin(fixture_episodes)
     assert [o["steps"] for o in outcomes] == [len(plan) for plan in templates.plans]
     assert all(plan[-1] == SubGoal("Stop") and plan[0].action == "Navigate" for plan in templates.plans)
 
 
-def test_a_plan_replay_stops_past_its_plan(episodes, scenes) -> None:
+def test_a_plan_replay_stops_past_its_plan(fixture_episodes, scenes) -> None:
     replay = PlanReplay("one", lambda episode: [SubGoal("Navigate", "Fridge")])
-    replay.begin(episodes[:1])
-    run = EpisodeRun(episodes[0], scene_objects=scenes)
+    replay.begin(fixture_episodes[:1])
+    run = EpisodeRun(fixture_episodes[0], scene_objects=scenes)
     run.execute(replay.plan([0], [run])[0])
     assert replay.plan([0], [run]) == [SubGoal("Stop")]
 
 
 @pytest.mark.parametrize("name", ["hapfi-lang-synth", "hapfi-full"])
-def test_checkpoints_run_closed_loop_batched_as_one_at_a_time(name, episodes, scenes) -> None:
+def test_checkpoints_run_closed_loop_batched_as_one_at_a_time(name, fixture_episodes, scenes) -> None:
     planner = CheckpointRollout(str(find_shipped_model(name)))
-    chosen = episodes[:3]
+    chosen = fixture_episodes[:3]
     batched = rollout(chosen, planner, 4, 0.5, scenes, 64, batch_episodes=3, progress=False)
     for episode, together in zip(chosen, batched, strict=True):
         streaming = StreamingPlanner(planner.model, planner.tokenizer)
