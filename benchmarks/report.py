@@ -141,6 +141,16 @@ def markdown(results: dict) -> str:
                   f"{long_run['rss_growth_after_first_tenth_mib']:+.1f} MiB, {long_run['steps_per_s']} steps/s.", ""]
         lines += _table([f"one {scaling['one_long_episode']['steps']}-step episode, step", "p50 ms", "RSS MiB"],
                         [[row["step"], row["p50_ms"], row["rss_mib"]] for row in scaling["one_long_episode"]["points"]])
+    threads = results.get("threads")
+    if threads:
+        lines += ["### 7. Torch threads (the planner's `threads` parameter)", "",
+                  f"`StreamingPlanner.step`, random {threads['preset']} {threads['row']} row, GOMP_SPINCOUNT "
+                  f"{threads['gomp_spincount']}; 2 threads / 1 thread at p50: quiet "
+                  f"{threads['quiet_two_over_one_p50']:.2f}x, one core busy {threads['busy_two_over_one_p50']:.2f}x.",
+                  ""]
+        lines += _table(["load", "threads", "p50 ms", "p99 ms", "steps"],
+                        [[row["load"], row["threads"], row["p50_ms"], row["p99_ms"], row["n"]]
+                         for row in threads["rows"]])
     return "\n".join(lines).rstrip() + "\n"
 
 

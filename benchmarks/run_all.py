@@ -18,6 +18,7 @@ import latency
 import replay
 import ros_overhead
 import scaling
+import threads
 import training
 from common import (
     RESULTS,
@@ -32,7 +33,7 @@ from common import (
 from report import markdown, update_readme
 
 BENCHMARKS = {"latency": latency, "flops": flops, "ros_overhead": ros_overhead, "replay": replay,
-              "training": training, "scaling": scaling}
+              "training": training, "scaling": scaling, "threads": threads}
 
 
 def main() -> int:

@@ -70,8 +70,8 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
     PlannerParameter("checkpoint", "", "HAPFI checkpoint folder; empty = the shipped models/hapfi-full"),
     PlannerParameter("device", "cpu", "torch device: cpu, cuda, cuda:0, ..."),
     PlannerParameter("threads", 1, "torch CPU threads for inference; 0 = torch's default, one per core (two "
-                     "threads are no faster for the small model and 6x slower when another process holds a "
-                     "core)", bounds=(0, 1024)),
+                     "threads are about 10 % faster on an idle machine and 7x slower when another process "
+                     "holds one of two cores: benchmarks/threads.py)", bounds=(0, 1024)),
     PlannerParameter("history_length", 0, "l, the number of past steps averaged; 0 = the checkpoint's own",
                      bounds=(0, 10_000)),
     PlannerParameter("trigger", "executed", "executed: plan after each hapfi/executed report; frame: on every "
