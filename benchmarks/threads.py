@@ -21,9 +21,21 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from common import describe_machine, machine, results_path, save_result, standard_arguments
+import torch
+from common import (
+    bundled_episodes,
+    describe_machine,
+    machine,
+    percentiles_ms,
+    random_model,
+    results_path,
+    save_result,
+    standard_arguments,
+)
+from latency import Frames
 
 from hapfi_ros.nodes import NODES_GOMP_SPINCOUNT
+from hapfi_ros.streaming import StreamingPlanner
 
 THREADS = (1, 2)
 #: Steps per episode before the planner is reset (the history of a typical plan).
@@ -41,10 +53,9 @@ def busy_core():
         spinner.wait()
 
 
-def step_durations(planner, frames, instruction: str, repeats: int) -> dict[int, list[float]]:
+def step_durations(planner: StreamingPlanner, frames: Frames, instruction: str,
+                   repeats: int) -> dict[int, list[float]]:
     """Per-step seconds for every thread count, one step of each per round."""
-    import torch
-
     durations: dict[int, list[float]] = {threads: [] for threads in THREADS}
     for round_number in range(repeats + 2):  # two warm-up rounds
         for threads in THREADS:
@@ -59,13 +70,7 @@ def step_durations(planner, frames, instruction: str, repeats: int) -> dict[int,
 
 
 def measure(quick: bool) -> list[dict]:
-    """The rows (load, threads, percentiles), measured in this process."""
-    import torch
-    from common import bundled_episodes, percentiles_ms, random_model
-    from latency import Frames
-
-    from hapfi_ros.streaming import StreamingPlanner
-
+    """The rows (load, threads, percentiles), measured in this process (torch loaded with its GOMP_SPINCOUNT)."""
     episodes = bundled_episodes()
     model, tokenizer = random_model("small", "full")
     planner = StreamingPlanner(model, tokenizer)
