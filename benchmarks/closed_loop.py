@@ -4,8 +4,9 @@ Usage: python benchmarks/closed_loop.py [--results .cache/closed_loop] [--plot d
 
 Runs ``hapfi rollout`` for each planner and failure rate (valid_seen, 120 episodes spread over the task
 types, seed 0 by default) unless its JSON is already in ``--results`` (``--rerun`` runs them again), keeps
-each run's JSON last line and the wall time there, prints the success table (markdown) and plots success
-rate against failure rate.
+each run's JSON last line and the wall time there, prints the success table (markdown) with the tasks
+each failure rate costs every planner, the full row's lead over the language row split into those parts,
+and plots success rate against failure rate.
 """
 
 from __future__ import annotations
@@ -63,18 +64,42 @@ def collect(args: argparse.Namespace) -> dict[str, dict[float, dict]]:
 
 
 def table(found: dict[str, dict[float, dict]], rates: list[float]) -> str:
-    """Success % per planner and rate, then recovery % (episodes with failures whose task still succeeds)."""
-    header = ["planner", *(f"success % at {rate:g}" for rate in rates),
-              *(f"recovered at {rate:g}" for rate in rates if rate > 0), "wall s (all rates)"]
+    """Success % per planner and rate, recovery (episodes with failures whose task still succeeds) and, with
+    rate 0 among the rates, the tasks each rate's failures cost (its successes at 0 less those at the rate:
+    an episode for which no failure is drawn runs exactly as at rate 0)."""
+    failing = [rate for rate in rates if rate > 0]
+    header = ["planner", *(f"success % at {rate:g}" for rate in rates), *(f"recovered at {rate:g}" for rate in failing),
+              *(f"tasks lost at {rate:g}" for rate in failing if 0.0 in rates), "wall s (all rates)"]
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
     for name, by_rate in found.items():
         runs = [by_rate[rate] for rate in rates]
         cells = [f"`{name}`", *(f"{run['success_rate']:.1f}" for run in runs)]
-        cells += [f"{run['episodes_recovered']}/{run['episodes_with_failures']}" for rate, run in zip(rates, runs,
-                  strict=True) if rate > 0]
+        cells += [f"{by_rate[rate]['episodes_recovered']}/{by_rate[rate]['episodes_with_failures']}"
+                  for rate in failing]
+        if 0.0 in rates:
+            cells += [str(tasks_lost(by_rate, rate)) for rate in failing]
         cells.append(f"{sum(run.get('wall_s', 0.0) for run in runs):.0f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def tasks_lost(by_rate: dict[float, dict], rate: float) -> int:
+    """Tasks a planner completes at failure rate 0 and not at ``rate`` (net, on the same episodes)."""
+    return by_rate[0.0]["episodes_succeeded"] - by_rate[rate]["episodes_succeeded"]
+
+
+def lead(found: dict[str, dict[float, dict]], rate: float, row: str = "hapfi-full",
+         baseline: str = "hapfi-lang-synth") -> str:
+    """``row``'s lead over ``baseline`` at ``rate`` in points, split into the lead at 0 and the tasks each loses
+    to failures, and the most re-planning could give (``row`` losing nothing)."""
+    first, second = found[row], found[baseline]
+    episodes = first[rate]["episodes"]
+    gained = first[rate]["episodes_succeeded"] - second[rate]["episodes_succeeded"]
+    at_zero = first[0.0]["episodes_succeeded"] - second[0.0]["episodes_succeeded"]
+    most = first[0.0]["episodes_succeeded"] - second[rate]["episodes_succeeded"]
+    return (f"{row} over {baseline} at failure rate {rate:g}: {100 * gained / episodes:.1f} points ({gained} tasks "
+            f"= {at_zero} at rate 0 + {tasks_lost(second, rate)} lost by {baseline} - {tasks_lost(first, rate)} lost "
+            f"by {row}); losing none, at most {100 * most / episodes:.1f}")
 
 
 def plot(found: dict[str, dict[float, dict]], rates: list[float], path: Path, caption: str) -> None:
@@ -111,6 +136,9 @@ def main() -> int:
     args = parser.parse_args()
     found = collect(args)
     print(table(found, args.rates))
+    if 0.0 in args.rates and {"hapfi-full", "hapfi-lang-synth"} <= found.keys():
+        for rate in (rate for rate in args.rates if rate > 0):
+            print(lead(found, rate))
     first = next(iter(found.values()))[args.rates[0]]
     plot(found, args.rates, args.plot, f"hapfi rollout, {first['split']}, {first['episodes']} episodes, "
                                        f"seed {args.seed}, {first['size']} px frames")
