@@ -8,6 +8,4 @@ deliver the next message; a shorter spin cuts the planner's ROS overhead with no
 
 import os
 
-#: libgomp's spin count for the nodes (benchmarks/threads.py times the planner step with it too).
-NODES_GOMP_SPINCOUNT = "100000"
-os.environ.setdefault("GOMP_SPINCOUNT", NODES_GOMP_SPINCOUNT)
+os.environ.setdefault("GOMP_SPINCOUNT", "100000")

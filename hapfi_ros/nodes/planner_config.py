@@ -70,7 +70,7 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
     PlannerParameter("checkpoint", "", "HAPFI checkpoint folder; empty = the shipped models/hapfi-full"),
     PlannerParameter("device", "cpu", "torch device: cpu, cuda, cuda:0, ..."),
     PlannerParameter("threads", 1, "torch CPU threads for inference; 0 = torch's default, one per core (two "
-                     "threads are about 10 % faster on an idle machine and 7x slower when another process "
+                     "threads are about 20 % faster on an idle machine and 10x slower when another process "
                      "holds one of two cores: benchmarks/threads.py)", bounds=(0, 1024)),
     PlannerParameter("history_length", 0, "l, the number of past steps averaged; 0 = the checkpoint's own",
                      bounds=(0, 10_000)),
