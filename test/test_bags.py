@@ -143,6 +143,15 @@ def write_scene_objects(folder: Path) -> Path:
     return path
 
 
+def test_scene_objects_default_to_the_file_beside_the_alfred_data(tmp_path):
+    (tmp_path / "scene_objects.json").write_text(json.dumps({"FloorPlan1": ["Apple"]}))
+    archive = tmp_path / "alfred-json_2.1.0-valid_seen.tar.xz"
+    assert load_scene_objects(alfred_dir=archive) == {"FloorPlan1": ["Apple"]}
+    given = tmp_path / "other.json"
+    given.write_text(json.dumps({"FloorPlan2": []}))
+    assert load_scene_objects(given, alfred_dir=archive) == {"FloorPlan2": []}
+
+
 def test_scene_objects_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         load_scene_objects(tmp_path / "missing.json")

@@ -68,7 +68,7 @@ def run_rollout(args: argparse.Namespace) -> int:
     if args.navigate_target != "location" and args.planner != "expert":
         raise InvalidInput("--navigate-target applies to --planner expert only (a checkpoint plans in its own "
                            "convention, the templates navigate to each interaction's target)")
-    scene_objects = load_scene_objects(args.scene_objects)
+    scene_objects = load_scene_objects(args.scene_objects, args.alfred_dir)
     planner = make_planner(args.checkpoint, args.planner, args.classifier, args.device, args.history_length)
     episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
     if args.train_holdout is not None:

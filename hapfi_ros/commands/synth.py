@@ -94,7 +94,7 @@ def _check_out(out: Path) -> None:
 def run_synth(args: argparse.Namespace) -> int:
     out = Path(args.out)
     _check_out(out)
-    scene_objects = load_scene_objects(args.scene_objects)
+    scene_objects = load_scene_objects(args.scene_objects, args.alfred_dir)
     episodes = spread_over_task_types(load_episodes(args.alfred_dir, args.split, args.navigate_target), args.limit)
     if not episodes:
         raise InvalidInput(f"no episodes in split {args.split!r} of {args.alfred_dir}")

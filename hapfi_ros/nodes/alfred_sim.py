@@ -129,7 +129,7 @@ def episode_runs(options: argparse.Namespace) -> list[EpisodeRun]:
     if not episodes:
         raise InvalidInput(f"no episodes with a plan in split {options.split!r} of {options.alfred_dir}")
     if any(episode.floor_plan not in scene_objects for episode in episodes):
-        scene_objects = {**load_scene_objects(options.scene_objects), **scene_objects}
+        scene_objects = {**load_scene_objects(options.scene_objects, options.alfred_dir), **scene_objects}
     return [EpisodeRun(episode, options.seed, options.failure_rate, scene_objects, options.size, options.step_limit)
             for episode in episodes]
 
