@@ -21,7 +21,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -102,12 +102,9 @@ def measure(quick: bool) -> list[dict[str, Any]]:
     default_threads = torch.get_num_threads()
     rows = []
     try:
-        for load in ("quiet", "one core busy"):
-            if load == "quiet":
+        for load, beside in (("quiet", nullcontext()), ("one core busy", busy_core())):
+            with beside:
                 durations = step_durations(walks, repeats)
-            else:
-                with busy_core():
-                    durations = step_durations(walks, repeats)
             rows += [{"load": load, "threads": threads, **percentiles_ms(durations[threads])} for threads in THREADS]
     finally:
         torch.set_num_threads(default_threads)
@@ -120,8 +117,8 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     info = machine()
     print(f"threads (planner step on 1 and 2 torch threads, quiet and beside a busy process), "
           f"{describe_machine(info)}", flush=True)
-    env = dict(os.environ)  # importing hapfi_ros.nodes set GOMP_SPINCOUNT as for the nodes, unless it was set
-    child = subprocess.run([sys.executable, __file__, "--worker", *(["--quick"] if quick else [])], env=env,
+    # The child inherits GOMP_SPINCOUNT: importing hapfi_ros.nodes set it as for the nodes, unless it was set.
+    child = subprocess.run([sys.executable, __file__, "--worker", *(["--quick"] if quick else [])],
                            cwd=Path(__file__).parent, capture_output=True, text=True, check=False)
     if child.returncode != 0:
         raise SystemExit(f"threads worker failed ({child.returncode}):\n{child.stderr[-2000:]}")
@@ -134,7 +131,7 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
               f"p50 {row['p50_ms']:8.2f} ms, p99 {row['p99_ms']:8.2f} ms", flush=True)
     by_key = {(row["load"], row["threads"]): row["p50_ms"] for row in rows}
     result = {"machine": info, "quick": quick, "row": "full", "preset": "small",
-              "gomp_spincount": env["GOMP_SPINCOUNT"], "rows": rows,
+              "gomp_spincount": os.environ["GOMP_SPINCOUNT"], "rows": rows,
               "quiet_two_over_one_p50": round(by_key[("quiet", 2)] / by_key[("quiet", 1)], 2),
               "busy_two_over_one_p50": round(by_key[("one core busy", 2)] / by_key[("one core busy", 1)], 2)}
     print(f"  2 threads / 1 thread at p50: quiet {result['quiet_two_over_one_p50']:.2f}x, one core busy "

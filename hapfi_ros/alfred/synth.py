@@ -105,9 +105,10 @@ def executed_reports(episode: SyntheticEpisode) -> list[tuple[int, dict[str, Any
 def load_scene_objects(path: str | Path | None = None, alfred_dir: str | Path | None = None) -> dict[str, list[str]]:
     """The object types present in each floor plan: ``path``, else the ``scene_objects.json`` beside the ALFRED
     data ``alfred_dir`` (a json folder or archive) where there is one, else the shared data's."""
-    if path is None and alfred_dir is not None and (Path(alfred_dir).parent / "scene_objects.json").is_file():
-        path = Path(alfred_dir).parent / "scene_objects.json"
-    path = Path(path) if path is not None else DEFAULT_SCENE_OBJECTS
+    beside = Path(alfred_dir).parent / "scene_objects.json" if alfred_dir is not None else None
+    if path is None:
+        path = beside if beside is not None and beside.is_file() else DEFAULT_SCENE_OBJECTS
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"scene objects not found: {path} (pass the scene_objects.json of the ALFRED data)")
     try:
