@@ -42,7 +42,7 @@ def _ns(seconds: float) -> int:
     return int(seconds * 1e9)
 
 
-class Planner(Protocol):
+class StepPlanner(Protocol):
     """What the session needs of :class:`~hapfi_ros.streaming.StreamingPlanner`."""
 
     score_threshold: float
@@ -58,7 +58,7 @@ class Planner(Protocol):
 class PlanningSession:
     """One planner's episodes: which frame answers which step, HAPFI on it, the reply (module docstring)."""
 
-    def __init__(self, planner: Planner, *, uses_vision: bool, uses_boxes: bool, trigger: str = "executed",
+    def __init__(self, planner: StepPlanner, *, uses_vision: bool, uses_boxes: bool, trigger: str = "executed",
                  sync_slop_s: float = 0.02, frame_timeout_s: float = 2.0, logger: Any = None,
                  resolve: Callable[[str], str] = str, clock: Callable[[], int] = time.monotonic_ns) -> None:
         """``uses_vision`` / ``uses_boxes``: what the model's row reads; ``logger``: anything with ``info``,
