@@ -1,4 +1,4 @@
-"""The planner's protocol (../shared/DESIGN.md §2) as one plain object: parsed inputs in, sub-goal replies out.
+"""The planner's protocol (docs/design.md §2) as one plain object: parsed inputs in, sub-goal replies out.
 
 :class:`PlanningSession` owns the :class:`~hapfi_ros.step_assembler.StepAssembler` (which frame answers
 which step), the streaming planner (HAPFI and its cached history), the counters and the reply schema.

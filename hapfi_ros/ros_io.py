@@ -123,7 +123,7 @@ def _number(value: Any, what: str) -> float:
 
 
 def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections:
-    """Parse the detections JSON (../shared/DESIGN.md §3; labels checked against nothing: the model maps them)."""
+    """Parse the detections JSON (docs/design.md §3; labels checked against nothing: the model maps them)."""
     data = _load_json(text, limit, "detections message")
     if not isinstance(data, dict):
         raise InvalidInput("detections message must be a JSON object with stamp, width, height, detections")

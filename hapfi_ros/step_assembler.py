@@ -1,4 +1,4 @@
-"""The planner's step protocol (../shared/DESIGN.md §2) as a plain object: which frame answers which request.
+"""The planner's step protocol (docs/design.md §2) as a plain object: which frame answers which request.
 
 A frame is an image paired with the detections of the same stamp (within ``sync_slop_ns``). The
 assembler keeps a few recent frames and at most one open request:

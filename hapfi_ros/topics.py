@@ -1,4 +1,4 @@
-"""The topic names (../shared/DESIGN.md §3), shared by the nodes, the plan recorder, the launch file and the tests.
+"""The topic names (docs/design.md §3), shared by the nodes, the plan recorder, the launch file and the tests.
 
 All are relative, so ``--ros-args -r <name>:=...`` remaps them and ``-r __ns:=/robot1`` puts a whole
 robot's set in its namespace; only ``/diagnostics`` is absolute, as ROS diagnostics aggregators expect.

@@ -2,7 +2,7 @@
 
 Every process gets its own ROS_DOMAIN_ID (from one counter per test run), discovery limited to
 localhost and ROS logs under a temporary folder. :class:`Robot` is an in-process rclpy node in its own
-context that plays the robot's side of the step protocol (../shared/DESIGN.md §2: instruction, frames,
+context that plays the robot's side of the step protocol (docs/design.md §2: instruction, frames,
 executed reports) and listens to ``hapfi/subgoal`` and ``/diagnostics``.
 """
 

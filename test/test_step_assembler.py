@@ -1,4 +1,4 @@
-"""The step protocol (../shared/DESIGN.md §2), without ROS: pairing, step 0, executed reports, timeouts, duplicates."""
+"""The step protocol (docs/design.md §2), without ROS: pairing, step 0, executed reports, timeouts, duplicates."""
 
 from __future__ import annotations
 

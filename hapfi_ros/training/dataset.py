@@ -2,7 +2,7 @@
 
 A batch is a list of whole episodes: every frame of an episode is encoded once and each step's
 history term is the windowed mean of the frames before it (``HAPFI.history_means``), as the
-project's design (../shared/DESIGN.md §4) asks; the instruction is encoded once per episode. The
+project's design (docs/design.md §4) asks; the instruction is encoded once per episode. The
 sub-goal history of step n is the expert's sub-goals before n (teacher forcing: what the executor
 reports it did), or for a sequence collected closed loop (``dagger``) the sub-goals the planner executed.
 """
