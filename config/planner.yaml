@@ -1,9 +1,11 @@
-# Defaults of the hapfi_planner node (ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml),
-# in any namespace (a plain `hapfi_planner:` key would not reach /robot1/hapfi_planner).
+# Defaults of the hapfi_planner node, installed with the package; from any folder:
+#   ros2 run hapfi_ros planner --ros-args --params-file $(ros2 pkg prefix --share hapfi_ros)/config/planner.yaml
+# (launch/planner.launch.py loads it by default). They apply in any namespace (a plain `hapfi_planner:`
+# key would not reach /robot1/hapfi_planner).
 /**/hapfi_planner:
   ros__parameters:
     autostart: true              # configure and activate at start-up; false: wait for `ros2 lifecycle set`
-    checkpoint: ""               # checkpoint folder; "" = the shipped models/hapfi-full
+    checkpoint: ""               # checkpoint folder or shipped name (hapfi-lang, ...); "" = hapfi-full
     device: "cpu"                # torch device: cpu, cuda, cuda:0, ...
     threads: 1                   # torch CPU threads for inference; 0 = torch's default (one per core)
     history_length: 0            # l, the number of past steps averaged; 0 = the checkpoint's own

@@ -59,13 +59,12 @@ class Stopped(Exception):
 
 
 def resolve_episode_bags(spec: str) -> list[Path]:
-    """An episode bag folder, a folder of bags (all, in order), or a name under the installed bags/."""
+    """An episode bag folder, a folder of bags (all, in order), or a shipped name (``bags/<episode>``, a bare
+    ``<episode>``, ``bags/`` for all)."""
     from hapfi_ros.alfred.bags import find_episode_bags
     from hapfi_ros.paths import find_shipped_path
 
-    path = Path(spec)
-    if not path.exists():
-        path = find_shipped_path("bags", spec)
+    path = find_shipped_path("bags", spec)
     bags = find_episode_bags(path)
     if not bags:
         raise InvalidInput(f"no episode bags (folders with metadata.yaml) in {path}")

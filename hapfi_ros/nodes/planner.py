@@ -9,7 +9,8 @@ frees the model; ``autostart`` (default) configures and activates. Every callbac
 thread and plans the step it completes at once (a worker thread starved the callbacks of the GIL under a
 flood of frames); meanwhile DDS keeps the newest camera frames and every executed report.
 
-    ros2 run hapfi_ros planner --ros-args --params-file config/planner.yaml -p checkpoint:=models/hapfi-full
+    ros2 run hapfi_ros planner --ros-args \\
+        --params-file $(ros2 pkg prefix --share hapfi_ros)/config/planner.yaml -p checkpoint:=hapfi-full
 """
 
 from __future__ import annotations

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -67,7 +66,8 @@ class PlannerParameter:
 PARAMETERS: tuple[PlannerParameter, ...] = (
     PlannerParameter("autostart", True, "configure and activate at start-up; false: wait for ros2 lifecycle set",
                      STARTUP),
-    PlannerParameter("checkpoint", "", "HAPFI checkpoint folder; empty = the shipped models/hapfi-full"),
+    PlannerParameter("checkpoint", "", "HAPFI checkpoint folder or shipped name (hapfi-full, hapfi-lang, ...); "
+                     "empty = the shipped models/hapfi-full"),
     PlannerParameter("device", "cpu", "torch device: cpu, cuda, cuda:0, ..."),
     PlannerParameter("threads", 1, "torch CPU threads for inference; 0 = torch's default, one per core (two "
                      "threads are about 20 % faster on an idle machine and 10x slower when another process "
@@ -138,19 +138,19 @@ def load_planner(checkpoint: str, device: str, history_length: int, score_thresh
     import torch
 
     from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
-    from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
+    from hapfi_ros.paths import find_shipped_model
     from hapfi_ros.streaming import StreamingPlanner
 
     if threads:
         torch.set_num_threads(threads)
     try:
-        folder = Path(checkpoint) if checkpoint else find_shipped_model(DEFAULT_MODEL)
+        folder = find_shipped_model(checkpoint)
         model, tokenizer, _ = load_checkpoint(folder, device)
         planner = StreamingPlanner(model, tokenizer, history_length=history_length or None, device=device,
                                    score_threshold=score_threshold)
     except (CheckpointError, InvalidInput, FileNotFoundError, NotADirectoryError, RuntimeError) as error:
         raise StartupError(f"cannot load the checkpoint: {error}; pass one with "
-                           "--ros-args -p checkpoint:=<folder>") from None
+                           "--ros-args -p checkpoint:=<folder or shipped name>") from None
     return planner, model.config, folder
 
 
