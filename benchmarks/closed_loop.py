@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 VALID_SEEN_TAR = REPO.parent / "shared" / "data" / "alfred" / "alfred-json_2.1.0-valid_seen.tar.xz"
 HAPFI = Path(sys.executable).parent / "hapfi"
 #: (row name, ``hapfi rollout`` arguments that choose the planner).
-PLANNERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+ROLLOUT_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("hapfi-full", ("--checkpoint", "models/hapfi-full")),
     ("hapfi-lang-synth", ("--checkpoint", "models/hapfi-lang-synth")),
     ("film", ("--planner", "film")),
@@ -54,7 +54,7 @@ def collect(args: argparse.Namespace) -> dict[str, dict[float, dict]]:
     """Every planner's summary at every rate, run where missing (or with ``--rerun``)."""
     args.results.mkdir(parents=True, exist_ok=True)
     found: dict[str, dict[float, dict]] = {}
-    for name, planner in PLANNERS:
+    for name, planner in ROLLOUT_ROWS:
         for rate in args.rates:
             path = result_path(args, name, rate)
             if args.rerun or not path.exists():

@@ -1,6 +1,7 @@
 """Closed-loop rollouts: a planner drives ``executor.EpisodeRun`` through whole episodes, scored by task success.
 
-Planners (``make_planner``):
+Above the ALFRED simulator (``alfred.executor``), the model and the streaming planner: the harness that joins
+them. Planners (``make_closed_loop_planner``):
 - a HAPFI checkpoint, closed loop: at each step it gets the frame and detections that the executor rendered
   of the state its own sub-goals led to, and its sub-goal history is what it chose itself and the executor
   carried out (a refused sub-goal stays out of it and is not proposed again until one succeeds), through
@@ -25,15 +26,16 @@ from hapfi_ros.alfred.executor import EpisodeRun
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.subgoal import SubGoal
+from hapfi_ros.training.baselines import TEMPLATE_PLANNERS, make_template_planner, template_plan
 
 EXPERT = "expert"
-PLANNERS = ("film", "oracle-template", EXPERT)
+CLOSED_LOOP_PLANNERS = (*TEMPLATE_PLANNERS, EXPERT)
 #: Episodes run side by side (one batched forward per step for a checkpoint).
 BATCH_EPISODES = 32
 STOP = SubGoal("Stop")
 
 
-class RolloutPlanner(Protocol):
+class ClosedLoopPlanner(Protocol):
     """A planner run closed loop over a batch of episodes."""
 
     name: str
@@ -96,41 +98,40 @@ class CheckpointRollout:
             planner.reset(episode.instruction)
 
     def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
-        from hapfi_ros.streaming import Frame, step_together
+        from hapfi_ros.streaming import PlannerInput, step_together
 
         frames = []
         for run in runs:
             if self.uses_frames:
                 observation = run.observation()
                 message = observation.detections
-                frames.append(Frame(observation.image, message["detections"], message["width"], message["height"]))
+                frames.append(PlannerInput(observation.image, message["detections"], message["width"],
+                                           message["height"]))
             else:
-                frames.append(Frame())
+                frames.append(PlannerInput())
         return [prediction.subgoal for prediction in step_together([self.planners[i] for i in indices], frames)]
 
     def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
         self.planners[index].executed(subgoal, success)
 
 
-def make_planner(checkpoint: str | None = None, planner: str | None = None, classifier: str | None = None,
-                 device: str = "cpu", history_length: int | None = None) -> RolloutPlanner:
-    """The checkpoint's planner, or the named one of PLANNERS."""
+def make_closed_loop_planner(checkpoint: str | None = None, planner: str | None = None,
+                             classifier: str | None = None, device: str = "cpu",
+                             history_length: int | None = None) -> ClosedLoopPlanner:
+    """The checkpoint's planner, or the named one of CLOSED_LOOP_PLANNERS."""
     if (checkpoint is None) == (planner is None):
-        raise InvalidInput("give a HAPFI checkpoint or one of the planners " + ", ".join(PLANNERS))
+        raise InvalidInput("give a HAPFI checkpoint or one of the planners " + ", ".join(CLOSED_LOOP_PLANNERS))
     if checkpoint is not None:
         return CheckpointRollout(checkpoint, device, history_length)
     if planner == EXPERT:
         return PlanReplay(EXPERT, lambda episode: episode.subgoals)
-    from hapfi_ros.training.baselines import PLANNERS as TEMPLATE_PLANNERS
-    from hapfi_ros.training.baselines import make_template_planner, template_plan
-
     if planner not in TEMPLATE_PLANNERS:
-        raise InvalidInput(f"unknown planner {planner!r}; expected one of {', '.join(PLANNERS)}")
+        raise InvalidInput(f"unknown planner {planner!r}; expected one of {', '.join(CLOSED_LOOP_PLANNERS)}")
     templates = make_template_planner(planner, classifier)
     return PlanReplay(planner, lambda episode: template_plan(templates.arguments(episode)))
 
 
-def rollout(episodes: Sequence[Episode], planner: RolloutPlanner, seed: int = 0, failure_rate: float = 0.0,
+def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int = 0, failure_rate: float = 0.0,
             scene_objects: dict[str, list[str]] | None = None, size: int = 300,
             batch_episodes: int = BATCH_EPISODES, progress: bool = True,
             finished: Callable[[EpisodeRun], None] | None = None) -> list[dict]:

@@ -180,12 +180,13 @@ class StreamingPlanner:
         Only the current frame is encoded (only what the row uses); afterwards its embedding joins
         the history buffer as part of O_<n+1.
         """
-        return step_together([self], [Frame(rgb, detections, width, height)])[0]
+        return step_together([self], [PlannerInput(rgb, detections, width, height)])[0]
 
 
 @dataclass
-class Frame:
-    """The current frame of one episode for ``step_together``: image and detections, as ``StreamingPlanner.step``."""
+class PlannerInput:
+    """What one episode's planner is given at a step for ``step_together``: the current image and detections,
+    as ``StreamingPlanner.step`` takes them."""
 
     rgb: np.ndarray | None = None
     detections: Sequence[Mapping] | None = None
@@ -200,7 +201,7 @@ def _stack_padded(tensors: Sequence[Tensor]) -> Tensor:
                       for tensor in tensors])
 
 
-def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Frame]) -> list[Prediction]:
+def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[PlannerInput]) -> list[Prediction]:
     """One step of several episodes in one batched forward: ``planners[i].step(frames[i])`` for every i.
 
     The planners must share one model; each keeps its own instruction and history. Padding changes no

@@ -8,6 +8,7 @@ import json
 import pytest
 
 from hapfi_ros import cli
+from hapfi_ros.alfred.goals import TaskArguments
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.evaluation.metrics import evaluate_planner
 from hapfi_ros.paths import find_shipped_model
@@ -15,7 +16,6 @@ from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.baselines import (
     FilmPlanner,
     OracleTemplatePlanner,
-    TaskArguments,
     add_target,
     align_by_index,
     align_with_history,

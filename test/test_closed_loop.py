@@ -19,10 +19,9 @@ from mcap_ros2.decoder import DecoderFactory
 from hapfi_ros import cli
 from hapfi_ros.alfred.bags import BagError, BagWriter, executable_episodes, find_episode_bags, write_episode_bag
 from hapfi_ros.alfred.executor import EpisodeRun
-from hapfi_ros.alfred.rollout import CheckpointRollout, make_planner, rollout
 from hapfi_ros.alfred.synth import render_episode
-from hapfi_ros.alfred.trajectories import Episode, load_episodes
-from hapfi_ros.commands.synth import spread_over_task_types
+from hapfi_ros.alfred.trajectories import Episode, load_episodes, spread_over_task_types
+from hapfi_ros.closed_loop import CheckpointRollout, make_closed_loop_planner, rollout
 from hapfi_ros.demo import closed_loop_line
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.outcomes import summarize
@@ -222,7 +221,7 @@ def test_a_rendered_bag_runs_the_closed_loop_of_its_episode(fixture_episodes, tm
 
 def test_score_reports_the_task_outcomes_of_a_closed_loop_recording(fixture_episodes, scenes, tmp_path,
                                                                     capsys) -> None:
-    outcomes = rollout(fixture_episodes, make_planner(planner="expert"), 1, 1.0, scenes, 32, progress=False)
+    outcomes = rollout(fixture_episodes, make_closed_loop_planner(planner="expert"), 1, 1.0, scenes, 32, progress=False)
     with BagWriter(tmp_path / "closed_loop") as bag:
         for time_ns, (episode, outcome) in enumerate(zip(fixture_episodes, outcomes, strict=True)):
             bag.write_string(EPISODE, json.dumps(episode.metadata("synthetic")), time_ns)

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from hapfi_ros.alfred.rollout import CheckpointRollout
+from hapfi_ros.closed_loop import CheckpointRollout
 from hapfi_ros.paths import find_shipped_model
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dagger import MAX_DISAGREEMENTS, collect

@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 
 from hapfi_ros.alfred.executor import EpisodeRun, Executor, default_step_limit
-from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal
+from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, TaskArguments
 from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, with_location_targets
 from hapfi_ros.alfred.world import WorldState
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.subgoal import SubGoal
-from hapfi_ros.training.baselines import TaskArguments
 from hapfi_ros.vocab import TASK_TYPES
 
 from .conftest import FIXTURE_ALFRED

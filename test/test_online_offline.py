@@ -19,7 +19,7 @@ from hapfi_ros.model.heads import decode
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
 from hapfi_ros.topics import SUBGOAL
 from hapfi_ros.training.dataset import from_synthetic, make_batch
-from hapfi_ros.training.prediction import CheckpointPlanner, batch_logits
+from hapfi_ros.training.prediction import TeacherForcedCheckpoint, batch_logits
 
 from .test_nodes import DOMAINS, HAPFI, PLANNER, PLAYER, read_bag, ros_env, wait_for_text
 
@@ -29,7 +29,7 @@ SCORED = ("steps", "episodes", "actions", "objects", "receptacles", "total", "pl
 
 def offline_predictions(checkpoint, bags) -> dict[tuple[str, int], tuple[dict, dict]]:
     """(episode, step) -> (predicted sub-goal dict, softmax score of each argmax) from the batched forward."""
-    planner = CheckpointPlanner(str(checkpoint))
+    planner = TeacherForcedCheckpoint(str(checkpoint))
     result = {}
     for bag in bags:
         sequence = from_synthetic(read_episode_bag(bag))

@@ -6,8 +6,8 @@ import pytest
 
 from hapfi_ros import cli
 from hapfi_ros.alfred.executor import EpisodeRun
-from hapfi_ros.alfred.rollout import CheckpointRollout, PlanReplay, make_planner, rollout
 from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.closed_loop import CheckpointRollout, PlanReplay, make_closed_loop_planner, rollout
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.outcomes import summarize
 from hapfi_ros.paths import find_shipped_model
@@ -39,7 +39,7 @@ def test_summary_defines_recovery_over_episodes_with_failures() -> None:
 
 
 def test_the_expert_succeeds_without_failures_and_fails_open_loop_with_them(fixture_episodes, scenes) -> None:
-    expert = make_planner(planner="expert")
+    expert = make_closed_loop_planner(planner="expert")
     clean = summarize(rollout(fixture_episodes, expert, seed=1, scene_objects=scenes, size=32, progress=False))
     assert clean["success_rate"] == 100.0 and clean["failures_injected"] == 0
     assert clean["steps_per_episode"] == clean["expert_steps_per_episode"]
@@ -49,7 +49,7 @@ def test_the_expert_succeeds_without_failures_and_fails_open_loop_with_them(fixt
 
 @pytest.mark.parametrize("name", ["oracle-template", "film"])
 def test_template_planners_run_their_plan_without_replanning(name, fixture_episodes, scenes) -> None:
-    templates = make_planner(planner=name)
+    templates = make_closed_loop_planner(planner=name)
     outcomes = rollout(fixture_episodes, templates, seed=0, scene_objects=scenes, size=32, progress=False)
     assert all(o["stopped"] for o in outcomes)
     templates.begin(fixture_episodes)

@@ -12,7 +12,7 @@ from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode, decode_avoiding, ranked_candidates, subgoal_of
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts
-from hapfi_ros.streaming import Frame, HistoryBuffer, Prediction, StreamingPlanner, step_together
+from hapfi_ros.streaming import HistoryBuffer, PlannerInput, Prediction, StreamingPlanner, step_together
 from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
@@ -254,7 +254,7 @@ def test_step_together_avoids_each_planners_refused_subgoals():
     planners = [StreamingPlanner(model, tokenizer) for _ in range(2)]
     for planner in planners:
         planner.reset(TEXTS[0])
-    frames = [Frame(images[0], detections[0]), Frame(images[0], detections[0])]
+    frames = [PlannerInput(images[0], detections[0]), PlannerInput(images[0], detections[0])]
     first = step_together(planners, frames)
     planners[0].executed(first[0].subgoal, success=False)
     planners[1].executed(first[1].subgoal)

@@ -31,14 +31,40 @@ from typing import Any
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import FIXTURES, STANDALONE, WorldState, is_fixed_receptacle
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.training.baselines import TaskArguments
-from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, RECEPTACLE_INDEX
+from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, RECEPTACLE_INDEX, TASK_TYPES
 
 SLICED = "Sliced"
 HEATED, COOLED, CLEANED = "heated", "cooled", "cleaned"
 #: The change each of the three change tasks needs.
 CHANGE_OF_TASK: dict[str, str] = {"pick_clean_then_place_in_recep": CLEANED, "pick_heat_then_place_in_recep": HEATED,
                                   "pick_cool_then_place_in_recep": COOLED}
+
+
+@dataclass(frozen=True)
+class TaskArguments:
+    """ALFRED's task arguments: the task type and its targets (``empty`` where none), what a goal and FILM's
+    templates (``training.baselines``) take."""
+
+    task_type: str
+    object_target: str
+    parent_target: str = EMPTY
+    mrecep_target: str = EMPTY
+    sliced: bool = False
+
+    def __post_init__(self) -> None:
+        if self.task_type not in TASK_TYPES:
+            raise InvalidInput(f"unknown task type {self.task_type!r}; expected one of {TASK_TYPES}")
+
+    @classmethod
+    def from_pddl_params(cls, task_type: str, params: dict[str, Any]) -> TaskArguments:
+        """ALFRED's ground truth (``traj_data.json`` ``pddl_params``) as template arguments."""
+
+        def name(key: str) -> str:
+            value = str(params.get(key) or "")
+            return CANONICAL_NAME.get(value.lower(), value) if value else EMPTY
+
+        return cls(task_type, name("object_target"), name("parent_target"), name("mrecep_target"),
+                   bool(params.get("object_sliced", False)))
 
 
 @dataclass
@@ -77,7 +103,7 @@ def instances(state: WorldState, changes: Changes) -> list[tuple[str, str | None
 
 @dataclass(frozen=True)
 class Goal:
-    """One task's goal: ALFRED's task arguments (``baselines.TaskArguments``, what FILM's templates take too)
+    """One task's goal: ALFRED's task arguments (``TaskArguments``, what FILM's templates take too)
     and the lamp of a look-at task."""
 
     task: TaskArguments

@@ -16,7 +16,7 @@ from typing import Any
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.subgoal import SubGoal
-from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, NAVIGATE_TARGETS, RECEPTACLE_INDEX
+from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, NAVIGATE_TARGETS, RECEPTACLE_INDEX, TASK_TYPES
 
 TRAJECTORY_FILE = "traj_data.json"
 
@@ -287,3 +287,23 @@ def load_episodes(source: str | Path, split: str, navigate_target: str = "locati
             continue
         episodes.extend(episodes_from_trajectory(traj, name, split, navigate_target, report.unmapped))
     return episodes
+
+
+def spread_over_task_types(episodes: list[Episode], limit: int | None) -> list[Episode]:
+    """``limit`` episodes taken in turn from each task type (different trajectories first); all if None."""
+    if limit is None:
+        return episodes
+    if limit < 1:
+        raise InvalidInput(f"--limit must be at least 1, got {limit}")
+    by_type: dict[str, list[Episode]] = {}
+    for episode in sorted(episodes, key=lambda e: (e.annotation_index, e.episode_id)):
+        by_type.setdefault(episode.task_type, []).append(episode)
+    order = [t for t in TASK_TYPES if t in by_type] + sorted(set(by_type) - set(TASK_TYPES))
+    picked: list[Episode] = []
+    depth = 0
+    while len(picked) < min(limit, len(episodes)):
+        for task_type in order:
+            if depth < len(by_type[task_type]) and len(picked) < limit:
+                picked.append(by_type[task_type][depth])
+        depth += 1
+    return picked

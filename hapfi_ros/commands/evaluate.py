@@ -12,8 +12,8 @@ from tqdm import tqdm
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.commands.common import add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.evaluation.metrics import EpisodePlanner, Scorer, evaluate_planner, format_table, step_kind_table
-from hapfi_ros.training.baselines import ALIGNMENTS, PLANNERS, make_template_planner
+from hapfi_ros.evaluation.metrics import Scorer, TeacherForcedPlanner, evaluate_planner, format_table, step_kind_table
+from hapfi_ros.training.baselines import ALIGNMENTS, TEMPLATE_PLANNERS, make_template_planner
 from hapfi_ros.vocab import NAVIGATE_TARGETS
 
 if TYPE_CHECKING:
@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "ALFRED json (language row) or on episode bags (any row; visual rows need frames).")
     which = evaluate.add_mutually_exclusive_group(required=True)
     which.add_argument("--checkpoint", help="HAPFI checkpoint folder (e.g. models/hapfi-lang)")
-    which.add_argument("--planner", choices=PLANNERS,
+    which.add_argument("--planner", choices=TEMPLATE_PLANNERS,
                        help="film: FILM's templates fed the instruction classifier's predictions; "
                             "oracle-template: the templates fed ALFRED's ground-truth arguments")
     source = evaluate.add_mutually_exclusive_group(required=True)
@@ -63,16 +63,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.set_defaults(func=run_evaluate)
 
 
-def make_planner(args: argparse.Namespace) -> tuple[EpisodePlanner, dict]:
+def make_teacher_forced_planner(args: argparse.Namespace) -> tuple[TeacherForcedPlanner, dict]:
     """The planner the arguments ask for, and what identifies it in the results."""
     if args.classifier and args.planner != "film":
         raise InvalidInput("--classifier applies to --planner film only")
     if args.alignment and not args.planner:
         raise InvalidInput("--alignment applies to the template planners (--planner) only")
     if args.checkpoint:
-        from hapfi_ros.training.prediction import CheckpointPlanner
+        from hapfi_ros.training.prediction import TeacherForcedCheckpoint
 
-        planner = CheckpointPlanner(args.checkpoint, args.device, args.history_length)
+        planner = TeacherForcedCheckpoint(args.checkpoint, args.device, args.history_length)
         convention = planner.config.navigate_target
         if args.navigate_target not in (None, convention):
             raise InvalidInput(f"{args.checkpoint} learned the {convention!r} Navigate convention; "
@@ -142,7 +142,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
     if args.ablate and not args.bags:
         raise InvalidInput("--ablate frames needs episode bags (--bags FOLDER) and a checkpoint")
-    planner, identity = make_planner(args)
+    planner, identity = make_teacher_forced_planner(args)
     if args.ablate:
         identity["ablate"] = args.ablate
     if args.bags:

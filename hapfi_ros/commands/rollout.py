@@ -8,11 +8,10 @@ import json
 from pathlib import Path
 from typing import TextIO
 
-from hapfi_ros.alfred.rollout import BATCH_EPISODES, PLANNERS, make_planner, rollout
 from hapfi_ros.alfred.synth import load_scene_objects
-from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
+from hapfi_ros.closed_loop import BATCH_EPISODES, CLOSED_LOOP_PLANNERS, make_closed_loop_planner, rollout
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
-from hapfi_ros.commands.synth import spread_over_task_types
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.outcomes import format_summary, summarize
 from hapfi_ros.training.dataset import HOLDOUT_FRACTION, in_holdout
@@ -27,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "condition of ALFRED's own goal holds at Stop (within twice the expert plan plus 5 steps).")
     which = command.add_mutually_exclusive_group(required=True)
     which.add_argument("--checkpoint", help="HAPFI checkpoint folder (e.g. models/hapfi-full), run closed loop")
-    which.add_argument("--planner", choices=PLANNERS,
+    which.add_argument("--planner", choices=CLOSED_LOOP_PLANNERS,
                        help="film / oracle-template: FILM's template plan of the classifier's / the true task "
                             "arguments, executed without re-planning; expert: ALFRED's plan replayed open loop")
     add_alfred_args(command)
@@ -69,7 +68,7 @@ def run_rollout(args: argparse.Namespace) -> int:
         raise InvalidInput("--navigate-target applies to --planner expert only (a checkpoint plans in its own "
                            "convention, the templates navigate to each interaction's target)")
     scene_objects = load_scene_objects(args.scene_objects, args.alfred_dir)
-    planner = make_planner(args.checkpoint, args.planner, args.classifier, args.device, args.history_length)
+    planner = make_closed_loop_planner(args.checkpoint, args.planner, args.classifier, args.device, args.history_length)
     episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
     if args.train_holdout is not None:
         episodes = [episode for episode in episodes if in_holdout(episode.episode_id, args.train_holdout)]

@@ -14,10 +14,9 @@ from hapfi_ros.alfred.bags import write_episode_bag
 from hapfi_ros.alfred.convert import convert_episodes, load_detections
 from hapfi_ros.alfred.render import draw_boxes
 from hapfi_ros.alfred.synth import SyntheticEpisode, load_scene_objects, render_episode
-from hapfi_ros.alfred.trajectories import Episode, load_episodes
+from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.vocab import TASK_TYPES
 
 GRID_COLUMNS = 4
 
@@ -25,26 +24,6 @@ GRID_COLUMNS = 4
 def bag_folder_name(episode_id: str) -> str:
     """A safe folder name for an episode id (``trial_T2019...:0`` -> ``trial_T2019..._0``)."""
     return re.sub(r"[^A-Za-z0-9_.-]", "_", episode_id)
-
-
-def spread_over_task_types(episodes: list[Episode], limit: int | None) -> list[Episode]:
-    """``limit`` episodes taken in turn from each task type (different trajectories first); all if None."""
-    if limit is None:
-        return episodes
-    if limit < 1:
-        raise InvalidInput(f"--limit must be at least 1, got {limit}")
-    by_type: dict[str, list[Episode]] = {}
-    for episode in sorted(episodes, key=lambda e: (e.annotation_index, e.episode_id)):
-        by_type.setdefault(episode.task_type, []).append(episode)
-    order = [t for t in TASK_TYPES if t in by_type] + sorted(set(by_type) - set(TASK_TYPES))
-    picked: list[Episode] = []
-    depth = 0
-    while len(picked) < min(limit, len(episodes)):
-        for task_type in order:
-            if depth < len(by_type[task_type]) and len(picked) < limit:
-                picked.append(by_type[task_type][depth])
-        depth += 1
-    return picked
 
 
 def write_bags(episodes: list[SyntheticEpisode], out: Path, description: str) -> list[Path]:

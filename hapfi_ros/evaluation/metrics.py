@@ -59,7 +59,7 @@ class StepRecord:
                 self.predicted.receptacle == self.expert.receptacle)
 
 
-class EpisodePlanner(Protocol):
+class TeacherForcedPlanner(Protocol):
     """Anything that predicts one sub-goal per step of an episode under teacher forcing.
 
     The prediction for step n may use the true sub-goals before n, never those at or after n.
@@ -251,7 +251,7 @@ def step_kind_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def evaluate_planner(planner: EpisodePlanner, episodes: Sequence[Episode], progress: bool = True) -> Scorer:
+def evaluate_planner(planner: TeacherForcedPlanner, episodes: Sequence[Episode], progress: bool = True) -> Scorer:
     """Score ``planner`` on every episode (teacher forcing), with a progress bar."""
     scorer = Scorer()
     for episode in tqdm(episodes, desc="evaluate", unit="episode", disable=not progress):

@@ -118,8 +118,7 @@ def episode_runs(options: argparse.Namespace) -> list[EpisodeRun]:
     from hapfi_ros.alfred.bags import executable_episodes
     from hapfi_ros.alfred.executor import EpisodeRun
     from hapfi_ros.alfred.synth import load_scene_objects
-    from hapfi_ros.alfred.trajectories import load_episodes
-    from hapfi_ros.commands.synth import spread_over_task_types
+    from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
 
     if options.episode is not None:
         episodes, scene_objects = executable_episodes(resolve_episode_bags(options.episode))

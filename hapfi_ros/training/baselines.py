@@ -27,52 +27,25 @@ Two ways to score a template planner under teacher forcing (``ALIGNMENTS``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
+from hapfi_ros.alfred.goals import TaskArguments
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.subgoal import SubGoal
-from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, OBJECT_INDEX, TASK_TYPES
+from hapfi_ros.vocab import EMPTY, OBJECT_INDEX
 
 #: FILM's names for the receptacle part of sinks and bathtubs.
 BASIN = {"Sink": "SinkBasin", "Bathtub": "BathtubBasin"}
 #: Receptacles that FILM opens before a Put and closes after it.
 OPEN_TO_PUT = ("Fridge", "Cabinet", "Microwave", "Drawer", "Safe")
-PLANNERS = ("film", "oracle-template")
+TEMPLATE_PLANNERS = ("film", "oracle-template")
 ALIGNMENTS = ("history", "index")
 #: History alignment: how many template steps ahead an interaction of the history is looked for. Chosen on
 #: ALFRED train (every 10th annotation, oracle template, ``object``: Total 82.07 with 1 or 2, 80.87 with 3,
 #: 78.26 unbounded), never on valid_seen.
 LOOKAHEAD = 2
 SHIPPED_CLASSIFIER = "film-classifier"
-
-
-@dataclass(frozen=True)
-class TaskArguments:
-    """What a template needs: the task type and its arguments (``empty`` where none)."""
-
-    task_type: str
-    object_target: str
-    parent_target: str = EMPTY
-    mrecep_target: str = EMPTY
-    sliced: bool = False
-
-    def __post_init__(self) -> None:
-        if self.task_type not in TASK_TYPES:
-            raise InvalidInput(f"unknown task type {self.task_type!r}; expected one of {TASK_TYPES}")
-
-    @classmethod
-    def from_pddl_params(cls, task_type: str, params: dict[str, Any]) -> TaskArguments:
-        """ALFRED's ground truth (``traj_data.json`` ``pddl_params``) as template arguments."""
-
-        def name(key: str) -> str:
-            value = str(params.get(key) or "")
-            return CANONICAL_NAME.get(value.lower(), value) if value else EMPTY
-
-        return cls(task_type, name("object_target"), name("parent_target"), name("mrecep_target"),
-                   bool(params.get("object_sliced", False)))
 
 
 def add_target(receptacle: str, held: str) -> list[SubGoal]:
@@ -262,9 +235,9 @@ def decode_arguments(probabilities: dict[str, dict[str, float]]) -> TaskArgument
 
 def make_template_planner(name: str, classifier_folder: str | Path | None = None,
                           alignment: str = ALIGNMENTS[0]) -> OracleTemplatePlanner:
-    """The planner called ``name`` (one of PLANNERS), scored with ``alignment`` (one of ALIGNMENTS)."""
+    """The planner called ``name`` (one of TEMPLATE_PLANNERS), scored with ``alignment`` (one of ALIGNMENTS)."""
     if name == "film":
         return FilmPlanner(classifier_folder, alignment)
     if name == "oracle-template":
         return OracleTemplatePlanner(alignment)
-    raise InvalidInput(f"unknown planner {name!r}; expected one of {PLANNERS}")
+    raise InvalidInput(f"unknown planner {name!r}; expected one of {TEMPLATE_PLANNERS}")

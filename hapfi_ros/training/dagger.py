@@ -4,7 +4,7 @@ Teacher forcing only shows the planner the expert's path: its sub-goal history i
 its frames are those of the expert's states (with ``hapfi synth``'s injected failures as the only detours),
 so a closed-loop planner that goes wrong once meets states it never trained on. DAgger (dataset
 aggregation, Ross et al. 2011) rolls the planner itself out, here a HAPFI checkpoint driving the symbolic
-executor (``rollout.CheckpointRollout`` on ``executor.EpisodeRun``, with injected failures), and labels
+executor (``closed_loop.CheckpointRollout`` on ``executor.EpisodeRun``, with injected failures), and labels
 every state it reaches with the correct next sub-goal from the world state and the expert plan
 (``correction.Oracle``). Each episode becomes a ``StepSequence`` of the frames and detections the planner
 saw, the sub-goals it executed as its history and the oracle's labels as targets, to be trained on beside
@@ -27,9 +27,9 @@ from tqdm import tqdm
 
 from hapfi_ros.alfred.correction import ExpertPath, Oracle
 from hapfi_ros.alfred.executor import EpisodeRun
-from hapfi_ros.alfred.rollout import BATCH_EPISODES, CheckpointRollout
 from hapfi_ros.alfred.synth import load_scene_objects
 from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.closed_loop import BATCH_EPISODES, CheckpointRollout
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import StepSequence
 

@@ -88,8 +88,8 @@ def predict_sequences(model: HAPFI, tokenizer, sequences: Sequence[StepSequence]
     return out
 
 
-class CheckpointPlanner:
-    """A HAPFI checkpoint as an episode planner for the evaluator (teacher forcing, one episode a forward)."""
+class TeacherForcedCheckpoint:
+    """A HAPFI checkpoint as the evaluator's ``TeacherForcedPlanner`` (teacher forcing, one episode a forward)."""
 
     def __init__(self, folder: str, device: str = "cpu", history_length: int | None = None):
         from hapfi_ros.model.checkpoint import load_checkpoint

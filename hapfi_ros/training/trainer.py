@@ -222,7 +222,7 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
     """DAgger (``dagger``): the states ``closed_loop_from`` reaches on ``closed_loop_episodes`` of the train
     episodes drawn with the seed, frames rendered at ``image_size`` (the trained model's, as its other
     episodes), labelled by the oracle, their frames cached when ``cache_model`` is given."""
-    from hapfi_ros.alfred.rollout import CheckpointRollout
+    from hapfi_ros.closed_loop import CheckpointRollout
     from hapfi_ros.training.dagger import collect
 
     planner = CheckpointRollout(options.closed_loop_from, device)
