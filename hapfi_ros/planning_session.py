@@ -49,7 +49,7 @@ class StepPlanner(Protocol):
 
     def reset(self, instruction: str) -> None: ...
 
-    def executed(self, subgoal: SubGoal, success: bool = True) -> None: ...
+    def executed(self, subgoal: SubGoal, success: bool = True, reason: str = "") -> None: ...
 
     def step(self, rgb: np.ndarray | None = None, detections: list[dict] | None = None,
              width: int | None = None, height: int | None = None) -> Any: ...
@@ -147,7 +147,7 @@ class PlanningSession:
         self.failed_reports += not report.success
         # A step still open is answered (stale) before the report joins the sub-goal history.
         replies = self._plan_all([item for item in ready if item.step != self.assembler.step], now_ns)
-        self.planner.executed(report.subgoal, not report.refused)
+        self.planner.executed(report.subgoal, not report.refused, report.reason)
         return replies + self._plan_all([item for item in ready if item.step == self.assembler.step], now_ns)
 
     def poll(self, now_ns: int) -> list[dict[str, Any]]:

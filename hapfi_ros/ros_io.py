@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.refusals import check_refusal
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import class_id_of_label
 
@@ -242,6 +243,8 @@ def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
     reason = data.get("reason", "")
     if not isinstance(reason, str):
         raise InvalidInput(f"executed report reason must be a string, got {reason!r:.80}")
+    if reason:
+        check_refusal(reason)
     return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"), step,
                           refused=not success and bool(reason))
 

@@ -100,6 +100,26 @@ def stop_group(process: subprocess.Popen, signum: int = signal.SIGINT, timeout: 
             from None
 
 
+def session_processes(session: int) -> list[int]:
+    """The processes still alive in session ``session`` (a :func:`start_sourced` process's pid is its session id)."""
+    alive = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if os.getsid(int(entry.name)) == session:
+                    alive.append(int(entry.name))
+            except ProcessLookupError:
+                continue
+    return alive
+
+
+def installed_share(env: dict[str, str]) -> Path:
+    """``ros2 pkg prefix --share hapfi_ros``: the installed share folder (config/planner.yaml, launch/, ...)."""
+    result = run_sourced(["ros2", "pkg", "prefix", "--share", "hapfi_ros"], env)
+    assert result.returncode == 0, result.stdout
+    return Path(result.stdout.strip())
+
+
 def ros2_until(args: Sequence[str], env: dict[str, str], done: Callable[[subprocess.CompletedProcess], bool],
                timeout: float = NODE_TIMEOUT_S, what: str = "") -> subprocess.CompletedProcess:
     """Rerun ``ros2 ARGS`` until ``done(result)`` (for verbs that find no node before discovery has run)."""

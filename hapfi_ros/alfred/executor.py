@@ -5,10 +5,11 @@ plan can be executed (``executable_world``), from the trajectory under the ``loc
 random stream of ``hapfi synth`` (``synth.episode_rng``): a seed gives every planner, under either Navigate
 convention, the same room and the same failures. Frames are drawn by synth's renderer with its detector
 noise. Effects are the world model's own (``WorldBuilder.apply``); the executor adds ALFRED's
-preconditions. A sub-goal whose precondition fails changes nothing and reports success false:
+preconditions. A sub-goal whose precondition fails changes nothing and reports success false with its reason,
+a word of ``refusals.REFUSALS`` (and the words for a reader, ``Result.detail``):
 - Navigate X: X is a receptacle of the room (or a standing lamp of the floor plan), the fixture of one
   (Faucet: its basin), or an object of the room, and the agent goes to where X lies (``location`` and
-  ``object`` conventions alike); with X in hand it stays where it is;
+  ``object`` conventions alike); with X (or a piece of it) in hand it is refused (``already_holding``);
 - PickupObject X: the hand is empty, X can be carried and lies at the current place, not behind a closed door;
 - PutObject X R: X is in hand, R is in front (the place, a receptacle next to it, or a movable receptacle
   lying at it) and open if it opens;
@@ -94,10 +95,12 @@ def default_step_limit(episode: Episode) -> int:
 
 @dataclass
 class Result:
-    """What executing one sub-goal did: ``success`` as reported, why a precondition failed, the failure injected."""
+    """What executing one sub-goal did: ``success`` as reported, why a precondition failed (a word of
+    ``refusals.REFUSALS`` and the words for a reader), the failure injected."""
 
     success: bool
     reason: str = ""
+    detail: str = ""
     failure: dict | None = None
 
 
@@ -142,49 +145,63 @@ class Executor:
         basins = [basin for basin, fixture in FIXTURES.items() if fixture == name and basin in state.contents]
         if basins:
             return basins[0]
-        found = self.builder.place_of(state, name)
-        return state.place if found is None and state.held in (name, sliced_name(name)) else found
+        return self.builder.place_of(state, name)
 
-    def check(self, subgoal: SubGoal) -> str:
-        """Why ``subgoal`` cannot be done now ("" when its preconditions hold)."""
+    def check(self, subgoal: SubGoal) -> tuple[str, str]:
+        """Why ``subgoal`` cannot be done now: (a word of ``refusals.REFUSALS``, the words for a reader); ("", "")
+        when its preconditions hold."""
         state, action, name, receptacle = self.state, subgoal.action, subgoal.object, subgoal.receptacle
+        if action == "Stop":
+            return "", ""
         if action == "Navigate":
-            return "" if self.destination(name) is not None else f"there is no {name} in this room"
+            if state.held is not None and state.held in (name, sliced_name(name)):
+                return "already_holding", f"{state.held} is in hand"
+            if self.destination(name) is None:
+                return "not_in_room", f"there is no {name} in this room"
+            return "", ""
         if action == "PickupObject":
             if state.held is not None:
-                return f"the hand holds {state.held}"
+                return "hand_full", f"the hand holds {state.held}"
             if not is_pickupable(name):
-                return f"{name} cannot be picked up"
-            return "" if self._at_hand(name) else f"no {name} within reach at {state.place}"
+                return "not_pickupable", f"{name} cannot be picked up"
+            if self._at_hand(name):
+                return "", ""
+            if self.state.at_place(name) is not None:
+                return "inside_closed", f"{name} is behind a closed door at {state.place}"
+            return "not_here", f"no {name} within reach at {state.place}"
         if action == "PutObject":
+            if state.held is None:
+                return "hand_empty", f"{name} is not in hand: the hand is empty"
             if state.held != name:
-                return f"{name} is not in hand"
+                return "not_held", f"{name} is not in hand: the hand holds {state.held}"
             if receptacle == EMPTY:
-                return "PutObject needs a receptacle"
+                return "no_receptacle", "PutObject needs a receptacle"
             if self.builder.faces(state, receptacle) or self._at_hand(receptacle):
-                return "" if self._open(receptacle) else f"{receptacle} is closed"
-            return f"{receptacle} is not in front"
+                return ("", "") if self._open(receptacle) else ("inside_closed", f"{receptacle} is closed")
+            return "not_in_front", f"{receptacle} is not in front"
         if action in ("OpenObject", "CloseObject"):
             if name not in OPENS:
-                return f"{name} does not open"
-            return "" if self.builder.faces(state, name) or self._at_hand(name) else f"{name} is not in front"
+                return "not_openable", f"{name} does not open"
+            if not (self.builder.faces(state, name) or self._at_hand(name)):
+                return "not_in_front", f"{name} is not in front"
+            return "", ""
         if action in ("ToggleObjectOn", "ToggleObjectOff") and name not in TOGGLEABLE:
-            return f"{name} does not switch on or off"
+            return "not_toggleable", f"{name} does not switch on or off"
         if action == "SliceObject":
+            if state.held is None:
+                return "hand_empty", "slicing needs a knife in hand: the hand is empty"
             if state.held not in KNIVES:
-                return "slicing needs a knife in hand"
+                return "no_knife", f"slicing needs a knife in hand, not {state.held}"
             if name not in SLICEABLE:
-                return f"{name} cannot be sliced"
-        if action == "Stop":
-            return ""
-        return "" if self._in_front(name) else f"{name} is not in front"
+                return "not_sliceable", f"{name} cannot be sliced"
+        return ("", "") if self._in_front(name) else ("not_in_front", f"{name} is not in front")
 
     def execute(self, subgoal: SubGoal) -> Result:
         """Apply ``subgoal``: unchanged world and success false where a precondition fails, else its effect
         (or the failure injected into it, reported as success)."""
-        reason = self.check(subgoal)
+        reason, detail = self.check(subgoal)
         if reason:
-            return Result(False, reason)
+            return Result(False, reason, detail)
         action = subgoal.action
         self.executed[action] += 1
         failure = next((f for f in self.failures if f.action == action and f.ordinal == self.executed[action]), None)
@@ -325,7 +342,7 @@ class EpisodeRun:
         self._observation = None
         taken = {**before, "subgoal": subgoal.words(), "step": step, "success": result.success}
         if result.reason:
-            taken["reason"] = result.reason
+            taken["reason"], taken["detail"] = result.reason, result.detail
         if result.failure is not None:
             taken["failure"] = result.failure
         self.steps_taken.append(taken)

@@ -120,8 +120,8 @@ def episode_runs(options: argparse.Namespace) -> list[EpisodeRun]:
     from hapfi_ros.alfred.synth import load_scene_objects
     from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
 
-    if options.episode is not None:
-        episodes, scene_objects = executable_episodes(resolve_episode_bags(options.episode))
+    if options.alfred_dir is None:
+        episodes, scene_objects = executable_episodes(resolve_episode_bags(options.episode or ""))
     else:
         episodes, scene_objects = load_episodes(options.alfred_dir, options.split), {}
     episodes = spread_over_task_types(episodes, options.limit)
@@ -139,9 +139,10 @@ def main(args: list[str] | None = None) -> int:
         prog=NODE_NAME, description=__doc__.split("\n\n")[0],
         epilog="The same seed gives every planner the same rooms, frames and failures, here and in hapfi rollout. "
                "Each step is logged at debug level: add --ros-args --log-level alfred_sim:=debug")
-    source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--episode", help="an episode bag, a folder of bags (all, in order) or a bag name under "
-                                          "bags/: their ALFRED episodes, run closed loop")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--episode", help="an episode bag, a folder of bags (all, in order) or a shipped name "
+                                          "(bags/<episode>, a bare <episode>, bags/): their ALFRED episodes, run "
+                                          "closed loop (default: all the bundled bags)")
     source.add_argument("--alfred-dir", help="a json_2.1.0 folder (holding the split folders) or an ALFRED "
                                              ".tar.xz file: the episodes of --split")
     parser.add_argument("--split", default="valid_seen", help="split of --alfred-dir (default valid_seen)")
@@ -162,6 +163,9 @@ def main(args: list[str] | None = None) -> int:
     except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{NODE_NAME}: interrupted", file=sys.stderr)
+        return 130
     return drive(NODE_NAME, args, lambda stop_signals: AlfredSim(options.record, stop_signals,
                                                                  options.detections_format), runs, options.timeout)
 

@@ -133,18 +133,24 @@ def load_planner(checkpoint: str, device: str, history_length: int, score_thresh
     """(streaming planner, model config, folder) of a checkpoint folder ('' = the shipped default), inference
     on ``threads`` CPU threads (0: torch's default).
 
-    Imports the model code (torch) on the first call: the unconfigured node has not loaded it.
+    Finds the checkpoint first (a wrong name fails before torch loads, which takes seconds), then imports the
+    model code (torch) on the first call: the unconfigured node has not loaded it.
     """
+    from hapfi_ros.paths import find_shipped_model
+
+    try:
+        folder = find_shipped_model(checkpoint)
+    except FileNotFoundError as error:
+        raise StartupError(f"cannot load the checkpoint: {error}; pass a folder or one of those names with "
+                           "--ros-args -p checkpoint:=NAME") from None
     import torch
 
     from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
-    from hapfi_ros.paths import find_shipped_model
     from hapfi_ros.streaming import StreamingPlanner
 
     if threads:
         torch.set_num_threads(threads)
     try:
-        folder = find_shipped_model(checkpoint)
         model, tokenizer, _ = load_checkpoint(folder, device)
         planner = StreamingPlanner(model, tokenizer, history_length=history_length or None, device=device,
                                    score_threshold=score_threshold)
