@@ -48,8 +48,9 @@ class ClosedLoopPlanner(Protocol):
     def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
         """The next sub-goal of each episode ``indices[k]``, whose run is ``runs[k]``."""
 
-    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
-        """Episode ``index`` executed ``subgoal``; ``success`` False: it was refused (a precondition failed)."""
+    def executed(self, index: int, subgoal: SubGoal, success: bool, reason: str = "") -> None:
+        """Episode ``index`` executed ``subgoal``; ``success`` False: it was refused (a precondition failed),
+        ``reason`` says why (a word of ``refusals.REFUSALS``)."""
 
 
 @dataclass
@@ -68,7 +69,7 @@ class PlanReplay:
         return [self.plans[index][run.steps] if run.steps < len(self.plans[index]) else STOP
                 for index, run in zip(indices, runs, strict=True)]
 
-    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
+    def executed(self, index: int, subgoal: SubGoal, success: bool, reason: str = "") -> None:
         """A fixed plan does not listen."""
 
 
@@ -111,8 +112,8 @@ class CheckpointRollout:
                 frames.append(PlannerInput())
         return [prediction.subgoal for prediction in step_together([self.planners[i] for i in indices], frames)]
 
-    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
-        self.planners[index].executed(subgoal, success)
+    def executed(self, index: int, subgoal: SubGoal, success: bool, reason: str = "") -> None:
+        self.planners[index].executed(subgoal, success, reason)
 
 
 def make_closed_loop_planner(checkpoint: str | None = None, planner: str | None = None,
@@ -149,7 +150,8 @@ def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int =
             while active:
                 subgoals = planner.plan(active, [runs[index] for index in active])
                 for index, subgoal in zip(active, subgoals, strict=True):
-                    planner.executed(index, subgoal, runs[index].execute(subgoal)["success"])
+                    report = runs[index].execute(subgoal)
+                    planner.executed(index, subgoal, report["success"], report.get("reason", ""))
                 active = [index for index in active if not runs[index].done]
                 bar.update(len(subgoals) - len(active))
             outcomes.extend(run.outcome() for run in runs)

@@ -9,7 +9,6 @@ can count it and go on.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.refusals import check_refusal
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import class_id_of_label
 
@@ -91,14 +90,11 @@ def rgb_from_image_msg(msg: Any) -> np.ndarray:
     return rgb_from_image(msg.encoding, msg.height, msg.width, msg.step, msg.data)
 
 
-def _load_json(text: str, limit: int, what: str) -> Any:
+def _load_json(text: str, limit: int, what: str) -> dict[str, Any]:
     size = len(text.encode("utf-8"))
     if size > limit:
         raise InvalidInput(f"{what} is {size} bytes, more than the {limit} accepted")
-    try:
-        return json.loads(text)
-    except (json.JSONDecodeError, RecursionError) as error:
-        raise InvalidInput(f"{what} is not valid JSON: {error}") from None
+    return read_json_object(text, what)
 
 
 @dataclass(frozen=True)
@@ -126,8 +122,6 @@ def _number(value: Any, what: str) -> float:
 def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections:
     """Parse the detections JSON (docs/design.md §3; labels checked against nothing: the model maps them)."""
     data = _load_json(text, limit, "detections message")
-    if not isinstance(data, dict):
-        raise InvalidInput("detections message must be a JSON object with stamp, width, height, detections")
     stamp_ns = stamp_from_json(data.get("stamp"), "detections stamp")
     sizes = []
     for key in ("width", "height"):
@@ -231,8 +225,6 @@ class ExecutedReport:
 def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
     """Parse ``{"action", "object", "receptacle", "success", "stamp"}`` and the optional ``"step"`` and ``"reason"``."""
     data = _load_json(text, limit, "executed report")
-    if not isinstance(data, dict):
-        raise InvalidInput("executed report must be a JSON object {action, object, receptacle, success, stamp}")
     subgoal = SubGoal.from_dict(data)
     success = data.get("success", True)
     if not isinstance(success, bool):
@@ -243,8 +235,6 @@ def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
     reason = data.get("reason", "")
     if not isinstance(reason, str):
         raise InvalidInput(f"executed report reason must be a string, got {reason!r:.80}")
-    if reason:
-        check_refusal(reason)
     return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"), step,
                           refused=not success and bool(reason))
 
@@ -262,6 +252,6 @@ def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> str:
 def parse_episode(text: str, limit: int = MAX_REPORT_BYTES) -> dict[str, Any]:
     """The ``alfred/episode`` JSON: an object with a string ``episode`` id."""
     data = _load_json(text, limit, "episode message")
-    if not isinstance(data, dict) or not isinstance(data.get("episode"), str):
+    if not isinstance(data.get("episode"), str):
         raise InvalidInput("episode message must be a JSON object with a string \"episode\" id")
     return data

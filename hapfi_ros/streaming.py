@@ -120,6 +120,8 @@ class StreamingPlanner:
         self._instruction: tuple[Tensor, Tensor] | None = None  # E^I (1, T, Dt), mask (1, T)
         self._steps = 0
         self.refused: set[SubGoal] = set()
+        #: Why each refused sub-goal was refused ("" where the report said not).
+        self.refusal_reasons: dict[SubGoal, str] = {}
 
     @property
     def history_length(self) -> int:
@@ -141,15 +143,20 @@ class StreamingPlanner:
         self.buffer.clear()
         self._steps = 0
         self.refused.clear()
+        self.refusal_reasons.clear()
 
-    def executed(self, subgoal: SubGoal, success: bool = True) -> None:
+    def executed(self, subgoal: SubGoal, success: bool = True, reason: str = "") -> None:
         """The executor reports sub-goal n-1 done: it joins S_<n; refused (``success`` False), it is only
-        remembered in ``refused`` and the frame it was planned from leaves the history (class docstring)."""
+        remembered in ``refused`` with its ``reason`` (a word of ``refusals.REFUSALS``, kept in
+        ``refusal_reasons``; the model does not read it yet) and the frame it was planned from leaves the
+        history (class docstring)."""
         if success:
             self.buffer.add_subgoal(subgoal)
             self.refused.clear()
+            self.refusal_reasons.clear()
         else:
             self.refused.add(subgoal)
+            self.refusal_reasons[subgoal] = reason
             self.buffer.withdraw_frame()
 
     def _frame_inputs(self, rgb: np.ndarray | None, detections: Sequence[Mapping] | None,

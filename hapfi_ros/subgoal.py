@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.vocab import ACTION_INDEX, EMPTY, OBJECT_INDEX, RECEPTACLE_INDEX
 
 
@@ -59,11 +60,7 @@ class SubGoal:
 
     @classmethod
     def from_json(cls, text: str) -> SubGoal:
-        try:
-            data = json.loads(text)
-        except (json.JSONDecodeError, RecursionError) as error:
-            raise InvalidInput(f"sub-goal is not valid JSON: {error}") from None
-        return cls.from_dict(data)
+        return cls.from_dict(read_json_object(text, "sub-goal"))
 
 
 def as_words(name: str) -> str:

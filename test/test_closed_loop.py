@@ -77,9 +77,9 @@ class RecordedRollout(CheckpointRollout):
         super().begin(episodes)
         self.executed_subgoals: list[list[SubGoal]] = [[] for _ in episodes]
 
-    def executed(self, index: int, subgoal: SubGoal, success: bool) -> None:
+    def executed(self, index: int, subgoal: SubGoal, success: bool, reason: str = "") -> None:
         self.executed_subgoals[index].append(subgoal)
-        super().executed(index, subgoal, success)
+        super().executed(index, subgoal, success, reason)
 
 
 def by_episode(messages: list[tuple[str, dict]]) -> dict[str, dict[str, list[dict]]]:

@@ -13,6 +13,7 @@ from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, with_location_targets
 from hapfi_ros.alfred.world import WorldState
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.refusals import REFUSALS
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import TASK_TYPES
 
@@ -39,59 +40,62 @@ def executor(episodes_by_task, scenes):
     return executor
 
 
-def refused(executor: Executor, subgoal: SubGoal, reason: str) -> None:
+def refused(executor: Executor, subgoal: SubGoal, reason: str, detail: str = "") -> None:
     before = deepcopy(executor.state)
     result = executor.execute(subgoal)
-    assert not result.success and reason in result.reason, result
+    assert not result.success and result.reason == reason and detail in result.detail, result
+    assert reason in REFUSALS
     assert executor.state == before, "a failed precondition must leave the world unchanged"
 
 
 def test_pickup_needs_an_empty_hand_and_the_object_within_reach(executor) -> None:
-    refused(executor, sg("PickupObject", "Tomato"), "no Tomato within reach")
-    refused(executor, sg("PickupObject", "CounterTop"), "cannot be picked up")
+    refused(executor, sg("PickupObject", "Tomato"), "not_here", "no Tomato within reach")
+    refused(executor, sg("PickupObject", "CounterTop"), "not_pickupable")
     assert executor.execute(sg("PickupObject", "Egg")).success  # in the bowl at the place
     assert executor.state.held == "Egg" and executor.state.contents["Bowl"] == []
-    refused(executor, sg("PickupObject", "Apple"), "the hand holds Egg")
+    refused(executor, sg("PickupObject", "Apple"), "hand_full", "the hand holds Egg")
 
 
 def test_closed_doors_hide_and_block(executor) -> None:
     assert executor.execute(sg("Navigate", "Fridge")).success
-    refused(executor, sg("PickupObject", "Tomato"), "no Tomato within reach")
-    refused(executor, sg("OpenObject", "Microwave"), "Microwave is not in front")
-    refused(executor, sg("OpenObject", "CounterTop"), "does not open")
+    refused(executor, sg("PickupObject", "Tomato"), "inside_closed")
+    refused(executor, sg("OpenObject", "Microwave"), "not_in_front", "Microwave is not in front")
+    refused(executor, sg("OpenObject", "CounterTop"), "not_openable")
     assert executor.execute(sg("OpenObject", "Fridge")).success
     assert executor.execute(sg("PickupObject", "Tomato")).success
     assert executor.execute(sg("CloseObject", "Fridge")).success
-    refused(executor, sg("PutObject", "Tomato", "Fridge"), "Fridge is closed")
+    refused(executor, sg("PutObject", "Tomato", "Fridge"), "inside_closed", "Fridge is closed")
 
 
 def test_put_needs_the_object_in_hand_and_the_receptacle_in_front(executor) -> None:
-    refused(executor, sg("PutObject", "Apple", "CounterTop"), "Apple is not in hand")
+    refused(executor, sg("PutObject", "Apple", "CounterTop"), "hand_empty", "Apple is not in hand")
     assert executor.execute(sg("PickupObject", "Apple")).success
-    refused(executor, sg("PutObject", "Apple", "DiningTable"), "DiningTable is not in front")
-    refused(executor, sg("PutObject", "Apple"), "needs a receptacle")
+    refused(executor, sg("PutObject", "Apple", "DiningTable"), "not_in_front")
+    refused(executor, sg("PutObject", "Apple"), "no_receptacle")
+    refused(executor, sg("PutObject", "Egg", "CounterTop"), "not_held", "the hand holds Apple")
+    refused(executor, sg("Navigate", "Apple"), "already_holding")
     assert executor.execute(sg("PutObject", "Apple", "Bowl")).success  # a movable receptacle at the place
     assert executor.state.contents["Bowl"] == ["Egg", "Apple"] and executor.state.held is None
 
 
 def test_toggle_and_slice(executor) -> None:
-    refused(executor, sg("ToggleObjectOn", "Faucet"), "Faucet is not in front")
-    refused(executor, sg("ToggleObjectOn", "Apple"), "does not switch")
-    refused(executor, sg("SliceObject", "Apple"), "needs a knife")
+    refused(executor, sg("ToggleObjectOn", "Faucet"), "not_in_front", "Faucet is not in front")
+    refused(executor, sg("ToggleObjectOn", "Apple"), "not_toggleable")
+    refused(executor, sg("SliceObject", "Apple"), "hand_empty", "needs a knife")
     assert executor.execute(sg("Navigate", "SinkBasin")).success
     assert executor.execute(sg("ToggleObjectOn", "Faucet")).success  # the basin's fixture
     assert executor.execute(sg("Navigate", "Knife")).success and executor.state.place == "DiningTable"
     assert executor.execute(sg("PickupObject", "Knife")).success
-    refused(executor, sg("SliceObject", "Apple"), "Apple is not in front")
+    refused(executor, sg("SliceObject", "Apple"), "not_in_front")
     assert executor.execute(sg("Navigate", "CounterTop")).success
-    refused(executor, sg("SliceObject", "Bowl"), "cannot be sliced")
+    refused(executor, sg("SliceObject", "Bowl"), "not_sliceable")
     assert executor.execute(sg("SliceObject", "Apple")).success
     assert executor.state.contents["CounterTop"].count("AppleSliced") == 3
 
 
 def test_navigation_to_receptacles_objects_and_fixtures(executor) -> None:
-    refused(executor, sg("Navigate", "Toilet"), "no Toilet in this room")
-    refused(executor, sg("Navigate", "Pencil"), "no Pencil in this room")
+    refused(executor, sg("Navigate", "Toilet"), "not_in_room", "no Toilet in this room")
+    refused(executor, sg("Navigate", "Pencil"), "not_in_room")
     assert executor.execute(sg("Navigate", "Egg")).success and executor.state.place == "CounterTop"  # in the bowl
     assert executor.execute(sg("Navigate", "Faucet")).success and executor.state.place == "SinkBasin"
     assert executor.execute(sg("Navigate", "Cabinet")).success and executor.state.place == "Cabinet"

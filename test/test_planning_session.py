@@ -39,15 +39,17 @@ class FakePlanner:
         self.history: list[SubGoal] = []
         self.calls: list[tuple] = []
         self.successes: list[bool] = []
+        self.reasons: list[str] = []
         self.fail_next = False
 
     def reset(self, instruction: str) -> None:
         self.history = []
         self.calls.append(("reset", instruction))
 
-    def executed(self, subgoal: SubGoal, success: bool = True) -> None:
+    def executed(self, subgoal: SubGoal, success: bool = True, reason: str = "") -> None:
         self.history.append(subgoal)
         self.successes.append(success)
+        self.reasons.append(reason)
         self.calls.append(("executed", subgoal.action))
 
     def step(self, rgb=None, detections=None, width=None, height=None) -> Prediction:

@@ -176,9 +176,9 @@ def test_executed_report_round_trip():
     report = parse_executed(text)
     assert report == ExecutedReport(subgoal, False, 7_000_000_123, step=2)
     assert parse_executed(subgoal.to_json(stamp=ns_to_stamp(1))).step is None  # the step is optional
-    refused = parse_executed(subgoal.to_json(success=False, stamp=ns_to_stamp(1), reason="Fridge is closed"))
+    refused = parse_executed(subgoal.to_json(success=False, stamp=ns_to_stamp(1), reason="inside_closed"))
     assert refused.refused and not report.refused  # success false with a reason: not started
-    assert not parse_executed(subgoal.to_json(success=True, stamp=ns_to_stamp(1), reason="x")).refused
+    assert not parse_executed(subgoal.to_json(success=True, stamp=ns_to_stamp(1), reason="not_here")).refused
 
 
 @pytest.mark.parametrize("data, message", [

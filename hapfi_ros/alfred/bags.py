@@ -27,6 +27,7 @@ from rosbags.typesys import Stores, get_typestore
 from hapfi_ros.alfred.synth import T0_NS, EpisodeStep, SyntheticEpisode, executed_reports, expert_message
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.ros_io import rgb_from_image_msg, stamp_to_ns
 from hapfi_ros.subgoal import SubGoal
 
@@ -164,13 +165,7 @@ def image_array(message: object) -> np.ndarray:
 
 
 def _json(folder: Path, topic: str, text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise BagError(f"bag {folder}: {topic} message is not valid JSON ({error})") from None
-    if not isinstance(value, dict):
-        raise BagError(f"bag {folder}: {topic} message must be a JSON object")
-    return value
+    return read_json_object(text, f"bag {folder}: {topic} message", BagError)
 
 
 def read_episode_bag(folder: str | Path) -> SyntheticEpisode:

@@ -12,7 +12,6 @@ labels from ``hapfi_ros.vocab.OBJECTS``, boxes in pixels of that image.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 from hapfi_ros.alfred.synth import EpisodeStep, SyntheticEpisode, detections_message, step_stamp
 from hapfi_ros.alfred.trajectories import episodes_from_trajectory, iter_raw_trajectories
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.vocab import OBJECT_INDEX
 
 IMAGE_EXTENSIONS = (".jpg", ".png")
@@ -47,12 +47,7 @@ def load_detections(path: str | Path) -> dict[str, dict[str, list[dict]]]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"detections file not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise InvalidInput(f"{path}: not valid JSON ({error})") from None
-    if not isinstance(data, dict):
-        raise InvalidInput(f"{path}: expected {{trial: {{image name: [detections]}}}}")
+    data = read_json_object(path.read_text(), f"{path} (expected {{trial: {{image name: [detections]}}}})")
     result: dict[str, dict[str, list[dict]]] = {}
     for trial, frames in data.items():
         if not isinstance(frames, dict):

@@ -122,7 +122,7 @@ class Oracle:
             return None
         plan, last = self.path.plan, self.steps[-1]
         elsewhere = plan[last].action != "Stop" and executor.state.place != self.path.places[last]
-        if elsewhere or executor.check(plan[last]):
+        if elsewhere or executor.check(plan[last])[0]:
             return self.path.navigate_before(last)
         navigates = [index for index in self.steps[:-1] if plan[index].action == "Navigate"]
         done = executor.executed["Navigate"] - self.navigations

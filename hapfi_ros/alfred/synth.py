@@ -16,7 +16,6 @@ or two with probability 1/3, at distinct steps drawn among those that can fail:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ from hapfi_ros.alfred.render import (
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.ros_io import ns_to_stamp
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import OBJECT_INDEX
@@ -111,11 +111,8 @@ def load_scene_objects(path: str | Path | None = None, alfred_dir: str | Path | 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"scene objects not found: {path} (pass the scene_objects.json of the ALFRED data)")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise InvalidInput(f"{path}: not valid JSON ({error})") from None
-    if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
+    data = read_json_object(path.read_text(), f"{path} (floor plan -> list of object types)")
+    if not all(isinstance(v, list) for v in data.values()):
         raise InvalidInput(f"{path}: expected a JSON object of floor plan -> list of object types")
     return {str(plan): [str(name) for name in names] for plan, names in data.items()}
 

@@ -6,7 +6,6 @@ or a folder holding ``json_2.1.0``) or one of the ``.tar.xz`` files of the share
 
 from __future__ import annotations
 
-import json
 import tarfile
 from collections import Counter
 from collections.abc import Iterator
@@ -15,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, NAVIGATE_TARGETS, RECEPTACLE_INDEX, TASK_TYPES
 
@@ -119,23 +119,13 @@ def iter_raw_trajectories(source: str | Path, split: str) -> Iterator[tuple[str,
             for member in archive:
                 parts = member.name.split("/")
                 if member.isfile() and parts[-1] == TRAJECTORY_FILE and split in parts[:-3]:
-                    found.append((member.name, _parse_json(archive.extractfile(member).read(), member.name)))
+                    found.append((member.name, read_json_object(archive.extractfile(member).read(), member.name)))
         if not found:
             raise FileNotFoundError(f"{source} holds no {split!r} trajectories")
         yield from sorted(found, key=lambda item: item[0])
         return
     for path in sorted(split_folder(source, split).glob(f"*/*/{TRAJECTORY_FILE}")):
-        yield str(path), _parse_json(path.read_bytes(), str(path))
-
-
-def _parse_json(data: bytes, name: str) -> dict:
-    try:
-        value = json.loads(data)
-    except json.JSONDecodeError as error:
-        raise InvalidInput(f"{name}: not valid JSON ({error})") from None
-    if not isinstance(value, dict):
-        raise InvalidInput(f"{name}: expected a JSON object")
-    return value
+        yield str(path), read_json_object(path.read_bytes(), str(path))
 
 
 def _field(data: Any, path: str, name: str) -> Any:

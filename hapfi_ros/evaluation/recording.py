@@ -11,7 +11,6 @@ expert sub-goals: it holds the ``hapfi/executed`` reports of what was executed a
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from typing import Any
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.metrics import Scorer, StepRecord
 from hapfi_ros.evaluation.outcomes import OUTCOME_KEYS
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import EPISODE, EXPERT_SUBGOAL, OUTCOME, SUBGOAL
 
@@ -47,12 +47,7 @@ class PlanPairer:
         """One message of a plan bag (other topics are ignored)."""
         if topic not in PLAN_TOPICS:
             return
-        try:
-            data = json.loads(text)
-        except (json.JSONDecodeError, RecursionError) as error:
-            raise InvalidInput(f"{topic} message is not valid JSON: {error}") from None
-        if not isinstance(data, dict):
-            raise InvalidInput(f"{topic} message must be a JSON object, got {text!r:.80}")
+        data = read_json_object(text, f"{topic} message")
         if topic == EPISODE:
             if not isinstance(data.get("episode"), str):
                 raise InvalidInput(f"{EPISODE} message without an 'episode' id: {text!r:.120}")

@@ -11,6 +11,7 @@ from safetensors.torch import load_file, save_file
 from tokenizers import Tokenizer
 
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.vocab import vocabulary
@@ -44,11 +45,8 @@ def save_checkpoint(folder: str | Path, model: HAPFI, tokenizer: Tokenizer,
     (folder / VOCAB).write_text(json.dumps(vocabulary(), indent=1) + "\n")
 
 
-def _read_json(path: Path, folder: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise CheckpointError(f"checkpoint {folder}: {path.name} is not valid JSON ({error})") from None
+def _read_json(path: Path, folder: Path) -> dict[str, Any]:
+    return read_json_object(path.read_bytes(), f"checkpoint {folder}: {path.name}", CheckpointError)
 
 
 def _shape_problems(loaded: dict[str, Any], expected: dict[str, Any]) -> list[str]:
@@ -80,8 +78,6 @@ def load_checkpoint(folder: str | Path, device: str = "cpu") -> tuple[HAPFI, Tok
         raise CheckpointError(f"checkpoint {folder}: vocab.json does not match hapfi_ros.vocab (the model was "
                               "trained with other action/object/receptacle lists); retrain it with this version")
     config_data = _read_json(folder / CONFIG, folder)
-    if not isinstance(config_data, dict):
-        raise CheckpointError(f"checkpoint {folder}: config.json must hold a JSON object")
     metadata = config_data.pop("metadata", {})
     if not isinstance(metadata, dict):
         raise CheckpointError(f"checkpoint {folder}: config.json 'metadata' must be a JSON object")

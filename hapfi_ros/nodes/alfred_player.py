@@ -36,6 +36,7 @@ from std_msgs.msg import String
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.metrics import format_table
 from hapfi_ros.evaluation.recording import PlanPairer
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, detection2d_array, image_message, import_vision_msgs
 from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
 from hapfi_ros.ros_io import ns_to_stamp
@@ -140,10 +141,10 @@ class AlfredPlayer(Node):
         while True:
             for text in self.answers:
                 try:
-                    data = json.loads(text)
-                except json.JSONDecodeError:
+                    data = read_json_object(text, "the planner's answer")
+                except InvalidInput:
                     continue
-                answered = isinstance(data, dict) and data.get("step") == step
+                answered = data.get("step") == step
                 if answered and data.get("episode", episode_id) == episode_id:
                     self.answers.clear()
                     # A planner that has not heard alfred/episode answers without the id: pair it by ours.
@@ -263,9 +264,8 @@ def main(args: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=NODE_NAME, description=__doc__.split("\n\n")[0],
                                      epilog="Each step's plan and truth are logged at debug level: add "
                                             "--ros-args --log-level alfred_player:=debug")
-    parser.add_argument("--episode", default="",
-                        help="an episode bag, a folder of bags (all, in order) or a shipped name: bags/<episode>, "
-                             "a bare <episode>, bags/ (default: all the bundled bags)")
+    parser.add_argument("--episode", required=True,
+                        help="an episode bag, a folder of bags (all, in order) or a bag name under bags/")
     add_driver_args(parser, "write the plans to this new plan bag folder")
     options = parser.parse_args(argv)
     try:
@@ -274,9 +274,6 @@ def main(args: list[str] | None = None) -> int:
     except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{NODE_NAME}: interrupted", file=sys.stderr)
-        return 130
     return drive(NODE_NAME, args, lambda stop_signals: AlfredPlayer(options.record, stop_signals,
                                                                     options.detections_format), bags, options.timeout)
 

@@ -22,6 +22,7 @@ from torch import nn
 
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY
 
 LABEL_FIELDS = ("task_type", "object_target", "parent_target", "mrecep_target", "object_sliced")
@@ -104,9 +105,9 @@ class InstructionClassifier(nn.Module):
                 raise FileNotFoundError(f"{folder / name} not found: an instruction classifier folder holds "
                                         f"{CONFIG_FILE} and {MODEL_FILE} (make one with `hapfi train-baseline`)")
         try:
-            config = json.loads((folder / CONFIG_FILE).read_text())
+            config = read_json_object((folder / CONFIG_FILE).read_text(), str(folder / CONFIG_FILE))
             model = cls(config["vocabulary"], config["labels"], config["dim"], config["hidden"], config["dropout"])
-        except (json.JSONDecodeError, KeyError, TypeError) as error:
+        except (KeyError, TypeError) as error:
             raise InvalidInput(f"{folder / CONFIG_FILE}: not an instruction classifier config ({error!r})") from None
         try:
             model.load_state_dict(load_file(folder / MODEL_FILE))

@@ -27,6 +27,7 @@ from hapfi_ros.alfred.render import LABEL_GRID, RENDER_VERSION
 from hapfi_ros.alfred.synth import load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.encoders import RGBEncoder
 from hapfi_ros.model.inputs import image_tensor
@@ -166,7 +167,7 @@ def pretrain_vit(options: PretrainOptions) -> dict:
     """Pretrain the RGB ViT; writes ``options.out`` as a ``ViTModel.save_pretrained`` folder with
     pretrain_log.jsonl, labels.json (hold-out accuracies) and the options used."""
     torch.manual_seed(options.seed)
-    overrides = json.loads(options.overrides) if options.overrides else {}
+    overrides = read_json_object(options.overrides, "--overrides") if options.overrides else {}
     config = preset_config("small", "full", **{**overrides, "dropout": 0.0})  # dropout only slows this CPU down
     episodes = load_episodes(options.alfred_dir, "train", "location")
     if not episodes:

@@ -27,6 +27,7 @@ from tqdm import tqdm
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.metrics import Scorer
+from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.model.config import ROWS, preset_config
 from hapfi_ros.model.hapfi import HAPFI
@@ -316,7 +317,7 @@ def save_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer, epo
 
 def load_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer) -> tuple[int, float]:
     tensors = load_file(str(folder / "state.safetensors"))
-    meta = json.loads((folder / "state.json").read_text())
+    meta = read_json_object((folder / "state.json").read_text(), str(folder / "state.json"))
     model.load_state_dict({name[6:]: value for name, value in tensors.items() if name.startswith("model.")})
     parameters = dict(model.named_parameters())
     for name, step in meta["steps"].items():
@@ -382,7 +383,7 @@ def train(options: TrainOptions) -> dict:
     torch.manual_seed(options.seed)
     train_episodes, holdout_episodes = run_episodes(options.alfred_dir, options.navigate_target, options.limit,
                                                     options.seed, options.holdout_fraction)
-    overrides = json.loads(options.overrides) if options.overrides else {}
+    overrides = read_json_object(options.overrides, "--overrides") if options.overrides else {}
     config = preset_config(options.preset, options.row, navigate_target=options.navigate_target, **overrides)
     source = None
     if options.init_from:
