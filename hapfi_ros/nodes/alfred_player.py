@@ -264,8 +264,9 @@ def main(args: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=NODE_NAME, description=__doc__.split("\n\n")[0],
                                      epilog="Each step's plan and truth are logged at debug level: add "
                                             "--ros-args --log-level alfred_player:=debug")
-    parser.add_argument("--episode", required=True,
-                        help="an episode bag, a folder of bags (all, in order) or a bag name under bags/")
+    parser.add_argument("--episode", default="",
+                        help="an episode bag, a folder of bags (all, in order) or a shipped name: bags/<episode>, "
+                             "a bare <episode>, bags/ (default: all the bundled bags)")
     add_driver_args(parser, "write the plans to this new plan bag folder")
     options = parser.parse_args(argv)
     try:
@@ -274,6 +275,9 @@ def main(args: list[str] | None = None) -> int:
     except (InvalidInput, FileNotFoundError, NotADirectoryError) as error:
         print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{NODE_NAME}: interrupted", file=sys.stderr)
+        return 130
     return drive(NODE_NAME, args, lambda stop_signals: AlfredPlayer(options.record, stop_signals,
                                                                     options.detections_format), bags, options.timeout)
 
