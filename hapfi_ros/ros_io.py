@@ -12,12 +12,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
+from hapfi_ros.refusals import check_refusal
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import class_id_of_label
 
@@ -97,6 +99,10 @@ def _load_json(text: str, limit: int, what: str) -> dict[str, Any]:
     return read_json_object(text, what)
 
 
+#: No label renamed.
+NO_LABEL_MAP: Mapping[str, str] = MappingProxyType({})
+
+
 @dataclass(frozen=True)
 class Detections:
     """One detections message: boxes in pixel coordinates of a ``width`` x ``height`` image (None: of the
@@ -119,8 +125,10 @@ def _number(value: Any, what: str) -> float:
     return float(value)
 
 
-def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections:
-    """Parse the detections JSON (docs/design.md §3; labels checked against nothing: the model maps them)."""
+def parse_detections(text: str, label_map: Mapping[str, str] = NO_LABEL_MAP,
+                     limit: int = MAX_DETECTIONS_BYTES) -> Detections:
+    """Parse the detections JSON (docs/design.md §3), each label through ``label_map`` when that has it (a
+    detector's own names: ``{"tv": "Television"}``); labels are checked against nothing: the model maps them."""
     data = _load_json(text, limit, "detections message")
     stamp_ns = stamp_from_json(data.get("stamp"), "detections stamp")
     sizes = []
@@ -151,7 +159,7 @@ def parse_detections(text: str, limit: int = MAX_DETECTIONS_BYTES) -> Detections
         box = [_number(value, f"detection {number} bbox") for value in bbox]
         if box[2] < box[0] or box[3] < box[1]:
             raise InvalidInput(f"detection {number}: bbox {box} has x_max < x_min or y_max < y_min")
-        boxes.append({"label": label, "score": score, "bbox": box})
+        boxes.append({"label": label_map.get(label, label), "score": score, "bbox": box})
     return Detections(stamp_ns, frame_id, sizes[0], sizes[1], tuple(boxes))
 
 
@@ -161,7 +169,8 @@ VisionDetection = tuple[Sequence[tuple[str, float]], tuple[float, float, float, 
 
 
 def parse_label_map(entries: Sequence[str]) -> dict[str, str]:
-    """The ``label_map`` parameter, ``["0=Apple", "41=Cup"]``: a detector's class ids -> vocabulary names."""
+    """The ``label_map`` parameter, ``["0=Apple", "tv=Television"]``: a detector's class ids or labels ->
+    vocabulary names."""
     mapping = {}
     for entry in entries:
         class_id, equals, name = (part.strip() for part in entry.partition("="))
@@ -211,15 +220,19 @@ def detections_from_vision_msg(msg: Any, label_map: Mapping[str, str]) -> Detect
 @dataclass(frozen=True)
 class ExecutedReport:
     """A ``hapfi/executed`` report: the sub-goal the robot finished, whether it thinks it worked, when, and
-    (when the robot says) the number of the step it completes. ``refused``: success false with a ``reason``,
-    the robot did not start the sub-goal (a precondition failed, nothing changed); success false without
-    one is a sub-goal tried that failed."""
+    (when the robot says) the number of the step it completes and why it failed (``reason``)."""
 
     subgoal: SubGoal
     success: bool
     stamp_ns: int
     step: int | None = None
-    refused: bool = False
+    reason: str = ""
+
+    @property
+    def refused(self) -> bool:
+        """Success false with a ``reason``: the robot did not start the sub-goal (a precondition failed,
+        nothing changed); success false without one is a sub-goal tried that failed."""
+        return not self.success and bool(self.reason)
 
 
 def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
@@ -235,8 +248,10 @@ def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
     reason = data.get("reason", "")
     if not isinstance(reason, str):
         raise InvalidInput(f"executed report reason must be a string, got {reason!r:.80}")
+    if reason:
+        check_refusal(reason)
     return ExecutedReport(subgoal, success, stamp_from_json(data.get("stamp"), "executed report stamp"), step,
-                          refused=not success and bool(reason))
+                          reason)
 
 
 def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> str:
