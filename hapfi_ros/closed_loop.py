@@ -23,6 +23,7 @@ from typing import Protocol
 from tqdm import tqdm
 
 from hapfi_ros.alfred.executor import EpisodeRun
+from hapfi_ros.alfred.synth import Appearance
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.subgoal import SubGoal
@@ -135,16 +136,18 @@ def make_closed_loop_planner(checkpoint: str | None = None, planner: str | None 
 def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int = 0, failure_rate: float = 0.0,
             scene_objects: dict[str, list[str]] | None = None, size: int = 300,
             batch_episodes: int = BATCH_EPISODES, progress: bool = True,
-            finished: Callable[[EpisodeRun], None] | None = None) -> list[dict]:
+            finished: Callable[[EpisodeRun], None] | None = None, appearance: Appearance | None = None) -> list[dict]:
     """Run every episode closed loop to Stop or its step limit; the ``EpisodeRun.outcome`` of each.
-    ``finished`` is given every run once it is over (e.g. to write its ``trace``)."""
+    ``finished`` is given every run once it is over (e.g. to write its ``trace``); ``appearance``: what the
+    frames look like (``synth.Appearance``: the camera)."""
     if batch_episodes < 1:
         raise InvalidInput(f"episodes per batch must be at least 1, got {batch_episodes}")
     outcomes = []
     with tqdm(total=len(episodes), desc=f"rollout {planner.name}", unit="episode", disable=not progress) as bar:
         for start in range(0, len(episodes), batch_episodes):
             chunk = episodes[start:start + batch_episodes]
-            runs = [EpisodeRun(episode, seed, failure_rate, scene_objects, size) for episode in chunk]
+            runs = [EpisodeRun(episode, seed, failure_rate, scene_objects, size, appearance=appearance)
+                    for episode in chunk]
             planner.begin(chunk)
             active = list(range(len(runs)))
             while active:

@@ -43,6 +43,7 @@ from hapfi_ros.alfred.render import RENDER_VERSION, stable_hash
 from hapfi_ros.alfred.synth import (
     DROP,
     WRONG_NAVIGATION,
+    Appearance,
     FrameRenderer,
     episode_rng,
     load_scene_objects,
@@ -108,7 +109,8 @@ class Executor:
     """The world of one episode at one seed; ``execute`` applies sub-goals, ``render`` draws the current state."""
 
     def __init__(self, episode: Episode, seed: int = 0, failure_rate: float = 0.0,
-                 scene_objects: dict[str, list[str]] | None = None, size: int = 300) -> None:
+                 scene_objects: dict[str, list[str]] | None = None, size: int = 300,
+                 appearance: Appearance | None = None) -> None:
         plan = with_location_targets(episode)
         self.seed = seed
         self.episode_id = episode.episode_id
@@ -116,7 +118,7 @@ class Executor:
         self.rng = episode_rng(plan, seed)
         self.builder = ExecutableWorldBuilder(plan, self.scene, self.rng, Goal.from_episode(plan).start_places(plan))
         self.state, _ = initial_world(plan, self.scene, self.rng, self.builder)
-        self.renderer = FrameRenderer.for_episode(plan, seed, size, self.state.receptacles, self.scene)
+        self.renderer = FrameRenderer.for_episode(plan, seed, size, self.state.receptacles, self.scene, appearance)
         self.failures = planned_failures(plan, plan_failures(plan, self.rng, failure_rate, self.state.receptacles))
         self.changes = Changes()
         self.executed: Counter[str] = Counter()
@@ -275,9 +277,10 @@ class EpisodeRun:
 
     def __init__(self, episode: Episode, seed: int = 0, failure_rate: float = 0.0,
                  scene_objects: dict[str, list[str]] | None = None, size: int = 300,
-                 step_limit: int | None = None) -> None:
+                 step_limit: int | None = None, appearance: Appearance | None = None) -> None:
         self.episode = episode
         self.seed, self.failure_rate, self.size = seed, failure_rate, size
+        self.appearance = appearance or Appearance()
         self.scene_objects = load_scene_objects() if scene_objects is None else scene_objects
         self.goal = Goal.from_episode(episode)
         self.step_limit = default_step_limit(episode) if step_limit is None else step_limit
@@ -287,7 +290,8 @@ class EpisodeRun:
 
     def reset(self) -> None:
         """The episode from its first step, its world as at the start."""
-        self.executor = Executor(self.episode, self.seed, self.failure_rate, self.scene_objects, self.size)
+        self.executor = Executor(self.episode, self.seed, self.failure_rate, self.scene_objects, self.size,
+                                 self.appearance)
         self.stopped = False
         #: Every step executed: where the agent stood and what it held before, the sub-goal, its report and
         #: the failure injected into it.
@@ -318,7 +322,7 @@ class EpisodeRun:
         and step limit of the closed loop."""
         return {**self.episode.metadata("synthetic"), "closed_loop": True, "seed": self.seed,
                 "failure_rate": self.failure_rate, "size": self.size, "step_limit": self.step_limit,
-                "render_version": RENDER_VERSION}
+                "render_version": RENDER_VERSION, **self.appearance.metadata()}
 
     def observation(self) -> Observation:
         """The current step's frame and detections (rendered once per step)."""

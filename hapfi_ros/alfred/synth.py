@@ -34,6 +34,7 @@ from hapfi_ros.alfred.render import (
 )
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
+from hapfi_ros.cameras import IDENTITY_CAMERA, CameraSpec, EpisodeCamera
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.ros_io import ns_to_stamp
@@ -143,6 +144,31 @@ def episode_rng(episode: Episode, seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, stable_hash(episode.episode_id)])
 
 
+def camera_rng(seed: int, episode_id: str) -> np.random.Generator:
+    """The random stream of one episode's camera: its own, so a camera changes no world, failure or detection."""
+    return np.random.default_rng([seed, stable_hash("camera", episode_id)])
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """What the frames look like: what the camera does to each frame once drawn (``--camera``)."""
+
+    camera: CameraSpec = IDENTITY_CAMERA
+
+    def metadata(self) -> dict[str, Any]:
+        """What a bag's ``alfred/episode`` metadata records of it."""
+        return {"camera": self.camera.name}
+
+
+def through_camera(episode: SyntheticEpisode, camera: CameraSpec) -> SyntheticEpisode:
+    """``episode`` (e.g. read from a bag) with every frame seen through ``camera``, its stream drawn from the
+    episode's own seed (``metadata["seed"]``, 0 without) as ``render_episode`` draws it; the rest unchanged."""
+    seeing = camera.for_episode(camera_rng(int(episode.metadata.get("seed", 0)), episode.episode_id))
+    for step in episode.steps:
+        step.image = seeing(step.image)
+    return episode
+
+
 def wrong_place(state: WorldState, intended: str, rng: np.random.Generator) -> str:
     """Where a wrong navigation ends: a receptacle of the room other than ``intended`` and the current place."""
     others = [name for name in state.receptacles if name not in (intended, state.place)]
@@ -159,16 +185,22 @@ class FrameRenderer:
     #: Classes of the floor plan, the detector's false positives.
     scene_labels: list[str]
     size: int
+    #: What the camera does to each frame once drawn (None: the frames as drawn).
+    camera: EpisodeCamera | None = None
     views: dict[str, PlaceView] = field(default_factory=dict)
 
     @classmethod
     def for_episode(cls, episode: Episode, seed: int, size: int, receptacles: list[str],
-                    scene: list[str]) -> FrameRenderer:
-        """The renderer of ``episode`` at ``seed``: size x size frames of a room with these receptacles."""
+                    scene: list[str], appearance: Appearance | None = None) -> FrameRenderer:
+        """The renderer of ``episode`` at ``seed``: size x size frames of a room with these receptacles, looking
+        as ``appearance`` says (default ``Appearance()``: the frames as drawn)."""
         if size < 16:
             raise InvalidInput(f"image size must be at least 16 pixels, got {size}")
+        appearance = appearance or Appearance()
+        camera = None if appearance.camera.is_identity else appearance.camera.for_episode(
+            camera_rng(seed, episode.episode_id))
         return cls(stable_hash(seed, episode.episode_id), receptacles,
-                   sorted(name for name in set(scene) if name in OBJECT_INDEX), size)
+                   sorted(name for name in set(scene) if name in OBJECT_INDEX), size, camera)
 
     def render(self, state: WorldState, stamp_ns: int,
                rng: np.random.Generator) -> tuple[np.ndarray, dict, list[Drawn]]:
@@ -178,17 +210,22 @@ class FrameRenderer:
             view = self.views[state.place] = place_view(self.episode_key, state.place, self.receptacles)
         image, drawn = render_view(state, view, self.size, rng)
         detections = detect(drawn, self.size, rng, self.scene_labels)
+        if self.camera is not None:
+            image = self.camera(image)
         return image, detections_message(stamp_ns, (self.size, self.size), detections), drawn
 
 
 def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: float = 0.0,
-                   scene_objects: dict[str, list[str]] | None = None) -> SyntheticEpisode:
-    """Render one episode: deterministic for (episode, seed, size, failure_rate)."""
+                   scene_objects: dict[str, list[str]] | None = None,
+                   appearance: Appearance | None = None) -> SyntheticEpisode:
+    """Render one episode: deterministic for (episode, seed, size, failure_rate, appearance); the appearance
+    changes the frames only."""
     scene_objects = load_scene_objects() if scene_objects is None else scene_objects
     scene = scene_objects.get(episode.floor_plan, [])
     rng = episode_rng(episode, seed)
     state, builder = initial_world(episode, scene, rng)
-    renderer = FrameRenderer.for_episode(episode, seed, size, state.receptacles, scene)
+    appearance = appearance or Appearance()
+    renderer = FrameRenderer.for_episode(episode, seed, size, state.receptacles, scene, appearance)
     failures = plan_failures(episode, rng, failure_rate, state.receptacles)
     plan: list[tuple[int, SubGoal, bool, str | None]] = []
     for index, step in enumerate(episode.steps):
@@ -213,5 +250,5 @@ def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: f
         state = after
     metadata = {**episode.metadata("synthetic"), "steps": len(steps), "plan_steps": len(episode.steps),
                 "failures": injected, "seed": seed, "size": size, "failure_rate": failure_rate,
-                "render_version": RENDER_VERSION, "scene_objects": list(scene)}
+                "render_version": RENDER_VERSION, **appearance.metadata(), "scene_objects": list(scene)}
     return SyntheticEpisode(metadata, episode.instruction, steps)

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 from tqdm import tqdm
 
 from hapfi_ros.alfred.trajectories import load_episodes
+from hapfi_ros.cameras import CameraSpec, add_camera_arg
 from hapfi_ros.commands.common import add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.metrics import Scorer, TeacherForcedPlanner, evaluate_planner, format_table, step_kind_table
@@ -57,6 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="frames: every bag's frames and detections are taken from the next bag (the "
                                "instruction, sub-goal history and labels stay), to measure what a row reads "
                                "from what it sees")
+    add_camera_arg(evaluate)
     evaluate.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
     evaluate.add_argument("--plot", metavar="OUT.png",
                           help="write a PNG of the action confusion matrix and the errors per step kind")
@@ -107,15 +109,17 @@ def swap_frames(sequences: list[StepSequence]) -> list[StepSequence]:
     return swapped
 
 
-def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = None) -> tuple[Scorer, str]:
+def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = None,
+                  camera: CameraSpec | None = None) -> tuple[Scorer, str]:
     """Score a checkpoint on episode bags (recovery steps included); returns the scorer and the bags' convention."""
     from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
     from hapfi_ros.alfred.render import RENDER_VERSION
+    from hapfi_ros.alfred.synth import through_camera
     from hapfi_ros.training.dataset import from_synthetic
 
     scorer, conventions, versions, sequences = Scorer(), set(), set(), []
     for path in tqdm(find_episode_bags(folder)[:limit], desc="read bags", unit="episode"):
-        episode = read_episode_bag(path)
+        episode = read_episode_bag(path) if camera is None else through_camera(read_episode_bag(path), camera)
         conventions.add(episode.metadata.get("navigate_target", NAVIGATE_TARGETS[0]))
         versions.add(episode.metadata.get("render_version"))
         sequences.append(from_synthetic(episode))
@@ -142,11 +146,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
     if args.ablate and not args.bags:
         raise InvalidInput("--ablate frames needs episode bags (--bags FOLDER) and a checkpoint")
+    if not args.camera.is_identity and not args.bags:
+        raise InvalidInput("--camera changes frames, which ALFRED json lacks: give episode bags (--bags FOLDER)")
     planner, identity = make_teacher_forced_planner(args)
     if args.ablate:
         identity["ablate"] = args.ablate
     if args.bags:
-        scorer, convention = evaluate_bags(planner, args.bags, args.limit, args.ablate)
+        scorer, convention = evaluate_bags(planner, args.bags, args.limit, args.ablate, args.camera)
+        identity["camera"] = args.camera.name
         if convention != args.navigate_target:
             raise InvalidInput(f"the bags use the {convention!r} Navigate convention, the checkpoint "
                                f"{args.navigate_target!r}")

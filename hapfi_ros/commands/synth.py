@@ -13,8 +13,9 @@ from tqdm import tqdm
 from hapfi_ros.alfred.bags import write_episode_bag
 from hapfi_ros.alfred.convert import convert_episodes, load_detections
 from hapfi_ros.alfred.render import draw_boxes
-from hapfi_ros.alfred.synth import SyntheticEpisode, load_scene_objects, render_episode
+from hapfi_ros.alfred.synth import Appearance, SyntheticEpisode, load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
+from hapfi_ros.cameras import add_camera_arg
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
 
@@ -77,7 +78,8 @@ def run_synth(args: argparse.Namespace) -> int:
     episodes = spread_over_task_types(load_episodes(args.alfred_dir, args.split, args.navigate_target), args.limit)
     if not episodes:
         raise InvalidInput(f"no episodes in split {args.split!r} of {args.alfred_dir}")
-    rendered = [render_episode(e, args.seed, args.size, args.failure_rate, scene_objects)
+    appearance = Appearance(args.camera)
+    rendered = [render_episode(e, args.seed, args.size, args.failure_rate, scene_objects, appearance)
                 for e in tqdm(episodes, desc="render", unit="episode")]
     bags = write_bags(rendered, out, "write")
     result = {"bags": len(bags), "out": str(out), "steps": sum(len(e.steps) for e in rendered),
@@ -121,6 +123,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     synth.add_argument("--size", type=int, default=300, help="image width and height in pixels (default 300)")
     synth.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
+    add_camera_arg(synth)
     synth.add_argument("--grid", help="also write a PNG grid of a few rendered steps with their boxes")
     synth.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     add_navigate_arg(synth)

@@ -29,6 +29,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import String
 
+from hapfi_ros.cameras import add_camera_arg
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.nodes.alfred_player import (
     AlfredPlayer,
@@ -117,7 +118,7 @@ def episode_runs(options: argparse.Namespace) -> list[EpisodeRun]:
     failure rate, the step limit and the size)."""
     from hapfi_ros.alfred.bags import executable_episodes
     from hapfi_ros.alfred.executor import EpisodeRun
-    from hapfi_ros.alfred.synth import load_scene_objects
+    from hapfi_ros.alfred.synth import Appearance, load_scene_objects
     from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
 
     if options.alfred_dir is None:
@@ -129,8 +130,9 @@ def episode_runs(options: argparse.Namespace) -> list[EpisodeRun]:
         raise InvalidInput(f"no episodes with a plan in split {options.split!r} of {options.alfred_dir}")
     if any(episode.floor_plan not in scene_objects for episode in episodes):
         scene_objects = {**load_scene_objects(options.scene_objects, options.alfred_dir), **scene_objects}
-    return [EpisodeRun(episode, options.seed, options.failure_rate, scene_objects, options.size, options.step_limit)
-            for episode in episodes]
+    appearance = Appearance(options.camera)
+    return [EpisodeRun(episode, options.seed, options.failure_rate, scene_objects, options.size, options.step_limit,
+                       appearance) for episode in episodes]
 
 
 def main(args: list[str] | None = None) -> int:
@@ -155,6 +157,7 @@ def main(args: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
     parser.add_argument("--scene-objects", help="scene_objects.json for episodes whose bags do not carry their "
                                                 "floor plan's objects (default: the one beside the ALFRED data)")
+    add_camera_arg(parser)
     add_driver_args(parser, "write plans, reports and outcomes to this new plan bag folder")
     options = parser.parse_args(argv)
     try:
