@@ -17,6 +17,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -365,8 +366,19 @@ def native_bf16(device: str) -> bool:
     return not device.startswith("cpu") or torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
-def train(options: TrainOptions) -> dict:
-    """Train one row; writes the best checkpoint, train_log.jsonl and training.png into ``options.out``."""
+@dataclass(frozen=True)
+class Processes:
+    """Where this process trains: its rank of ``world`` processes, its device, and whether it autocasts to
+    bfloat16."""
+
+    rank: int
+    world: int
+    device: str
+    bf16: bool
+
+
+def start_processes(options: TrainOptions) -> Processes:
+    """Check the options that need no data, join the torchrun group when there is one, choose bfloat16."""
     if options.row not in ROWS:
         raise ValueError(f"row must be one of {ROWS}")
     check_closed_loop(options)
@@ -379,10 +391,13 @@ def train(options: TrainOptions) -> dict:
     if options.closed_loop_episodes and world > 1:
         raise InvalidInput("closed-loop states (--closed-loop-episodes) are collected in one process: "
                            "run without torchrun")
-    out = Path(options.out)
-    torch.manual_seed(options.seed)
-    train_episodes, holdout_episodes = run_episodes(options.alfred_dir, options.navigate_target, options.limit,
-                                                    options.seed, options.holdout_fraction)
+    return Processes(rank, world, device, bf16)
+
+
+def build_model(options: TrainOptions, train_episodes: Sequence[Episode], device: str) -> tuple[HAPFI, Any, set[str]]:
+    """(model, tokenizer, the tensors ``--init-from`` started): the row's config with the overrides, the
+    tokenizer of ``--init-from`` or one trained on the instructions, and the new model (its language side and
+    heads copied from ``--init-from``)."""
     overrides = read_json_object(options.overrides, "--overrides") if options.overrides else {}
     config = preset_config(options.preset, options.row, navigate_target=options.navigate_target, **overrides)
     source = None
@@ -403,117 +418,203 @@ def train(options: TrainOptions) -> dict:
         warm = {name for name in copied if not name.startswith("heads.")}
         if is_main():
             print(f"started from {options.init_from}: {len(copied)} tensors copied (its tokenizer kept)")
+    return model, tokenizer, warm
+
+
+def make_optimizer(options: TrainOptions, model: HAPFI, warm: set[str]) -> torch.optim.Optimizer:
+    """AdamW: ``lr`` for the tensors ``--init-from`` started, ``vision_lr`` (default ``lr``) for the rest."""
     vision_lr = options.vision_lr or options.lr
-    optimizer = model.configure_optimizer(options.lr, options.weight_decay,
-                                          lr_of=lambda name: options.lr if name in warm else vision_lr)
+    return model.configure_optimizer(options.lr, options.weight_decay,
+                                     lr_of=lambda name: options.lr if name in warm else vision_lr)
+
+
+def data_sources(options: TrainOptions, model: HAPFI, train_episodes: Sequence[Episode],
+                 holdout_episodes: Sequence[Episode], device: str,
+                 progress: bool) -> tuple[SequenceSource, SequenceSource]:
+    """(training, hold-out) sequences: rendered for a visual row or ``--synthetic``, their frames cached where
+    the RGB encoder does not train, the closed-loop states added to the training side."""
+    config = model.config
+    rendered = config.uses_vision or options.synthetic
+    cache_model = model if config.uses_vision and (config.freeze_rgb or not config.uses_rgb) else None
+    train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
+                                  cache_model, cache_seed=options.seed, progress=progress)
+    if options.closed_loop_episodes:
+        train_source.add(closed_loop_sequences(options, train_episodes, config.image_size, cache_model, device,
+                                               progress))
+    holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.holdout_failure_rate,
+                                    cache_model, cache_seed=HOLDOUT_SEED, progress=progress)
+    return train_source, holdout_source
+
+
+def lr_schedule(optimizer: torch.optim.Optimizer, source: SequenceSource, options: TrainOptions,
+                start_epoch: int) -> torch.optim.lr_scheduler.LambdaLR:
+    """``warmup_cosine`` over every update of the run, already at ``start_epoch``'s first one."""
+    batches_per_epoch = sum(1 for _ in episode_batches(len(source), source.steps, options.batch_steps, None))
+    total_updates = max(1, batches_per_epoch * options.epochs)
+    done = start_epoch * batches_per_epoch
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda update: warmup_cosine(done + update, total_updates))
+
+
+def epoch_loader(source: SequenceSource, options: TrainOptions, epoch: int, config, tokenizer,
+                 processes: Processes) -> torch.utils.data.DataLoader:
+    """This rank's batches of ``epoch``, shuffled from the seed and the epoch (rendered in a worker)."""
+    rng = np.random.default_rng(options.seed * 7919 + epoch)
+    batches = list(episode_batches(len(source), source.steps, options.batch_steps, rng))
+    dataset = BatchDataset(source, batches, options.seed * 104_729 + epoch, config, tokenizer, processes.rank,
+                           processes.world)
+    return torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
+                                       num_workers=1 if source.rendered and source.cached is None else 0)
+
+
+def train_epoch(trainable: torch.nn.Module, model: HAPFI, optimizer: torch.optim.Optimizer,
+                schedule: torch.optim.lr_scheduler.LambdaLR, loader: torch.utils.data.DataLoader,
+                options: TrainOptions, processes: Processes, description: str) -> dict[str, float]:
+    """One pass over ``loader``, an update per batch; the epoch's ``train_loss``, ``samples_per_s`` and
+    ``epoch_s`` (and ``train_task_loss`` with task heads) as the log records them."""
+    world, device = processes.world, processes.device
+    model.train()
+    started, seen, loss_sum, task_sum = time.time(), 0, 0.0, 0.0
+    bar = tqdm(loader, desc=description, disable=not (options.progress and is_main()), unit="batch")
+    for batch, global_steps in bar:
+        batch = batch.to(device)
+        with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=processes.bf16):
+            logits = trainable(batch)
+        logits = {name: value.float() for name, value in logits.items()}
+        weights = None
+        if options.recovery_weight != 1.0:
+            weights = 1.0 + (options.recovery_weight - 1.0) * batch.recovery.to(torch.float32)
+        loss = subgoal_loss(logits, batch.targets, global_steps / world, weights)
+        if model.config.aux_task_weight:
+            auxiliary = task_loss(logits, batch.task_targets, batch.episode_of_step, global_steps / world)
+            task_sum += auxiliary.item() * global_steps / world
+            loss = loss + model.config.aux_task_weight * auxiliary
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+        schedule.step()
+        seen += global_steps
+        loss_sum += loss.item() * global_steps / world
+        bar.set_postfix(loss=f"{loss_sum / max(seen / world, 1):.3f}")
+    elapsed = time.time() - started
+    losses = {"train_loss": loss_sum / max(seen / world, 1), "samples_per_s": seen / elapsed, "epoch_s": elapsed}
+    if model.config.aux_task_weight:  # train_loss includes it times the weight
+        losses["train_task_loss"] = task_sum / max(seen / world, 1)
+    return losses
+
+
+def describe_epoch(record: dict) -> str:
+    """The line printed after each epoch."""
+    holdout = record["holdout"]
+    recovery = (f", recovery {holdout['recovery_total']:.2f} % of {holdout['recovery_steps']}"
+                if holdout.get("recovery_steps") else "")
+    return (f"epoch {record['epoch']}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.0f} steps/s, "
+            f"hold-out total {holdout['total']:.2f} % (actions {holdout['actions']:.2f}, "
+            f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f}){recovery}, "
+            f"selection {holdout['selection']:.2f}")
+
+
+class CheckpointKeeper:
+    """What a run leaves in ``out``: the checkpoint of its best epoch by hold-out selection, unless the one
+    already there scores better on the same hold-out (then that stays and this run logs to ``NOT_KEPT_LOG``);
+    its log and plot; the resume state of each finished epoch (``state_folder``), removed at the end."""
+
+    def __init__(self, out: Path, best: float) -> None:
+        self.out, self.best = out, best
+        self.kept_log, self.other_log = out / "train_log.jsonl", out / NOT_KEPT_LOG
+        #: Whether this run's checkpoint is the one in out (it is once it saves).
+        self.kept = not self.other_log.exists()
+        #: The hold-out score of the checkpoint this run would replace (a fresh run's only).
+        self.replaced: dict | None = None
+
+    def start_afresh(self, replaced: dict | None) -> None:
+        """A run from its first epoch: the last run's logs go; ``replaced`` (``score_replaced``) is the score to
+        beat, None where there is no checkpoint in ``out``."""
+        self.kept = True
+        self.other_log.unlink(missing_ok=True)
+        (self.out / NOT_KEPT_PLOT).unlink(missing_ok=True)
+        self.replaced = replaced
+        if replaced is not None:
+            self.best, self.kept = replaced["selection"], False
+            print(f"the checkpoint in {self.out} scores {replaced['selection']:.2f} (selection) on this hold-out: "
+                  "it is replaced only by a better epoch")
+        else:
+            self.kept_log.unlink(missing_ok=True)
+
+    def end_epoch(self, record: dict, model: HAPFI, tokenizer, optimizer: torch.optim.Optimizer,
+                  metadata: dict, save_epochs: bool) -> None:
+        """Log the epoch's ``record``; keep its checkpoint where it is the best (and under ``epoch_folder`` with
+        ``save_epochs``); save the resume state; redraw the plot."""
+        with (self.kept_log if self.kept else self.other_log).open("a") as log:
+            log.write(json.dumps(record) + "\n")
+        print(describe_epoch(record))
+        epoch, selection = record["epoch"], record["holdout"]["selection"]
+        if save_epochs:
+            save_checkpoint(epoch_folder(self.out, epoch), model, tokenizer, metadata)
+        if selection > self.best:
+            self.best = selection
+            save_checkpoint(self.out, model, tokenizer, metadata)
+            if not self.kept:  # this run's log now describes the checkpoint in out
+                self.other_log.replace(self.kept_log)
+                (self.out / NOT_KEPT_PLOT).unlink(missing_ok=True)
+                self.kept = True
+        save_state(state_folder(self.out), model, optimizer, epoch, self.best)
+        plot_log(self.kept_log if self.kept else self.other_log,
+                 self.out / ("training.png" if self.kept else NOT_KEPT_PLOT))
+
+    def finish(self) -> None:
+        shutil.rmtree(state_folder(self.out), ignore_errors=True)
+        if not self.kept:
+            print(f"no epoch beat the checkpoint already in {self.out}: it stays, this run's log is {self.other_log}")
+
+
+def train(options: TrainOptions) -> dict:
+    """Train one row; writes the best checkpoint, train_log.jsonl and training.png into ``options.out``."""
+    processes = start_processes(options)
+    device, world = processes.device, processes.world
+    out = Path(options.out)
+    torch.manual_seed(options.seed)
+    train_episodes, holdout_episodes = run_episodes(options.alfred_dir, options.navigate_target, options.limit,
+                                                    options.seed, options.holdout_fraction)
+    model, tokenizer, warm = build_model(options, train_episodes, device)
+    optimizer = make_optimizer(options, model, warm)
     start_epoch, best = 0, -1.0
     if options.resume and (state_folder(out) / "state.json").exists():
         start_epoch, best = load_state(state_folder(out), model, optimizer)
     trainable = StepModel(model)
     if world > 1:
         trainable = torch.nn.parallel.DistributedDataParallel(trainable)
-    rendered = config.uses_vision or options.synthetic
-    cache_model = model if config.uses_vision and (config.freeze_rgb or not config.uses_rgb) else None
-    progress = options.progress and is_main()
-    train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
-                                  cache_model, cache_seed=options.seed, progress=progress)
-    if options.closed_loop_episodes:
-        train_source.add(closed_loop_sequences(options, train_episodes, config.image_size, cache_model, device,
-                                                     progress))
-    holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.holdout_failure_rate,
-                                    cache_model, cache_seed=HOLDOUT_SEED, progress=progress)
-    batches_per_epoch = sum(1 for _ in episode_batches(len(train_source), train_source.steps,
-                                                       options.batch_steps, None))
-    total_updates = max(1, batches_per_epoch * options.epochs)
-    done = start_epoch * batches_per_epoch
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda update: warmup_cosine(done + update, total_updates))
+    train_source, holdout_source = data_sources(options, model, train_episodes, holdout_episodes, device,
+                                                options.progress and is_main())
+    schedule = lr_schedule(optimizer, train_source, options, start_epoch)
+    config = model.config
     if is_main():
         out.mkdir(parents=True, exist_ok=True)
         print(f"training row {config.row} ({config.preset}) on {len(train_episodes)} episodes "
               f"({sum(len(e.steps) for e in train_episodes)} steps), hold-out {len(holdout_episodes)} episodes, "
               f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters, {world} process(es)")
-    kept_log, other_log = out / "train_log.jsonl", out / NOT_KEPT_LOG
-    kept = not other_log.exists()  # whether this run's checkpoint is the one in out (it is once it saves)
-    replaced = None
+    keeper = CheckpointKeeper(out, best)
     if start_epoch == 0 and is_main():
-        kept = True
-        other_log.unlink(missing_ok=True)
-        (out / NOT_KEPT_PLOT).unlink(missing_ok=True)
-        replaced = score_replaced(out, holdout_episodes, rendered, options.holdout_failure_rate, device)
-        if replaced is not None:
-            best, kept = replaced["selection"], False
-            print(f"the checkpoint in {out} scores {replaced['selection']:.2f} (selection) on this hold-out: "
-                  "it is replaced only by a better epoch")
-        else:
-            kept_log.unlink(missing_ok=True)
+        keeper.start_afresh(score_replaced(out, holdout_episodes, train_source.rendered,
+                                           options.holdout_failure_rate, device))
     for epoch in range(start_epoch, options.epochs):
-        rng = np.random.default_rng(options.seed * 7919 + epoch)
-        batches = list(episode_batches(len(train_source), train_source.steps, options.batch_steps, rng))
-        dataset = BatchDataset(train_source, batches, options.seed * 104_729 + epoch, config, tokenizer, rank, world)
-        loader = torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
-                                             num_workers=1 if rendered and train_source.cached is None else 0)
-        model.train()
-        started, seen, loss_sum, task_sum = time.time(), 0, 0.0, 0.0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", disable=not (options.progress and is_main()),
-                   unit="batch")
-        for batch, global_steps in bar:
-            batch = batch.to(device)
-            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=bf16):
-                logits = trainable(batch)
-            logits = {name: value.float() for name, value in logits.items()}
-            weights = None
-            if options.recovery_weight != 1.0:
-                weights = 1.0 + (options.recovery_weight - 1.0) * batch.recovery.to(torch.float32)
-            loss = subgoal_loss(logits, batch.targets, global_steps / world, weights)
-            if config.aux_task_weight:
-                auxiliary = task_loss(logits, batch.task_targets, batch.episode_of_step, global_steps / world)
-                task_sum += auxiliary.item() * global_steps / world
-                loss = loss + config.aux_task_weight * auxiliary
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            optimizer.step()
-            schedule.step()
-            seen += global_steps
-            loss_sum += loss.item() * global_steps / world
-            bar.set_postfix(loss=f"{loss_sum / max(seen / world, 1):.3f}")
-        elapsed = time.time() - started
+        loader = epoch_loader(train_source, options, epoch, config, tokenizer, processes)
+        losses = train_epoch(trainable, model, optimizer, schedule, loader, options, processes,
+                             f"epoch {epoch + 1}/{options.epochs}")
         if is_main():
             holdout = validate(model, tokenizer, holdout_source, seed=HOLDOUT_SEED, device=device)
-            record = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen / world, 1),
-                      "samples_per_s": seen / elapsed, "epoch_s": elapsed, "holdout": holdout}
-            if config.aux_task_weight:  # train_loss includes it times the weight
-                record["train_task_loss"] = task_sum / max(seen / world, 1)
-            with (kept_log if kept else other_log).open("a") as log:
-                log.write(json.dumps(record) + "\n")
-            recovery = (f", recovery {holdout['recovery_total']:.2f} % of {holdout['recovery_steps']}"
-                        if holdout.get("recovery_steps") else "")
-            print(f"epoch {epoch + 1}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.0f} steps/s, "
-                  f"hold-out total {holdout['total']:.2f} % (actions {holdout['actions']:.2f}, "
-                  f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f}){recovery}, "
-                  f"selection {holdout['selection']:.2f}")
-            metadata = {"training": {**asdict(options), "bf16": bf16, "epoch": epoch + 1, "holdout": holdout,
-                                     "replaced": replaced, "world_size": world, "object_classes": len(OBJECTS)}}
-            if options.save_epochs:
-                save_checkpoint(epoch_folder(out, epoch + 1), model, tokenizer, metadata)
-            if holdout["selection"] > best:
-                best = holdout["selection"]
-                save_checkpoint(out, model, tokenizer, metadata)
-                if not kept:  # this run's log now describes the checkpoint in out
-                    other_log.replace(kept_log)
-                    (out / NOT_KEPT_PLOT).unlink(missing_ok=True)
-                    kept = True
-            save_state(state_folder(out), model, optimizer, epoch + 1, best)
-            plot_log(kept_log if kept else other_log, out / ("training.png" if kept else NOT_KEPT_PLOT))
+            record = {"epoch": epoch + 1, **losses, "holdout": holdout}
+            metadata = {"training": {**asdict(options), "bf16": processes.bf16, "epoch": epoch + 1,
+                                     "holdout": holdout, "replaced": keeper.replaced, "world_size": world,
+                                     "object_classes": len(OBJECTS)}}
+            keeper.end_epoch(record, model, tokenizer, optimizer, metadata, options.save_epochs)
         if world > 1:
             dist.barrier()
     if is_main():
-        shutil.rmtree(state_folder(out), ignore_errors=True)
-        if not kept:
-            print(f"no epoch beat the checkpoint already in {out}: it stays, this run's log is {other_log}")
+        keeper.finish()
     if world > 1:
         dist.destroy_process_group()
-    return {"best_holdout_selection": best, "out": str(out)}
+    return {"best_holdout_selection": keeper.best, "out": str(out)}
 
 
 def warmup_cosine(update: int, total: int, warmup_fraction: float = 0.05) -> float:
