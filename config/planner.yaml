@@ -11,10 +11,18 @@
     history_length: 0            # l, the number of past steps averaged; 0 = the checkpoint's own
     trigger: "executed"          # executed: plan after each hapfi/executed report; frame: on every new frame
     sync_slop_s: 0.02            # image and detections pair when their stamps differ by at most this
+    detections_required: true    # false: a frame whose detections have not come sync_slop_s after it is
+                                 # planned from without boxes (a camera without a detector)
     frame_timeout_s: 2.0         # wait this long for a suitable frame, then plan from the newest (stale_frame)
     score_threshold: 0.0         # detections scored below this are ignored (the shipped models saw every box)
-    image_reliability: "best_effort"       # best_effort or reliable (must be compatible with the camera)
+    # Camera QoS: reliable, because best effort loses large frames: of 50 single bgr8 640x480 frames (920 KB)
+    # sent across processes with Fast DDS (as installed), a best-effort subscription got 11 from a reliable
+    # publisher and 6 from a best-effort one; a reliable subscription got all 50 (docs/debug_image.md). A camera
+    # driver that publishes best effort (sensor data QoS) needs best_effort: the planner logs the incompatible
+    # QoS, naming this parameter.
+    image_reliability: "reliable"          # reliable or best_effort (must be compatible with the camera)
     detections_format: "json"    # json (std_msgs/String) or vision_msgs (vision_msgs/Detection2DArray)
     detections_reliability: "reliable"     # reliable or best_effort (must be compatible with the detector)
-    # label_map: ["0=Apple", "41=Cup"]    # vision_msgs class ids -> object names; unset: the ids are names
+    # label_map: ["0=Apple", "tv=Television"]  # detector labels or class ids -> object names (JSON and
+                                               # vision_msgs); unset: the labels are object names
     instruction_durability: "transient_local"  # transient_local or volatile (volatile to hear plain publishers)

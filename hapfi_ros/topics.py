@@ -9,6 +9,8 @@ DETECTIONS = "detections"
 INSTRUCTION = "instruction"
 EXECUTED = "hapfi/executed"
 SUBGOAL = "hapfi/subgoal"
+#: What the planner saw at its last step and what it made of it (drawn only while subscribed).
+DEBUG_IMAGE = "hapfi/debug_image"
 #: Episode metadata (player and bags only).
 EPISODE = "alfred/episode"
 #: The expert's sub-goal of each step, in episode bags and recorded plan bags.

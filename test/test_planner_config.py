@@ -86,10 +86,24 @@ def test_vision_msgs_and_label_maps_are_checked_when_set(monkeypatch):
     assert "entry '8=Unicorn' must be <class id>=<object name" in refused("label_map", ["8=Unicorn"], INACTIVE)
 
 
-def test_json_detections_are_read_from_a_string():
+def test_json_detections_are_read_from_a_string_with_the_label_map():
     from std_msgs.msg import String
 
-    values = {"detections_format": "json", "label_map": None}
+    values = {"detections_format": "json", "label_map": ["tv=Television"]}
     message_type, parse = detections_input(values.get)
-    text = json.dumps({"stamp": {"sec": 1, "nanosec": 0}, "width": 8, "height": 6, "detections": []})
-    assert message_type is String and parse(String(data=text)).width == 8
+    boxes = [{"label": label, "bbox": [0, 0, 1, 1]} for label in ("tv", "person")]
+    text = json.dumps({"stamp": {"sec": 1, "nanosec": 0}, "width": 8, "height": 6, "detections": boxes})
+    detections = parse(String(data=text))
+    assert message_type is String and detections.width == 8
+    assert [box["label"] for box in detections.boxes] == ["Television", "person"]
+
+
+def test_detections_required_is_a_runtime_switch_that_defaults_to_waiting_for_detections():
+    spec = BY_NAME["detections_required"]
+    assert (spec.default, spec.read) == (True, RUNTIME) and "sync_slop_s" in spec.description
+    assert refused("detections_required", False, ACTIVE) == ""
+
+
+def test_the_camera_qos_defaults_to_reliable_with_the_reason():
+    spec = BY_NAME["image_reliability"]
+    assert spec.default == "reliable" and "best-effort subscription got 11 of 50" in spec.description

@@ -78,8 +78,8 @@ def boxes(stamp_ns: int, labels: tuple[str, ...] = ("Apple",), size: tuple[int, 
 
 
 def report(stamp_ns: int, subgoal: SubGoal = PICKUP, success: bool = True, step: int | None = None,
-           refused: bool = False) -> ExecutedReport:
-    return ExecutedReport(subgoal, success, stamp_ns, step, refused)
+           reason: str = "") -> ExecutedReport:
+    return ExecutedReport(subgoal, success, stamp_ns, step, reason)
 
 
 def session(**options) -> tuple[PlanningSession, FakePlanner]:
@@ -136,7 +136,10 @@ def test_a_step_still_open_is_answered_stale_before_the_report_joins_the_history
     assert [(reply["step"], reply.get("stale_frame", False)) for reply in replies] == [(1, True), (2, False)]
     # Step 1 was planned with one sub-goal in the history, step 2 with both.
     assert [call[:2] for call in planner.calls if call[0] == "step"] == [("step", 0), ("step", 1), ("step", 2)]
-    assert planning.diagnostics()["stale_frame_steps"] == 1 and planning.degraded
+    assert planning.diagnostics()["stale_frame_steps"] == 1
+    # The image at 2.5 s would have fitted step 1: its detections are what was missing.
+    assert planning.health(0) == (True, "stale_frame_steps: 1 of 3 steps in the last 30 s "
+                                        "(no detections within sync_slop_s)")
 
 
 def test_no_frame_in_time_is_answered_from_the_newest_after_frame_timeout_s(caplog):
@@ -148,7 +151,8 @@ def test_no_frame_in_time_is_answered_from_the_newest_after_frame_timeout_s(capl
     with caplog.at_level(logging.WARNING, "session"):
         [reply] = planning.poll(11 * S)
     assert (reply["step"], reply["stamp"]["sec"], reply["stale_frame"]) == (1, 1, True)
-    assert "planned from the newest" in caplog.text
+    assert ("step 1: no new frame stamped at or after the executed report (9.000 s) within frame_timeout_s=1.0 s; "
+            "planned from the newest frame, at 1.000 s") in caplog.text
     planning.update("frame_timeout_s", 5.0)  # a runtime setting, from now on
     planning.on_executed(report(12 * S), 20 * S)
     assert planning.poll(24 * S) == [] and len(planning.poll(25 * S)) == 1
@@ -171,7 +175,8 @@ def test_reports_that_name_their_step_keep_the_robots_numbering_through_a_lost_o
     assert [call[1] for call in planner.calls if call[0] == "step"] == [0, 1, 2]  # the repeat joined no history
     values = planning.diagnostics()
     assert (values["missed_reports"], values["repeated_reports"], values["step"]) == (2, 1, 4)
-    assert values["inputs_rejected"] == 0 and planning.degraded
+    assert values["inputs_rejected"] == 0
+    assert planning.health(0) == (True, "missed_reports: 2 in the last 30 s; repeated_reports: 1 in the last 30 s")
     planning.on_executed(report(12 * S), 0)  # a report without a step still advances by one
     assert [reply["step"] for reply in frame(planning, 13 * S)] == [5]
 
@@ -219,20 +224,22 @@ def test_bad_input_and_failed_steps_are_counted_and_warned_about_once_per_topic_
     assert "step 0 failed: model exploded" in caplog.text
     values = planning.diagnostics()
     assert (values["inputs_rejected"], values["unknown_labels"], values["steps_planned"]) == (5, 2, 0)
-    assert values["latency_p50_ms"] == "" and planning.degraded
+    assert values["latency_p50_ms"] == ""
+    assert planning.health(6 * S) == (True, "inputs_rejected: 5 in the last 30 s (/hapfi/executed: 1, "
+                                            "/detections: 3, step failed: 1)")
 
 
 def test_a_refused_report_tells_the_planner_it_was_not_carried_out():
     planning, planner = session()
     planning.on_instruction(INSTRUCTION, 0)
     frame(planning, 1 * S)
-    planning.on_executed(report(2 * S, success=False, refused=True), 0)
+    planning.on_executed(report(2 * S, success=False, reason="inside_closed"), 0)
     assert planner.successes == [False]
 
 
 def test_diagnostics_count_steps_failed_reports_and_latency():
     planning, planner = session()
-    assert not planning.degraded
+    assert planning.health(0) == (False, "0 steps planned, 0 in the last 30 s")
     planning.on_instruction(INSTRUCTION, 0)
     frame(planning, 1 * S)
     planning.on_executed(report(2 * S, success=False), 0)
@@ -243,7 +250,8 @@ def test_diagnostics_count_steps_failed_reports_and_latency():
                                          "frames_received", "inputs_rejected")} == {
         "steps_planned": 2, "failed_reports": 1, "step": 1, "waiting_for_frame": False, "frames_received": 2,
         "inputs_rejected": 0}
-    assert values["latency_p99_ms"] >= values["latency_p50_ms"] > 0 and not planning.degraded
+    assert values["latency_p99_ms"] >= values["latency_p50_ms"] > 0
+    assert planning.health(0) == (False, "2 steps planned, 2 in the last 30 s")  # a failed sub-goal is no fault
 
 
 def test_runtime_settings_reach_the_planner_and_the_assembler():
@@ -255,3 +263,98 @@ def test_runtime_settings_reach_the_planner_and_the_assembler():
         planning.update("history_length", 3)
     with pytest.raises(InvalidInput, match="trigger"):
         session(trigger="sometimes")
+
+
+def test_a_frame_without_detections_names_the_detector_and_how_far_off_the_stamps_are(caplog):
+    planning, _ = session(frame_timeout_s=1.0)
+    planning.on_instruction(INSTRUCTION, 0)
+    with caplog.at_level(logging.WARNING, "session"):
+        planning.on_image(5 * S, RGB, 0)
+        planning.on_detections(boxes(1 * S), 0)  # the detector's stamps are 4 s behind the camera's
+        [reply] = planning.poll(1 * S)
+    assert reply["stale_frame"]
+    assert ("step 0: frame at 5.000 s has no detections within sync_slop_s=0.02 s; is the detector running on "
+            "/detections? The newest detections are at 1.000 s, stamps off by -4.000 s; planned from the newest "
+            "frame, at 5.000 s without boxes") in caplog.text
+    camera_alone, _ = session(frame_timeout_s=1.0)
+    camera_alone.on_instruction(INSTRUCTION, 0)
+    with caplog.at_level(logging.WARNING, "session"):
+        camera_alone.on_image(5 * S, RGB, 0)
+        camera_alone.poll(1 * S)
+    assert "is the detector running on /detections? No detections since the instruction;" in caplog.text
+
+
+def test_detections_without_a_frame_name_the_camera(caplog):
+    planning, _ = session(frame_timeout_s=1.0)
+    planning.on_instruction(INSTRUCTION, 0)
+    with caplog.at_level(logging.WARNING, "session"):
+        for stamp in range(6):  # the buffer keeps 4: two are dropped without a frame
+            planning.on_detections(boxes(stamp * S), 0)
+        assert planning.poll(2 * S) == []  # no frame to answer step 0 with; warned already (throttled)
+        assert planning.poll(6 * S) == []
+    assert caplog.text.count("have no camera frame") == 2
+    assert ("dropped detections at 0.000 s have no camera frame within sync_slop_s=0.02 s (no camera frame since "
+            "the instruction); is the camera publishing on /camera/image_raw?") in caplog.text
+    assert "step 0 waits: detections at 5.000 s have no camera frame" in caplog.text
+    assert planning.health(7 * S) == (True, "waiting_for_frame: step 0 for 7.0 s (detections without a camera "
+                                            "frame); detections_dropped: 2 in the last 30 s (no camera frame "
+                                            "within sync_slop_s)")
+
+
+def test_unknown_labels_are_warned_about_once_each(caplog):
+    planning, _ = session()
+    planning.on_instruction(INSTRUCTION, 0)
+    with caplog.at_level(logging.WARNING, "session"):
+        for stamp in (1, 2):
+            frame(planning, stamp * S, labels=("person", "Apple", "tv", "person"))
+    assert caplog.text.count("detections label 'person' is not an object the model knows") == 1
+    assert caplog.text.count("detections label 'tv' is not an object the model knows") == 1
+    assert "label_map:=\"['tv=<object name>']\"" in caplog.text and "'Apple'" not in caplog.text
+    assert planning.diagnostics()["unknown_labels"] == 6
+
+
+def test_without_detections_required_a_camera_alone_is_planned_from_without_boxes(caplog):
+    planning, planner = session(detections_required=False)
+    planning.on_instruction(INSTRUCTION, 0)
+    with caplog.at_level(logging.WARNING, "session"):
+        assert planning.on_image(1 * S, RGB, 0) == [] and planning.poll(19 * MS) == []
+        [reply] = planning.poll(20 * MS)  # sync_slop_s after the image came
+        assert caplog.text == ""
+        planning.on_detections(boxes(1 * S), 30 * MS)  # a detector slower than sync_slop_s
+    assert "stale_frame" not in reply and planner.calls[-1] == ("step", 0, 8, 6, [])
+    assert "came more than sync_slop_s=0.02 s after their frame" in caplog.text
+    values = planning.diagnostics()
+    assert (values["frames_without_detections"], values["late_detections"]) == (1, 1)
+    assert planning.health(S) == (True, "late_detections: 1 in the last 30 s (after their frame was planned from "
+                                        "alone)")
+    planning.update("detections_required", True)
+    planning.on_executed(report(2 * S), S)
+    assert planning.on_image(3 * S, RGB, S) == [] and planning.poll(2 * S) == []  # waits for its detections again
+
+
+def test_diagnostics_name_the_counter_behind_a_warn_and_return_to_ok():
+    planning, _ = session(frame_timeout_s=1.0)
+    planning.on_instruction(INSTRUCTION, 0)
+    planning.on_image(1 * S, RGB, 0)
+    planning.poll(1 * S)  # stale: no detections
+    for step in range(1, 4):
+        planning.on_executed(report(step * 10 * S), step * 10 * S)
+        frame(planning, step * 10 * S + MS, step * 10 * S)
+    assert planning.health(31 * S) == (True, "stale_frame_steps: 1 of 4 steps in the last 30 s "
+                                             "(no detections within sync_slop_s)")
+    assert planning.health(32 * S) == (False, "4 steps planned, 3 in the last 30 s")
+    assert planning.diagnostics()["stale_frame_steps"] == 1  # the lifetime counter stays
+
+
+def test_the_last_step_and_the_last_failed_report_are_kept_for_the_debug_image():
+    planning, _ = session()
+    planning.on_instruction(INSTRUCTION, 0)
+    [reply] = frame(planning, 1 * S)
+    assert planning.last_planned.reply is reply and planning.last_planned.frame.stamp_ns == 1 * S
+    assert planning.last_failure is None
+    refused = report(2 * S, success=False, reason="inside_closed")
+    planning.on_executed(refused, 0)
+    planning.on_executed(report(3 * S), 0)
+    assert planning.last_failure is refused  # until the next failure or instruction
+    planning.on_instruction(INSTRUCTION, 0)
+    assert planning.last_failure is None

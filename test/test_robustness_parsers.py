@@ -167,7 +167,7 @@ def test_step_assembler_answers_each_step_once_from_frames_of_its_episode(ops, n
             elif op[0] == "image":
                 stamp = op[1] * 50 * MS
                 in_order = newest_image is None or stamp >= newest_image
-                ready = assembler.add_image(stamp, (episode, stamp, in_order))
+                ready = assembler.add_image(stamp, (episode, stamp, in_order), now)
                 newest_image = stamp if in_order else newest_image
             elif op[0] == "detections":
                 ready = assembler.add_detections(Detections(op[1] * 50 * MS, "camera", 8, 8, ()))
@@ -194,14 +194,14 @@ def test_out_of_order_images_are_counted_and_never_used():
     assembler = StepAssembler(20 * MS, 2000 * MS)
     assembler.reset(0)
     for stamp in (100, 300):
-        assembler.add_image(stamp * MS, stamp)
+        assembler.add_image(stamp * MS, stamp, 0)
         assembler.add_detections(Detections(stamp * MS, "camera", 8, 8, ()))
-    assert assembler.add_image(200 * MS, 200) == [] and assembler.out_of_order == 1
+    assert assembler.add_image(200 * MS, 200, 0) == [] and assembler.out_of_order == 1
     assert assembler.add_detections(Detections(200 * MS, "camera", 8, 8, ())) == []
     [ready] = assembler.request_next(150 * MS, 0)  # 200 would be the first at/after the report: it is late
     assert ready.frame.stamp_ns == 300 * MS
     assembler.reset(1)  # a new instruction: older stamps (a replayed bag) are in order again
-    [ready] = assembler.add_image(50 * MS, 50) + assembler.add_detections(Detections(50 * MS, "camera", 8, 8, ()))
+    [ready] = assembler.add_image(50 * MS, 50, 0) + assembler.add_detections(Detections(50 * MS, "camera", 8, 8, ()))
     assert ready.frame.stamp_ns == 50 * MS and assembler.out_of_order == 1
 
 

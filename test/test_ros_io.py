@@ -90,6 +90,8 @@ def test_detections_parse():
     assert detections.stamp_ns == 3_000_000_500
     assert (detections.width, detections.height, detections.frame_id) == (300, 200, "camera")
     assert detections.as_list() == [{"label": "Apple", "score": 0.9, "bbox": [1.0, 2.0, 30.0, 40.0]}]
+    named = parse_detections(detections_text(detections=[{"label": "tv", "bbox": [1, 2, 3, 4]}]), {"tv": "Television"})
+    assert named.boxes[0]["label"] == "Television"  # a detector's own names, through label_map
 
 
 @pytest.mark.parametrize("text, message", [

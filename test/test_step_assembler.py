@@ -6,7 +6,7 @@ import pytest
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.ros_io import Detections
-from hapfi_ros.step_assembler import StepAssembler
+from hapfi_ros.step_assembler import NO_DETECTIONS, NO_NEW_FRAME, StepAssembler
 
 MS = 1_000_000
 SLOP = 20 * MS
@@ -20,8 +20,8 @@ def detections(stamp_ns: int) -> Detections:
 def frame(assembler: StepAssembler, stamp_ns: int, detections_first: bool = False):
     """Deliver an image and its detections (image stands for the pixels: its own stamp)."""
     if detections_first:
-        return assembler.add_detections(detections(stamp_ns)) + assembler.add_image(stamp_ns, f"img{stamp_ns}")
-    return assembler.add_image(stamp_ns, f"img{stamp_ns}") + assembler.add_detections(detections(stamp_ns))
+        return assembler.add_detections(detections(stamp_ns)) + assembler.add_image(stamp_ns, f"img{stamp_ns}", 0)
+    return assembler.add_image(stamp_ns, f"img{stamp_ns}", 0) + assembler.add_detections(detections(stamp_ns))
 
 
 def make(**options) -> StepAssembler:
@@ -43,7 +43,7 @@ def test_step0_uses_the_first_frame_after_the_instruction_not_an_older_one():
 def test_image_and_detections_pair_by_stamp_within_the_slop_in_either_order():
     assembler = make()
     assembler.reset(0)
-    assert assembler.add_image(1000 * MS, "a") == []
+    assert assembler.add_image(1000 * MS, "a", 0) == []
     assert assembler.add_detections(detections(1000 * MS + SLOP + 1)) == []  # too far apart
     [ready] = assembler.add_detections(detections(1000 * MS + SLOP - 1))
     assert ready.frame.rgb == "a" and ready.frame.detections.stamp_ns == 1000 * MS + SLOP - 1
@@ -89,6 +89,7 @@ def test_timeout_answers_from_the_newest_frame_and_says_it_is_stale():
     assert assembler.poll(1000 + TIMEOUT - 1) == []
     [ready] = assembler.poll(1000 + TIMEOUT)
     assert (ready.step, ready.frame.stamp_ns, ready.stale) == (1, 100 * MS, True)
+    assert (ready.cause, ready.missing_ns) == (NO_NEW_FRAME, 500 * MS)  # a frame at or after the report
     assert assembler.stale_steps == 1
     assert frame(assembler, 600 * MS) == []  # the late frame does not answer step 1 again
 
@@ -96,9 +97,40 @@ def test_timeout_answers_from_the_newest_frame_and_says_it_is_stale():
 def test_timeout_falls_back_to_an_image_whose_detections_never_came():
     assembler = make()
     assembler.reset(0)
-    assembler.add_image(100 * MS, "lonely")
+    assembler.add_image(100 * MS, "lonely", 0)
     [ready] = assembler.poll(TIMEOUT)
     assert ready.frame.rgb == "lonely" and ready.frame.detections is None and ready.stale
+    assert (ready.cause, ready.missing_ns) == (NO_DETECTIONS, 100 * MS)
+
+
+def test_a_stale_step_names_the_detections_of_an_image_that_would_have_fitted():
+    assembler = make()
+    assembler.reset(0)
+    frame(assembler, 100 * MS)
+    assembler.request_next(500 * MS, 0)
+    assembler.add_image(600 * MS, "fits, but alone", 0)
+    assembler.add_detections(detections(300 * MS))  # stamped off: pairs with nothing
+    [ready] = assembler.poll(TIMEOUT)
+    # The newest complete frame answers; what was missing is the detections of the image at 600 ms.
+    assert (ready.frame.stamp_ns, ready.cause, ready.missing_ns) == (100 * MS, NO_DETECTIONS, 600 * MS)
+    assert (assembler.newest_image_ns, assembler.newest_detections_ns) == (600 * MS, 300 * MS)
+
+
+def test_without_detections_required_a_frame_waits_sync_slop_for_them_then_goes_alone():
+    assembler = make(detections_required=False)
+    assembler.reset(0)
+    assert assembler.add_image(100 * MS, "a", now_ns=0) == []
+    assert assembler.poll(SLOP - 1) == []  # its detections may still come
+    [ready] = assembler.poll(SLOP)
+    assert (ready.frame.rgb, ready.frame.detections, ready.stale) == ("a", None, False)
+    assert assembler.add_detections(detections(100 * MS)) == [] and assembler.late_detections == 1
+    assembler.request_next(200 * MS, SLOP)
+    [ready] = frame(assembler, 300 * MS)  # detections in time pair as ever
+    assert ready.frame.detections is not None and assembler.frames_without_detections == 1
+    assembler.request_next(400 * MS, SLOP)
+    assembler.add_image(500 * MS, "b", now_ns=SLOP)
+    [ready] = assembler.add_image(600 * MS, "c", now_ns=2 * SLOP)  # a newer image sends the waiting one alone
+    assert (ready.step, ready.frame.rgb) == (2, "b")
 
 
 def test_executed_while_a_request_is_open_answers_it_first():
@@ -117,13 +149,16 @@ def test_buffers_stay_bounded_and_count_unpaired_drops():
     assembler.reset(0)
     frame(assembler, 1)
     for stamp in range(10):
-        assembler.add_image((stamp + 1) * 100 * MS, "no detections")
+        assembler.add_image((stamp + 1) * 100 * MS, "no detections", 0)
     assert len(assembler.frames) <= 3 and assembler.frames_dropped == 7
+    for stamp in range(5):
+        assembler.add_detections(detections(stamp * 100 * MS + 50 * MS))  # their images were lost
+    assert (assembler.detections_dropped, assembler.dropped_detections_ns) == (2, 150 * MS)
 
 
 def test_image_only_and_language_only_planners():
     image_only = make(needs_detections=False)
-    [ready] = image_only.reset(0) + image_only.add_image(5, "x")
+    [ready] = image_only.reset(0) + image_only.add_image(5, "x", 0)
     assert ready.frame.detections is None and image_only.add_detections(detections(5)) == []
     language_only = make(needs_image=False)
     [ready] = language_only.reset(0)

@@ -7,7 +7,9 @@ Wiring only: :class:`~hapfi_ros.planning_session.PlanningSession` holds the prot
 why), ``activate`` opens the subscriptions, publishers and timers, ``deactivate`` closes them, ``cleanup``
 frees the model; ``autostart`` (default) configures and activates. Every callback runs on the one executor
 thread and plans the step it completes at once (a worker thread starved the callbacks of the GIL under a
-flood of frames); meanwhile DDS keeps the newest camera frames and every executed report.
+flood of frames); meanwhile DDS keeps the newest camera frames and every executed report. After each
+step's sub-goal, ``hapfi/debug_image`` (:mod:`~hapfi_ros.debug_image`) is drawn and published, only while
+someone subscribes to it.
 
     ros2 run hapfi_ros planner --ros-args \\
         --params-file $(ros2 pkg prefix --share hapfi_ros)/config/planner.yaml -p checkpoint:=hapfi-full
@@ -34,11 +36,21 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from hapfi_ros import ros_io
+from hapfi_ros.debug_image import draw_debug_image
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.nodes import planner_config, qos
-from hapfi_ros.nodes.messages import diagnostic_array
+from hapfi_ros.nodes.messages import diagnostic_array, image_message
 from hapfi_ros.planning_session import RUNTIME_SETTINGS, PlanningSession
-from hapfi_ros.topics import CAMERA, DETECTIONS, DIAGNOSTICS, EPISODE, EXECUTED, INSTRUCTION, SUBGOAL
+from hapfi_ros.topics import (
+    CAMERA,
+    DEBUG_IMAGE,
+    DETECTIONS,
+    DIAGNOSTICS,
+    EPISODE,
+    EXECUTED,
+    INSTRUCTION,
+    SUBGOAL,
+)
 
 RCLError = rclpy_implementation.RCLError
 NODE_NAME = "hapfi_planner"
@@ -47,11 +59,14 @@ DIAGNOSTICS_PERIOD_S = 1.0
 
 
 class PlannerNode(LifecycleNode):
-    """Subscribes to the robot's inputs while active, publishes ``hapfi/subgoal`` and ``/diagnostics``."""
+    """Subscribes to the robot's inputs while active, publishes ``hapfi/subgoal``, ``hapfi/debug_image`` and
+    ``/diagnostics``."""
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.session: PlanningSession | None = None
+        #: The camera's frame_id, for the debug image's header.
+        self.camera_frame_id = ""
         #: What activate opened, with the method that closes each: deactivate closes them.
         self._opened: list[tuple[Callable[[Any], Any], Any]] = []
         # Before the declarations, so that the values given at start-up are checked as later ones are.
@@ -90,7 +105,9 @@ class PlannerNode(LifecycleNode):
         events = qos.publisher_events(self.get_logger(), self.resolve_topic_name(SUBGOAL))
         self.subgoal_pub = self.create_publisher(String, SUBGOAL, qos.EVERY_MESSAGE, event_callbacks=events)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, qos.RELIABLE)
-        self._opened += [(self.destroy_publisher, self.subgoal_pub), (self.destroy_publisher, self.diagnostics_pub)]
+        self.debug_image_pub = self.create_publisher(Image, DEBUG_IMAGE, qos.CAMERA_PUBLISHER)
+        self._opened += [(self.destroy_publisher, publisher)
+                         for publisher in (self.subgoal_pub, self.diagnostics_pub, self.debug_image_pub)]
         camera, detections, instruction = planner_config.subscription_qos(self._value)
         detections_type, self._parse_detections = planner_config.detections_input(self._value)
         self._subscribe(Image, CAMERA, camera, self.on_image, "image_reliability")
@@ -145,6 +162,7 @@ class PlannerNode(LifecycleNode):
 
     def on_image(self, msg: Image) -> None:
         stamp_ns = ros_io.stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+        self.camera_frame_id = msg.header.frame_id
         self._feed(CAMERA, ros_io.rgb_from_image_msg, msg, partial(self.session.on_image, stamp_ns))
 
     def on_detections(self, msg: Any) -> None:
@@ -165,12 +183,23 @@ class PlannerNode(LifecycleNode):
     def _publish(self, replies: list[dict[str, Any]]) -> None:
         for reply in replies:
             self.subgoal_pub.publish(String(data=json.dumps(reply)))
+        if replies and self.debug_image_pub.get_subscription_count() > 0:
+            self.publish_debug_image()
+
+    def publish_debug_image(self) -> None:
+        """The last step's frame, boxes, sub-goal and the last refusal, stamped as that frame."""
+        planned = self.session.last_planned
+        if planned is None or planned.frame is None:  # a row without vision plans from no frame
+            return
+        rgb = draw_debug_image(planned.frame.rgb, planned.frame.detections, planned.reply,
+                               self.session.last_failure, self.session.planner.score_threshold)
+        self.debug_image_pub.publish(image_message(rgb, planned.frame.stamp_ns, frame_id=self.camera_frame_id))
 
     def publish_diagnostics(self) -> None:
-        values = self.session.diagnostics()
+        degraded, message = self.session.health(time.monotonic_ns())
         self.diagnostics_pub.publish(diagnostic_array(
-            f"{self.get_fully_qualified_name()}: planning", f"{values['steps_planned']} steps planned", values,
-            self.session.degraded, self.get_clock().now().to_msg()))
+            f"{self.get_fully_qualified_name()}: planning", message, self.session.diagnostics(), degraded,
+            self.get_clock().now().to_msg()))
 
 
 def main(args: list[str] | None = None) -> int:

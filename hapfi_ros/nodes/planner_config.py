@@ -78,18 +78,24 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
                      "new frame", choices=TRIGGERS),
     PlannerParameter("sync_slop_s", 0.02, "image and detections pair when their stamps differ by at most this (s)",
                      RUNTIME, bounds=(0.0, 10.0)),
+    PlannerParameter("detections_required", True, "true: a frame waits for its detections (frame_timeout_s at "
+                     "most); false: a frame whose detections have not come sync_slop_s after it is planned from "
+                     "without boxes (a camera without a detector)", RUNTIME),
     PlannerParameter("frame_timeout_s", 2.0, "wait this long for a suitable frame, then plan from the newest "
                      "(stale_frame)", RUNTIME, bounds=(0.001, 3600.0)),
     PlannerParameter("score_threshold", 0.0, "detections scored below this are ignored (0: every box, as in "
                      "training)", RUNTIME, bounds=(0.0, 1.0)),
-    PlannerParameter("image_reliability", "best_effort", "camera QoS reliability (must suit the camera driver)",
+    PlannerParameter("image_reliability", "reliable", "camera QoS reliability: reliable (a best-effort "
+                     "subscription got 11 of 50 single 920 KB frames across processes, reliable 50: "
+                     "docs/debug_image.md); best_effort for a camera driver that publishes best effort",
                      ACTIVATE, choices=tuple(RELIABILITIES)),
     PlannerParameter("detections_format", "json", "detections: std_msgs/String JSON or vision_msgs/Detection2DArray",
                      ACTIVATE, choices=DETECTIONS_FORMATS),
     PlannerParameter("detections_reliability", "reliable", "detections QoS reliability (must suit the detector)",
                      ACTIVATE, choices=tuple(RELIABILITIES)),
-    PlannerParameter("label_map", Parameter.Type.STRING_ARRAY, "vision_msgs class ids to object names, "
-                     "[\"0=Apple\", ...] (unset: the class ids are object names)", ACTIVATE),
+    PlannerParameter("label_map", Parameter.Type.STRING_ARRAY, "detector labels or class ids to object names, "
+                     "[\"0=Apple\", \"tv=Television\", ...], for JSON and vision_msgs detections (unset: the "
+                     "labels are object names)", ACTIVATE),
     PlannerParameter("instruction_durability", "transient_local", "instruction QoS durability (volatile hears "
                      "plain publishers such as ros2 topic pub)", ACTIVATE, choices=tuple(DURABILITIES)),
 )
@@ -167,7 +173,8 @@ def build_session(value: Callable[[str], Any], logger: Any,
                                            value("score_threshold"), value("threads"))
     session = PlanningSession(planner, uses_vision=config.uses_vision, uses_boxes=config.uses_boxes,
                               trigger=value("trigger"), sync_slop_s=value("sync_slop_s"),
-                              frame_timeout_s=value("frame_timeout_s"), logger=logger, resolve=resolve)
+                              frame_timeout_s=value("frame_timeout_s"),
+                              detections_required=value("detections_required"), logger=logger, resolve=resolve)
     return session, (f"{folder} ({config.row} row, l={planner.history_length}) on {value('device')} "
                      f"({value('threads') or 'all'} CPU threads), trigger {value('trigger')}")
 
@@ -181,8 +188,9 @@ def subscription_qos(value: Callable[[str], Any]) -> tuple[QoSProfile, QoSProfil
 
 
 def detections_input(value: Callable[[str], Any]) -> tuple[type, Callable[[Any], Detections]]:
-    """What ``activate`` subscribes to on ``detections`` (the message type) and how it reads it."""
-    if value("detections_format") == "json":
-        return String, lambda msg: parse_detections(msg.data)
+    """What ``activate`` subscribes to on ``detections`` (the message type) and how it reads it, labels
+    through ``label_map``."""
     label_map = parse_label_map(value("label_map") or [])
+    if value("detections_format") == "json":
+        return String, lambda msg: parse_detections(msg.data, label_map)
     return import_vision_msgs().Detection2DArray, lambda msg: detections_from_vision_msg(msg, label_map)
