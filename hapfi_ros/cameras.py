@@ -26,7 +26,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-import cv2
 import numpy as np
 
 from hapfi_ros.errors import InvalidInput
@@ -98,6 +97,8 @@ class PhotometricCamera:
         return np.clip(np.round(levels), 0, 255).astype(np.uint8)[None]
 
     def __call__(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        import cv2
+
         height, width = image.shape[:2]
         out = image
         if self.scale < 1.0:
@@ -121,10 +122,14 @@ class PhotometricCamera:
 
 def monochrome(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The luma (ITU-R BT.601) in all three channels."""
+    import cv2
+
     return cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
 
 
 def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
+    import cv2
+
     ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise RuntimeError("OpenCV could not encode a JPEG")

@@ -18,16 +18,16 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from tqdm import tqdm
-
-from hapfi_ros.alfred.executor import EpisodeRun
-from hapfi_ros.alfred.synth import Appearance
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.baselines import TEMPLATE_PLANNERS, make_template_planner, template_plan
+
+if TYPE_CHECKING:
+    from hapfi_ros.alfred.executor import EpisodeRun
+    from hapfi_ros.alfred.synth import Appearance
 
 EXPERT = "expert"
 CLOSED_LOOP_PLANNERS = (*TEMPLATE_PLANNERS, EXPERT)
@@ -140,6 +140,10 @@ def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int =
     """Run every episode closed loop to Stop or its step limit; the ``EpisodeRun.outcome`` of each.
     ``finished`` is given every run once it is over (e.g. to write its ``trace``); ``appearance``: what the
     frames look like (``synth.Appearance``: the camera)."""
+    from tqdm import tqdm
+
+    from hapfi_ros.alfred.executor import EpisodeRun
+
     if batch_episodes < 1:
         raise InvalidInput(f"episodes per batch must be at least 1, got {batch_episodes}")
     outcomes = []

@@ -30,8 +30,8 @@ SHUTDOWN_WAIT_S = 15.0
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     demo = subparsers.add_parser("demo", help="run the planner and replay the bundled bags through it (main job)")
-    demo.add_argument("--bags", help="episode bag or folder of bags (default: the bundled bags/)")
-    demo.add_argument("--checkpoint", help=f"model folder (default: the shipped models/{DEFAULT_MODEL})")
+    demo.add_argument("--bags", help="episode bag, folder of bags or shipped name (default: the bundled bags/)")
+    demo.add_argument("--checkpoint", help=f"checkpoint folder or shipped name (default: {DEFAULT_MODEL})")
     demo.add_argument("--out", help="folder for the recorded plan bag and the ROS logs (default: a new temp folder)")
     demo.add_argument("--timeout", type=float, default=60.0,
                       help="seconds the player waits for the planner and for each answer (default 60)")
@@ -92,10 +92,8 @@ def closed_loop_line(record: Path, failure_rate: float, seed: int) -> str:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    bags = Path(args.bags) if args.bags else find_shipped_path("bags")
-    checkpoint = Path(args.checkpoint) if args.checkpoint else find_shipped_model(DEFAULT_MODEL)
-    if not checkpoint.is_dir():
-        raise InvalidInput(f"checkpoint {checkpoint} is not a folder")
+    bags = find_shipped_path("bags", args.bags or "")
+    checkpoint = find_shipped_model(args.checkpoint or "")
     params = find_shipped_path("config", "planner.yaml")
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hapfi-demo-"))
     record, closed_loop = out / "plans", out / "closed_loop"

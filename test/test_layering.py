@@ -32,7 +32,7 @@ FORBIDDEN = {
     "hapfi_ros.evaluation.metrics": ("hapfi_ros.training",),
     "hapfi_ros.evaluation.outcomes": ("hapfi_ros.training",),
     "hapfi_ros.evaluation.recording": ("hapfi_ros.training",),
-    "hapfi_ros.model": ("hapfi_ros.training", "hapfi_ros.alfred", "hapfi_ros.evaluation"),
+    "hapfi_ros.model.checkpoint": ("hapfi_ros.training", "hapfi_ros.alfred", "hapfi_ros.evaluation"),
     "hapfi_ros.alfred.executor": ("hapfi_ros.model", "hapfi_ros.streaming", "hapfi_ros.training", "torch"),
 }
 

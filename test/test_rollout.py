@@ -121,7 +121,7 @@ def test_rollout_trace_has_every_step_of_every_episode(tmp_path, capsys) -> None
 
 
 def test_rollout_on_the_train_holdout_runs_only_its_trajectories(tmp_path, capsys) -> None:
-    from hapfi_ros.training.dataset import in_holdout
+    from hapfi_ros.training.holdout import in_holdout
 
     scene_file = tmp_path / "scene_objects.json"
     scene_file.write_text(json.dumps({"FloorPlan1": ROOM}))

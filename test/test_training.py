@@ -11,7 +11,8 @@ from safetensors.torch import load_file
 
 from hapfi_ros.cli import main
 from hapfi_ros.model.heads import subgoal_loss
-from hapfi_ros.training.dataset import episode_batches, history_strings, in_holdout
+from hapfi_ros.training.dataset import episode_batches, history_strings
+from hapfi_ros.training.holdout import in_holdout
 from hapfi_ros.training.trainer import TrainOptions, train
 
 from .conftest import FIXTURE_ALFRED

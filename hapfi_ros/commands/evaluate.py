@@ -7,17 +7,16 @@ import sys
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
-from tqdm import tqdm
-
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.cameras import CameraSpec, add_camera_arg
 from hapfi_ros.commands.common import add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.evaluation.metrics import Scorer, TeacherForcedPlanner, evaluate_planner, format_table, step_kind_table
+from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model, find_shipped_path
 from hapfi_ros.training.baselines import ALIGNMENTS, TEMPLATE_PLANNERS, make_template_planner
 from hapfi_ros.vocab import NAVIGATE_TARGETS
 
 if TYPE_CHECKING:
+    from hapfi_ros.evaluation.metrics import Scorer, TeacherForcedPlanner
     from hapfi_ros.training.dataset import StepSequence
 
 #: Bags scored in one batched forward by ``evaluate --bags``.
@@ -32,8 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Per-step teacher-forced accuracy of action, object, receptacle and all three (Total), "
                     "whole-plan exact match, per task type and per step kind. A HAPFI checkpoint is scored on "
                     "ALFRED json (language row) or on episode bags (any row; visual rows need frames).")
-    which = evaluate.add_mutually_exclusive_group(required=True)
-    which.add_argument("--checkpoint", help="HAPFI checkpoint folder (e.g. models/hapfi-lang)")
+    which = evaluate.add_mutually_exclusive_group()
+    which.add_argument("--checkpoint", help="HAPFI checkpoint: a folder or a shipped name (hapfi-lang, "
+                                            f"models/hapfi-lang, ...; default {DEFAULT_MODEL})")
     which.add_argument("--planner", choices=TEMPLATE_PLANNERS,
                        help="film: FILM's templates fed the instruction classifier's predictions; "
                             "oracle-template: the templates fed ALFRED's ground-truth arguments")
@@ -46,8 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      default_help="a checkpoint's own convention; location for the template planners")
     evaluate.add_argument("--history-length", type=int, help="l for a HAPFI checkpoint (default: its own)")
     evaluate.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
-    evaluate.add_argument("--classifier", help="instruction classifier folder for --planner film "
-                                               "(default: the shipped models/film-classifier)")
+    evaluate.add_argument("--classifier", help="instruction classifier for --planner film: a folder or a shipped "
+                                               "name (default: the shipped film-classifier)")
     evaluate.add_argument("--alignment", choices=ALIGNMENTS,
                           help="template planners: history (default) gives step n the true history S_<n and "
                                "predicts the template's next sub-goal from where that history stands, as HAPFI is "
@@ -71,10 +71,12 @@ def make_teacher_forced_planner(args: argparse.Namespace) -> tuple[TeacherForced
         raise InvalidInput("--classifier applies to --planner film only")
     if args.alignment and not args.planner:
         raise InvalidInput("--alignment applies to the template planners (--planner) only")
-    if args.checkpoint:
+    if not args.planner:
+        args.checkpoint = args.checkpoint or DEFAULT_MODEL
+        folder = find_shipped_model(args.checkpoint)  # before torch loads: a wrong name fails at once
         from hapfi_ros.training.prediction import TeacherForcedCheckpoint
 
-        planner = TeacherForcedCheckpoint(args.checkpoint, args.device, args.history_length)
+        planner = TeacherForcedCheckpoint(str(folder), args.device, args.history_length)
         convention = planner.config.navigate_target
         if args.navigate_target not in (None, convention):
             raise InvalidInput(f"{args.checkpoint} learned the {convention!r} Navigate convention; "
@@ -88,7 +90,8 @@ def make_teacher_forced_planner(args: argparse.Namespace) -> tuple[TeacherForced
         raise InvalidInput("template planners need ALFRED json (--alfred-dir); episode bags take --checkpoint")
     args.navigate_target = args.navigate_target or NAVIGATE_TARGETS[0]
     alignment = args.alignment or ALIGNMENTS[0]
-    planner = make_template_planner(args.planner, args.classifier, alignment)
+    classifier = find_shipped_model(args.classifier) if args.classifier else None
+    planner = make_template_planner(args.planner, classifier, alignment)
     identity: dict = {"planner": args.planner, "alignment": alignment}
     if args.planner == "film":
         identity["classifier"] = str(planner.classifier_folder)
@@ -111,14 +114,18 @@ def swap_frames(sequences: list[StepSequence]) -> list[StepSequence]:
 
 def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = None,
                   camera: CameraSpec | None = None) -> tuple[Scorer, str]:
-    """Score a checkpoint on episode bags (recovery steps included); returns the scorer and the bags' convention."""
+    """Score a checkpoint on episode bags (a folder or a shipped name; recovery steps included); returns the
+    scorer and the bags' convention."""
+    from tqdm import tqdm
+
     from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
     from hapfi_ros.alfred.render import RENDER_VERSION
     from hapfi_ros.alfred.synth import through_camera
+    from hapfi_ros.evaluation.metrics import Scorer
     from hapfi_ros.training.dataset import from_synthetic
 
     scorer, conventions, versions, sequences = Scorer(), set(), set(), []
-    for path in tqdm(find_episode_bags(folder)[:limit], desc="read bags", unit="episode"):
+    for path in tqdm(find_episode_bags(find_shipped_path("bags", folder))[:limit], desc="read bags", unit="episode"):
         episode = read_episode_bag(path) if camera is None else through_camera(read_episode_bag(path), camera)
         conventions.add(episode.metadata.get("navigate_target", NAVIGATE_TARGETS[0]))
         versions.add(episode.metadata.get("render_version"))
@@ -142,6 +149,8 @@ def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = 
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
+    from hapfi_ros.evaluation.metrics import evaluate_planner, format_table, step_kind_table
+
     if args.limit is not None and args.limit < 1:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
     if args.ablate and not args.bags:

@@ -8,14 +8,13 @@ import json
 from pathlib import Path
 from typing import TextIO
 
-from hapfi_ros.alfred.synth import Appearance, load_scene_objects
 from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
 from hapfi_ros.cameras import add_camera_arg
-from hapfi_ros.closed_loop import BATCH_EPISODES, CLOSED_LOOP_PLANNERS, make_closed_loop_planner, rollout
+from hapfi_ros.closed_loop import BATCH_EPISODES, CLOSED_LOOP_PLANNERS
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.evaluation.outcomes import format_summary, summarize
-from hapfi_ros.training.dataset import HOLDOUT_FRACTION, in_holdout
+from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
+from hapfi_ros.training.holdout import HOLDOUT_FRACTION, in_holdout
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -25,8 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "rooms, frames and injected failures to every planner): the planner's sub-goals are executed "
                     "with ALFRED's preconditions, it sees what follows, and the task succeeds when every goal "
                     "condition of ALFRED's own goal holds at Stop (within twice the expert plan plus 5 steps).")
-    which = command.add_mutually_exclusive_group(required=True)
-    which.add_argument("--checkpoint", help="HAPFI checkpoint folder (e.g. models/hapfi-full), run closed loop")
+    which = command.add_mutually_exclusive_group()
+    which.add_argument("--checkpoint", help="HAPFI checkpoint run closed loop: a folder or a shipped name "
+                                            f"(hapfi-lang, models/hapfi-lang, ...; default {DEFAULT_MODEL})")
     which.add_argument("--planner", choices=CLOSED_LOOP_PLANNERS,
                        help="film / oracle-template: FILM's template plan of the classifier's / the true task "
                             "arguments, executed without re-planning; expert: ALFRED's plan replayed open loop")
@@ -43,8 +43,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     command.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
     add_camera_arg(command)
     add_navigate_arg(command, default_help="location; the Navigate convention of the expert plan replayed")
-    command.add_argument("--classifier", help="instruction classifier folder for --planner film "
-                                              "(default: the shipped models/film-classifier)")
+    command.add_argument("--classifier", help="instruction classifier for --planner film: a folder or a shipped "
+                                              "name (default: the shipped film-classifier)")
     command.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
     command.add_argument("--history-length", type=int, help="l for a HAPFI checkpoint (default: its own)")
     command.add_argument("--batch-episodes", type=int, default=BATCH_EPISODES,
@@ -58,6 +58,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_rollout(args: argparse.Namespace) -> int:
+    from hapfi_ros.alfred.synth import Appearance, load_scene_objects
+    from hapfi_ros.closed_loop import make_closed_loop_planner, rollout
+    from hapfi_ros.evaluation.outcomes import format_summary, summarize
+
     if args.limit is not None and args.limit < 1:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
     if args.train_holdout is not None and args.split != "train":
@@ -70,7 +74,11 @@ def run_rollout(args: argparse.Namespace) -> int:
         raise InvalidInput("--navigate-target applies to --planner expert only (a checkpoint plans in its own "
                            "convention, the templates navigate to each interaction's target)")
     scene_objects = load_scene_objects(args.scene_objects, args.alfred_dir)
-    planner = make_closed_loop_planner(args.checkpoint, args.planner, args.classifier, args.device, args.history_length)
+    if not args.planner:
+        args.checkpoint = args.checkpoint or DEFAULT_MODEL
+    checkpoint = str(find_shipped_model(args.checkpoint)) if args.checkpoint else None
+    classifier = str(find_shipped_model(args.classifier)) if args.classifier else None
+    planner = make_closed_loop_planner(checkpoint, args.planner, classifier, args.device, args.history_length)
     episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
     if args.train_holdout is not None:
         episodes = [episode for episode in episodes if in_holdout(episode.episode_id, args.train_holdout)]

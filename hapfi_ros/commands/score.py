@@ -7,9 +7,6 @@ from pathlib import Path
 
 from hapfi_ros.commands.common import print_json_last
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.evaluation.metrics import format_table, step_kind_table
-from hapfi_ros.evaluation.outcomes import format_summary, summarize
-from hapfi_ros.evaluation.recording import read_plan_bags
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,6 +24,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_score(args: argparse.Namespace) -> int:
+    from hapfi_ros.evaluation.metrics import format_table, step_kind_table
+    from hapfi_ros.evaluation.outcomes import format_summary, summarize
+    from hapfi_ros.evaluation.recording import read_plan_bags
+
     pairer = read_plan_bags([Path(bag) for bag in args.bags])
     records = pairer.records()
     if not records and not pairer.outcomes:

@@ -5,19 +5,15 @@ from __future__ import annotations
 import argparse
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
-import numpy as np
-from tqdm import tqdm
-
-from hapfi_ros.alfred.bags import write_episode_bag
-from hapfi_ros.alfred.convert import convert_episodes, load_detections
-from hapfi_ros.alfred.render import draw_boxes
-from hapfi_ros.alfred.synth import Appearance, SyntheticEpisode, load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
 from hapfi_ros.cameras import add_camera_arg
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
+
+if TYPE_CHECKING:
+    from hapfi_ros.alfred.synth import SyntheticEpisode
 
 GRID_COLUMNS = 4
 
@@ -29,6 +25,10 @@ def bag_folder_name(episode_id: str) -> str:
 
 def write_bags(episodes: list[SyntheticEpisode], out: Path, description: str) -> list[Path]:
     """Write each episode as ``out/<safe episode id>`` with a progress bar."""
+    from tqdm import tqdm
+
+    from hapfi_ros.alfred.bags import write_episode_bag
+
     out.mkdir(parents=True, exist_ok=True)
     return [write_episode_bag(out / bag_folder_name(episode.episode_id), episode)
             for episode in tqdm(episodes, desc=description, unit="episode")]
@@ -38,6 +38,11 @@ def write_grid(path: Path, episodes: list[SyntheticEpisode], per_episode: int = 
                rows: int = 3) -> Path:
     """A PNG of a few steps of some episodes, detection boxes drawn (one row per episode); the first
     episode with an injected failure comes first, showing the failure and its recovery."""
+    import cv2
+    import numpy as np
+
+    from hapfi_ros.alfred.render import draw_boxes
+
     tiles = []
     ordered = sorted(episodes, key=lambda e: not e.metadata.get("failures"))
     for episode in ordered[:rows]:
@@ -72,6 +77,10 @@ def _check_out(out: Path) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from hapfi_ros.alfred.synth import Appearance, load_scene_objects, render_episode
+
     out = Path(args.out)
     _check_out(out)
     scene_objects = load_scene_objects(args.scene_objects, args.alfred_dir)
@@ -96,6 +105,8 @@ def run_synth(args: argparse.Namespace) -> int:
 
 
 def run_convert(args: argparse.Namespace) -> int:
+    from hapfi_ros.alfred.convert import convert_episodes, load_detections
+
     out = Path(args.out)
     _check_out(out)
     detections = load_detections(args.detections) if args.detections else None

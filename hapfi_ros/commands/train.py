@@ -7,7 +7,8 @@ from pathlib import Path
 
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg
 from hapfi_ros.model.config import ROWS
-from hapfi_ros.training.dataset import HOLDOUT_FRACTION
+from hapfi_ros.paths import find_shipped_model
+from hapfi_ros.training.holdout import HOLDOUT_FRACTION
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -55,12 +56,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "on CPUs with AMX and on GPUs; ignored, with a warning, on a CPU without native "
                              "bfloat16 (AVX2 only), where it would be 5x or more slower")
     parser.add_argument("--init-from", default="", metavar="CHECKPOINT",
-                        help="start from this checkpoint's tokenizer and language side (e.g. a visual row "
-                             "from models/hapfi-lang); matching tensors are copied")
+                        help="start from this checkpoint's tokenizer and language side (a folder or a shipped "
+                             "name, e.g. a visual row from hapfi-lang); matching tensors are copied")
     parser.add_argument("--closed-loop-from", default="", metavar="CHECKPOINT",
-                        help="DAgger: roll this checkpoint out closed loop on train episodes before the first "
-                             "epoch and train on the states it reaches too, each labelled with the correct next "
-                             "sub-goal (an oracle from the world and the expert plan), its own sub-goals as history")
+                        help="DAgger: roll this checkpoint (a folder or a shipped name) out closed loop on train "
+                             "episodes before the first epoch and train on the states it reaches too, each labelled "
+                             "with the correct next sub-goal (an oracle from the world and the expert plan), its own "
+                             "sub-goals as history")
     parser.add_argument("--closed-loop-episodes", type=int, default=0, metavar="N",
                         help="train episodes (never hold-out ones) drawn with the seed for --closed-loop-from "
                              "(default 0: none)")
@@ -111,16 +113,18 @@ def run_pretrain(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    init_from, closed_loop_from = (str(find_shipped_model(spec)) if spec else ""
+                                   for spec in (args.init_from, args.closed_loop_from))
     from hapfi_ros.training.trainer import TrainOptions, train
 
     result = train(TrainOptions(
         alfred_dir=args.alfred_dir, out=args.out, row=args.row, preset=args.preset,
         navigate_target=args.navigate_target, epochs=args.epochs, batch_steps=args.batch_size, lr=args.lr,
         seed=args.seed, resume=args.resume, holdout_fraction=args.holdout, limit=args.limit,
-        failure_rate=args.failure_rate, synthetic=args.synthetic, init_from=args.init_from, device=args.device,
+        failure_rate=args.failure_rate, synthetic=args.synthetic, init_from=init_from, device=args.device,
         overrides=args.overrides, holdout_failure_rate=args.holdout_failure_rate,
         recovery_weight=args.recovery_weight, vision_lr=args.vision_lr, bf16=args.bf16,
-        closed_loop_from=args.closed_loop_from, closed_loop_episodes=args.closed_loop_episodes,
+        closed_loop_from=closed_loop_from, closed_loop_episodes=args.closed_loop_episodes,
         closed_loop_failure_rate=args.closed_loop_failure_rate, save_epochs=args.save_epochs,
         progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
@@ -134,7 +138,8 @@ def register_average(subparsers: argparse._SubParsersAction) -> None:
                     "config and tokenizer, e.g. runs fine-tuned from one start). With --alfred-dir, score the "
                     "average and each input on the train hold-out of a hapfi train run (same --limit, --seed, "
                     "--holdout, --holdout-failure-rate), so that it is kept only where it beats them there.")
-    parser.add_argument("checkpoints", nargs="+", metavar="CHECKPOINT", help="checkpoint folders to average")
+    parser.add_argument("checkpoints", nargs="+", metavar="CHECKPOINT",
+                        help="checkpoints to average (folders or shipped names)")
     parser.add_argument("--out", required=True, help="checkpoint folder to write")
     parser.add_argument("--weights", type=float, nargs="+", default=None,
                         help="one weight per checkpoint, summing to 1 (default equal)")
@@ -151,18 +156,19 @@ def register_average(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_average(args: argparse.Namespace) -> int:
+    folders = [find_shipped_model(spec) for spec in args.checkpoints]
     from hapfi_ros.model.checkpoint import average_checkpoints, save_checkpoint
     from hapfi_ros.training.trainer import run_episodes, score_replaced
 
-    model, tokenizer, metadata = average_checkpoints(args.checkpoints, args.weights)
+    model, tokenizer, metadata = average_checkpoints(folders, args.weights)
     save_checkpoint(args.out, model, tokenizer, metadata)
     print(f"average of {', '.join(args.checkpoints)} in {args.out}")
     if not args.alfred_dir:
         return 0
     _, holdout = run_episodes(args.alfred_dir, model.config.navigate_target, args.limit, args.seed, args.holdout)
     rendered = model.config.uses_vision or args.synthetic
-    for folder in [args.out, *args.checkpoints]:
-        score = score_replaced(Path(folder), holdout, rendered, args.holdout_failure_rate, "cpu")
+    for folder in [Path(args.out), *folders]:
+        score = score_replaced(folder, holdout, rendered, args.holdout_failure_rate, "cpu")
         recovery = f", recovery {score['recovery_total']:.2f} %" if score.get("recovery_steps") else ""
         print(f"{folder}: hold-out total {score['total']:.2f} %{recovery}, selection {score['selection']:.2f}")
     return 0

@@ -9,7 +9,6 @@ reports it did), or for a sequence collected closed loop (``dagger``) the sub-go
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -91,16 +90,6 @@ def task_targets(task_type: str, pddl_params: Mapping[str, Any]) -> list[int]:
     if unknown:
         raise InvalidInput(f"pddl_params name(s) {', '.join(unknown)} are no object class")
     return [TASK_TYPES.index(task_type), *(OBJECT_INDEX[name] for name in names), int(task.sliced)]
-
-
-#: Share of ALFRED train trajectories that ``hapfi train`` holds out for selection by default.
-HOLDOUT_FRACTION = 0.05
-
-
-def in_holdout(episode_id: str, fraction: float = HOLDOUT_FRACTION) -> bool:
-    """Whether an episode's trajectory belongs to the train hold-out (stable across runs and machines)."""
-    trial = episode_id.rsplit(":", 1)[0]
-    return zlib.crc32(trial.encode()) % 10_000 < fraction * 10_000
 
 
 @dataclass

@@ -31,7 +31,7 @@ from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.encoders import RGBEncoder
 from hapfi_ros.model.inputs import image_tensor
-from hapfi_ros.training.dataset import in_holdout
+from hapfi_ros.training.holdout import in_holdout
 from hapfi_ros.vocab import OBJECTS
 
 #: The labels, each with its accuracy measure on the hold-out.

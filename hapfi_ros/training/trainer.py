@@ -35,15 +35,14 @@ from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import subgoal_loss, task_loss
 from hapfi_ros.model.tokenizer import train_tokenizer
 from hapfi_ros.training.dataset import (
-    HOLDOUT_FRACTION,
     Batch,
     StepSequence,
     cache_frames,
     episode_batches,
     from_episode,
-    in_holdout,
     make_batch,
 )
+from hapfi_ros.training.holdout import HOLDOUT_FRACTION, in_holdout
 from hapfi_ros.training.prediction import StepModel, predict_sequences
 from hapfi_ros.vocab import OBJECTS
 
