@@ -56,7 +56,8 @@ def test_loop_against_a_planner(tmp_path):
     planner = start_planner(env, params, tmp_path / "planner.log")
     robot = Robot(domain, "camera")
     reports: list[dict] = []
-    robot.node.create_subscription(robot.String, EXECUTED, lambda msg: reports.append(json.loads(msg.data)), 10)
+    executed = robot.node.create_subscription(robot.String, EXECUTED, lambda msg: reports.append(json.loads(msg.data)),
+                                              10)
     log = tmp_path / "robot_loop.log"
     loop = None
     try:
@@ -64,6 +65,9 @@ def test_loop_against_a_planner(tmp_path):
             loop = subprocess.Popen([sys.executable, str(EXAMPLE), "--ros-args", "-p", "max_steps:=3",
                                      "-p", "instruction:=put a washed apple in the fridge"],
                                     env=env, stdout=out, stderr=subprocess.STDOUT)
+        # No frame before the loop's reports can reach this listener: step 0 waits for the first frame.
+        robot.wait_until(lambda: executed.get_publisher_count() > 1, 60, "robot_loop discovered")  # Robot's own + it
+        robot.spin(0.5)
         rgb = np.zeros((32, 32, 3), np.uint8)
         end = time.monotonic() + 60
         while loop.poll() is None and time.monotonic() < end:  # the camera: a frame every 0.1 s, stamped now
