@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from hapfi_ros.debug_image import IGNORED_BOX, LINE_PX, MIN_WIDTH, USED_BOX, WARNING_TEXT, draw_debug_image, panel_lines
+from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE
 from hapfi_ros.ros_io import Detections, ExecutedReport
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import DEBUG_IMAGE, SUBGOAL
@@ -98,8 +99,6 @@ def test_a_subscriber_gets_the_debug_image_of_each_step_stamped_as_its_frame(tmp
     """Real DDS across processes: the planner draws hapfi/debug_image once someone subscribes."""
     from sensor_msgs.msg import Image
 
-    from hapfi_ros.nodes.qos import CAMERA_PUBLISHER
-
     domain = next(DOMAINS)
     params = planner_params(tmp_path / "params.yaml", checkpoint)
     env = {**ros_env(tmp_path, domain), "PYTHONFAULTHANDLER": "1"}  # a crash at exit shows where
@@ -128,12 +127,12 @@ def test_a_subscriber_gets_the_debug_image_of_each_step_stamped_as_its_frame(tmp
 @pytest.mark.skipif("HAPFI_DEBUG_IMAGE_PNG" not in os.environ,
                     reason="by hand: HAPFI_DEBUG_IMAGE_PNG=docs/debug_image.png writes the docs' screenshot")
 def test_capture_the_docs_screenshot_from_the_closed_loop(tmp_path):
-    """The shipped planner and alfred_sim on bundled bags over DDS: the first debug image after a refusal."""
+    """The shipped planner and alfred_sim on bundled bags over DDS: the debug image of the step after the
+    first refusal, found by its frame's stamp."""
     import cv2
     from sensor_msgs.msg import Image
-    from std_msgs.msg import String
 
-    from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE
+    from hapfi_ros.nodes.qos import CAMERA_PUBLISHER
     from hapfi_ros.paths import find_shipped_model, find_shipped_path
     from hapfi_ros.topics import EXECUTED
 
@@ -143,20 +142,28 @@ def test_capture_the_docs_screenshot_from_the_closed_loop(tmp_path):
                             tmp_path / "planner.log")
     robot = Robot(domain, "capture")
     try:
-        refused, images = [], []
-        robot.node.create_subscription(String, EXECUTED, lambda msg: refused.append(
-            json.loads(msg.data).get("reason")), EVERY_MESSAGE)
-        robot.node.create_subscription(Image, DEBUG_IMAGE, lambda msg: images.append((any(refused), msg)),
-                                       CAMERA_PUBLISHER)
-        sim = subprocess.Popen([str(BIN / "alfred_sim"), "--episode", str(find_shipped_path("bags")), "--limit", "3",
-                                "--failure-rate", "1", "--seed", "5", "--timeout", "30"], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        robot.wait_until(lambda: any(after for after, _ in images) or sim.poll() is not None, 300, "a refusal")
+        refusals: list[int] = []  # the steps refused, in order
+        robot.node.create_subscription(robot.String, EXECUTED, lambda msg: refusals.extend(
+            [report["step"]] if (report := json.loads(msg.data)).get("reason") else []), EVERY_MESSAGE)
+        images: dict[tuple[int, int], Image] = {}
+        robot.node.create_subscription(Image, DEBUG_IMAGE, lambda msg: images.setdefault(
+            (msg.header.stamp.sec, msg.header.stamp.nanosec), msg), CAMERA_PUBLISHER)
+
+        def after_refusal() -> Image | None:
+            stamps = [reply["stamp"] for reply in robot.replies if refusals and reply["step"] == refusals[0] + 1]
+            return next((images.get((stamp["sec"], stamp["nanosec"])) for stamp in stamps), None)
+
+        with (tmp_path / "sim.log").open("w") as log:
+            sim = subprocess.Popen([str(BIN / "alfred_sim"), "--episode", str(find_shipped_path("bags")),
+                                    "--limit", "3", "--failure-rate", "1", "--seed", "5", "--timeout", "30"],
+                                   env=env, stdout=log, stderr=subprocess.STDOUT)
+        robot.wait_until(lambda: after_refusal() is not None or sim.poll() is not None, 300, "a refusal")
         sim.kill()
         sim.wait()
-        message = next((msg for after, msg in images if after), images[-1][1])
+        message = after_refusal()
+        assert message is not None, (tmp_path / "sim.log").read_text()[-3000:]
         pixels = np.frombuffer(message.data, np.uint8).reshape(message.height, message.width, 3)
-        assert cv2.imwrite(str(Path(os.environ["HAPFI_DEBUG_IMAGE_PNG"])), pixels[..., ::-1])
+        assert cv2.imwrite(os.environ["HAPFI_DEBUG_IMAGE_PNG"], pixels[..., ::-1])
     finally:
         robot.close()
         assert stop_process(planner) == 0
