@@ -149,11 +149,11 @@ class PlanningSession:
     def on_detections(self, detections: Detections, now_ns: int) -> list[dict[str, Any]]:
         """A detections message; labels outside the vocabulary are counted and each warned about once (the
         model ignores them)."""
+        assembler = self.assembler
         unknown = [box["label"] for box in detections.boxes if class_id_of_label(box["label"]) is None]
         self.unknown_labels += len(unknown)
-        if self.assembler.needs_detections:
+        if assembler.needs_detections:
             self._warn_unknown_labels(unknown)
-        assembler = self.assembler
         dropped, late = assembler.detections_dropped, assembler.late_detections
         replies = self._plan_all(assembler.add_detections(detections), now_ns)
         if assembler.detections_dropped > dropped:
@@ -305,7 +305,7 @@ class PlanningSession:
     def _slop_s(self) -> float:
         return self.assembler.sync_slop_ns / 1e9
 
-    def _no_frame(self, detections_ns: int | None) -> str:
+    def _no_frame(self, detections_ns: int) -> str:
         """What the warnings say of detections without a camera frame."""
         assembler = self.assembler
         image = ("no camera frame since the instruction" if assembler.newest_image_ns is None else

@@ -10,7 +10,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 
 def camera_subscription(reliability: ReliabilityPolicy) -> QoSProfile:
-    """The planner's camera subscription: the two newest frames, best effort (a robot's driver) or reliable."""
+    """The planner's camera subscription: the two newest frames, reliable (the default: best effort loses
+    large frames, docs/debug_image.md) or best effort (for a driver that publishes best effort)."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=reliability)
 
 
@@ -29,7 +30,8 @@ def detections_subscription(reliability: ReliabilityPolicy) -> QoSProfile:
 RELIABLE = detections_subscription(ReliabilityPolicy.RELIABLE)
 #: Instruction and alfred/episode: a late subscriber (a restarted planner) still gets the last one.
 LATCHED = instruction_subscription(DurabilityPolicy.TRANSIENT_LOCAL)
-#: A camera publisher: reliable serves both best-effort and reliable subscriptions; only the newest frames.
+#: A camera publisher, and hapfi/debug_image's: reliable serves both best-effort and reliable subscriptions;
+#: only the newest frames.
 CAMERA_PUBLISHER = camera_subscription(ReliabilityPolicy.RELIABLE)
 #: hapfi/executed and hapfi/subgoal, at both ends: none is lost or overwritten, also when reports come in
 #: a burst faster than inference (the 400-report flood test). The DDS resource limits bound the queue, and
