@@ -59,10 +59,34 @@ def random_boxes(count: int, seed: int = 1) -> Tensor:
 
 
 def test_patch_table_sum_gradient_is_exact():
+    """Patches of mixed classes and patches of one class throughout (summed per class in the backward)."""
     generator = torch.Generator().manual_seed(0)
     table = torch.randn(4, 5, 3, dtype=torch.float64, generator=generator, requires_grad=True)
-    classes = torch.randint(0, 5, (7, 4), generator=generator)
+    classes = torch.randint(0, 5, (9, 4), generator=generator)
+    classes[[1, 4, 5]] = torch.tensor([[2], [0], [2]])
     assert torch.autograd.gradcheck(lambda t: PatchTableSum.apply(t, classes), (table,))
+
+
+def test_box_table_is_kept_without_autograd_and_follows_the_weights():
+    """Without autograd the weights-only table is computed once (the same tensor next time, the same output as
+    computed afresh); a weight changed in place (an optimizer step, load_state_dict) computes it again."""
+    torch.manual_seed(0)
+    encoder = BoxEncoder(CONFIG).eval()
+    boxes = random_boxes(2)
+    with torch.inference_mode():
+        first, table = encoder(boxes), encoder.patch_table()
+        assert encoder.patch_table() is table
+        assert torch.equal(encoder(boxes), first)
+    with torch.no_grad():
+        fresh = torch.einsum("dkq,ck->qcd", encoder.vit.embeddings.patch_embeddings.projection.weight.flatten(2),
+                             encoder.class_embedding.weight)
+        assert torch.equal(encoder.patch_table(), fresh)
+        encoder.class_embedding.weight.mul_(2.0)
+        changed = encoder.patch_table()
+    assert changed is not table
+    torch.testing.assert_close(changed, 2.0 * fresh)
+    encoder.train()
+    assert encoder.patch_table().requires_grad                 # with autograd: computed in the graph each time
 
 
 def test_box_encoder_equals_class_embedding_then_patch_conv():

@@ -95,6 +95,21 @@ def test_config_round_trip_and_rows():
     assert paper.grid_size == 14
 
 
+def test_attention_dropout_follows_dropout_unless_set():
+    """A config without the field (every checkpoint before it) keeps dropout on the attention probabilities as well;
+    set, it reaches every attention (ViTs, BERT, fusion) and the hidden dropout stays."""
+    model = HAPFI(preset_config("small", "full", text_vocab_size=50, dropout=0.1))
+    assert model.config.attention_dropout_rate == 0.1
+    assert model.fusion1.attention.dropout.p == 0.1 and model.boxes.vit.config.attention_probs_dropout_prob == 0.1
+    model = HAPFI(preset_config("small", "full", text_vocab_size=50, dropout=0.1, attention_dropout=0.0))
+    vits = (model.boxes.vit, model.grid.vit, model.text.bert)
+    assert all(vit.config.attention_probs_dropout_prob == 0.0 and vit.config.hidden_dropout_prob == 0.1
+               for vit in vits)
+    assert model.text_stage2.layer.attention.self.dropout.p == 0.0
+    assert model.fusion1.attention.dropout.p == model.fusion2.attention.dropout.p == 0.0
+    assert model.heads["action"].net[2].p == 0.1
+
+
 @pytest.mark.parametrize("bad, message", [
     ({"row": "everything"}, "unknown row"),
     ({"preset": "huge"}, "unknown preset"),

@@ -11,7 +11,9 @@ from hapfi_ros.vocab import ACTIONS, NAVIGATE_TARGETS, OBJECTS, RECEPTACLES
 
 #: Table 1 rows: lang = (S_<n, I); current = (O_n, B_n, I); rgb-history = (O_n, O_<n, S_<n, I);
 #: full = (O_n, B_n, O_<n, B_<n, S_<n, I). A switched-off input is absent: no module is built for it.
-ROWS: tuple[str, ...] = ("lang", "current", "rgb-history", "full")
+#: boxes = (B_n, B_<n, S_<n, I), no RGB: the detector-only row for a robot with any detector of ALFRED's classes
+#: (it reads no pixel of a frame, so no camera changes what it predicts).
+ROWS: tuple[str, ...] = ("lang", "current", "rgb-history", "full", "boxes")
 PRESETS: tuple[str, ...] = ("small", "paper")
 
 _ROW_INPUTS: dict[str, dict[str, bool]] = {
@@ -19,6 +21,7 @@ _ROW_INPUTS: dict[str, dict[str, bool]] = {
     "current": {"rgb": True, "boxes": True, "visual_history": False, "subgoals": False},
     "rgb-history": {"rgb": True, "boxes": False, "visual_history": True, "subgoals": True},
     "full": {"rgb": True, "boxes": True, "visual_history": True, "subgoals": True},
+    "boxes": {"rgb": False, "boxes": True, "visual_history": True, "subgoals": True},
 }
 
 
@@ -70,6 +73,9 @@ class HAPFIConfig:
     # instruction's [CLS] (0 = no task heads); never used at inference, never saved in a checkpoint
     aux_task_weight: float = 0.0
     dropout: float = 0.1
+    #: Dropout on attention probabilities (ViTs, BERT, fusion); None = ``dropout`` (``attention_dropout_rate``).
+    #: 0 keeps SDPA's fused CPU kernel in training; any other value takes its math path (docs/performance.md).
+    attention_dropout: float | None = None
 
     def __post_init__(self) -> None:
         if self.row not in ROWS:
@@ -93,6 +99,11 @@ class HAPFIConfig:
             raise InvalidInput(f"history_length must be at least 1, got {self.history_length}")
         if self.max_instruction_tokens < 2 or self.max_subgoal_tokens < 2:
             raise InvalidInput("max_instruction_tokens and max_subgoal_tokens must be at least 2 ([CLS], [SEP])")
+
+    @property
+    def attention_dropout_rate(self) -> float:
+        """The attention probabilities' dropout: ``attention_dropout``, or ``dropout`` where that is None."""
+        return self.dropout if self.attention_dropout is None else self.attention_dropout
 
     @property
     def uses_rgb(self) -> bool:

@@ -40,11 +40,12 @@ AttentionMaskInterface.register(ATTENTION, sdpa_mask)
 
 def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
                channels: int, dropout: float | None = None) -> ViTConfig:
-    """A ViT of the vision width; ``dropout`` defaults to the config's."""
-    dropout = config.dropout if dropout is None else dropout
+    """A ViT of the vision width; ``dropout`` (hidden and attention) defaults to the config's two."""
+    hidden_dropout = config.dropout if dropout is None else dropout
+    attention_dropout = config.attention_dropout_rate if dropout is None else dropout
     return ViTConfig(hidden_size=config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
-                     intermediate_size=mlp, hidden_dropout_prob=dropout,
-                     attention_probs_dropout_prob=dropout, image_size=image_size,
+                     intermediate_size=mlp, hidden_dropout_prob=hidden_dropout,
+                     attention_probs_dropout_prob=attention_dropout, image_size=image_size,
                      patch_size=patch_size, num_channels=channels, attn_implementation=ATTENTION)
 
 
@@ -52,7 +53,7 @@ def bert_config(config: HAPFIConfig) -> BertConfig:
     return BertConfig(vocab_size=config.text_vocab_size, hidden_size=config.text_width,
                       num_hidden_layers=config.text_layers, num_attention_heads=config.text_heads,
                       intermediate_size=config.text_mlp, hidden_dropout_prob=config.dropout,
-                      attention_probs_dropout_prob=config.dropout,
+                      attention_probs_dropout_prob=config.attention_dropout_rate,
                       max_position_embeddings=config.max_text_tokens, pad_token_id=0,
                       attn_implementation=ATTENTION)
 
@@ -79,8 +80,9 @@ def embedded_patch_tokens(vit: ViTModel, patches: Tensor) -> Tensor:
 class PatchTableSum(torch.autograd.Function):
     """Each patch's sum over its pixel positions q of table[q, class at q]: (Q, C, D), (M, Q) -> (M, D).
 
-    The forward is embedding_bag's gather; the backward scatters position by position, several times
-    faster on CPU than embedding_bag's own backward, which sorts all M * Q indices.
+    The forward is embedding_bag's gather; the backward adds the patches of one class throughout (most
+    patches: background or inside one box) once per class, and scatters the others position by position,
+    several times faster on CPU than embedding_bag's own backward, which sorts all M * Q indices.
     """
 
     @staticmethod
@@ -96,9 +98,14 @@ class PatchTableSum(torch.autograd.Function):
     def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
         # grad (M, D) -> table grad (Q, C, D)
         (classes,) = ctx.saved_tensors
-        table_grad = grad.new_zeros(ctx.table_shape)
-        for position, column in enumerate(classes.t().contiguous()):
-            table_grad[position].index_add_(0, column, grad)
+        positions, n_classes, width = ctx.table_shape
+        uniform = (classes == classes[:, :1]).all(1)                                # (M,) one class throughout
+        per_class = grad.new_zeros(n_classes, width).index_add_(0, classes[uniform, 0], grad[uniform])
+        table_grad = per_class.expand(positions, n_classes, width).clone()
+        mixed = ~uniform
+        mixed_grad = grad[mixed]
+        for position, column in enumerate(classes[mixed].t().contiguous()):
+            table_grad[position].index_add_(0, column, mixed_grad)
         return table_grad, None
 
 
@@ -159,6 +166,7 @@ class BoxEncoder(nn.Module):
         self.vit = ViTModel(vit_config(config, config.box_layers, config.box_heads, config.box_mlp,
                                        config.image_size, config.patch_size, config.box_class_dim),
                             add_pooling_layer=False)
+        self._table: tuple[tuple, Tensor] | None = None  # (weights' identity and versions, table) without autograd
 
     def forward(self, boxes: Tensor) -> Tensor:
         # boxes (N, S, S) int64 class ids -> (N, P, Dv)
@@ -177,10 +185,24 @@ class BoxEncoder(nn.Module):
         classes = (boxes.view(count, cells, patch, cells, patch).transpose(2, 3)
                    .reshape(count * cells * cells, patch * patch))
         with torch.autocast(boxes.device.type, enabled=False):
-            table = torch.einsum("dkq,ck->qcd", projection.weight.flatten(2),
-                                 self.class_embedding.weight)                          # (p * p, classes, Dv)
-            patches = PatchTableSum.apply(table, classes) + projection.bias              # (N * P, Dv)
+            patches = PatchTableSum.apply(self.patch_table(), classes) + projection.bias  # (N * P, Dv)
         return patches.view(count, cells * cells, patches.shape[-1])
+
+    def patch_table(self) -> Tensor:
+        """The patch projection's weight contracted with the class embedding, (p * p, classes, Dv) float32.
+        It depends on the weights alone: without autograd it is computed once and kept until they change."""
+        weight, embedding = self.vit.embeddings.patch_embeddings.projection.weight, self.class_embedding.weight
+        tracked = torch.is_grad_enabled() and (weight.requires_grad or embedding.requires_grad)
+        key = (weight.data_ptr(), weight._version, embedding.data_ptr(), embedding._version)
+        if not tracked and self._table is not None and self._table[0] == key:
+            return self._table[1]
+        table = torch.einsum("dkq,ck->qcd", weight.flatten(2), embedding)             # (p * p, classes, Dv)
+        if tracked:
+            self._table = None
+            return table
+        table = table.contiguous()
+        self._table = (key, table)
+        return table
 
 
 class GridEncoder(nn.Module):

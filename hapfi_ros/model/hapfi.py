@@ -61,7 +61,8 @@ class HAPFI(nn.Module):
                               if config.uses_visual_history else None)
         if config.uses_vision:
             fused_width = config.vision_width * (2 if config.uses_visual_history else 1)
-            fusion = (config.fusion_width, config.fusion_heads, config.dropout, config.fusion_layer_scale)
+            fusion = (config.fusion_width, config.fusion_heads, config.attention_dropout_rate,
+                      config.fusion_layer_scale)
             self.fusion1 = FusionBlock(fused_width, config.text_width, *fusion)
             self.grid = GridEncoder(config, fused_width)
             self.fusion2 = FusionBlock(config.vision_width, config.text_width, *fusion)
