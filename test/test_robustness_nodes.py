@@ -375,7 +375,7 @@ def test_bad_checkpoints_fail_configure_and_the_planner_stays_unconfigured(tmp_p
         with pytest.raises(StartupError) as error:
             load_planner(str(folder), "cpu", 0, 0.0)
         text = str(error.value)
-        assert message in text and str(folder) in text and "checkpoint:=<folder>" in text, text
+        assert message in text and str(folder) in text and "checkpoint:=<folder or shipped name>" in text, text
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
     rclpy.init(args=["planner", "--ros-args", "-p", f"checkpoint:={reshaped}", "-p", "autostart:=false"],
