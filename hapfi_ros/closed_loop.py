@@ -16,9 +16,10 @@ Each episode ends with its ``EpisodeRun.outcome``; :mod:`hapfi_ros.evaluation.ou
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import multiprocessing
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
@@ -34,6 +35,37 @@ CLOSED_LOOP_PLANNERS = (*TEMPLATE_PLANNERS, EXPERT)
 #: Episodes run side by side (one batched forward per step for a checkpoint).
 BATCH_EPISODES = 32
 STOP = SubGoal("Stop")
+Result = TypeVar("Result")
+_chunk_work: Callable[[int], object] | None = None  # what the forked workers of ``in_workers`` run
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _run_chunk(index: int) -> object:
+    return _chunk_work(index)
+
+
+def in_workers(work: Callable[[int], Result], count: int, workers: int = 1) -> Iterator[Result]:
+    """``work(0)``, ..., ``work(count - 1)``, yielded in that order; with ``workers`` > 1 in as many forked
+    processes of one torch thread each (they inherit the loaded model and episodes; what ``work`` returns is
+    pickled back). On 2 shared cores two one-thread processes beat one process of two threads several times
+    over (OpenMP threads wait for a busy core; docs/performance.md)."""
+    global _chunk_work
+    if workers < 1:
+        raise InvalidInput(f"workers must be at least 1, got {workers}")
+    if workers == 1 or count <= 1:
+        yield from map(work, range(count))
+        return
+    _chunk_work = work
+    try:
+        with multiprocessing.get_context("fork").Pool(min(workers, count), initializer=_one_thread) as pool:
+            yield from pool.imap(_run_chunk, range(count))
+    finally:
+        _chunk_work = None
 
 
 class ClosedLoopPlanner(Protocol):
@@ -136,33 +168,40 @@ def make_closed_loop_planner(checkpoint: str | None = None, planner: str | None 
 def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int = 0, failure_rate: float = 0.0,
             scene_objects: dict[str, list[str]] | None = None, size: int = 300,
             batch_episodes: int = BATCH_EPISODES, progress: bool = True,
-            finished: Callable[[EpisodeRun], None] | None = None, appearance: Appearance | None = None) -> list[dict]:
+            finished: Callable[[dict], None] | None = None, appearance: Appearance | None = None,
+            workers: int = 1) -> list[dict]:
     """Run every episode closed loop to Stop or its step limit; the ``EpisodeRun.outcome`` of each.
-    ``finished`` is given every run once it is over (e.g. to write its ``trace``); ``appearance``: what the
-    frames look like (``synth.Appearance``: the camera)."""
+    ``finished`` is given every run's ``trace`` in episode order (e.g. to write it); ``appearance``: what the
+    frames look like (``synth.Appearance``: the camera); ``workers`` > 1: the batches of ``batch_episodes``
+    are shared out to that many processes (``in_workers``), each batch run as in one process."""
     from tqdm import tqdm
 
     from hapfi_ros.alfred.executor import EpisodeRun
 
     if batch_episodes < 1:
         raise InvalidInput(f"episodes per batch must be at least 1, got {batch_episodes}")
+    chunks = [episodes[start:start + batch_episodes] for start in range(0, len(episodes), batch_episodes)]
+
+    def run_chunk(index: int) -> list[tuple[dict, dict | None]]:
+        chunk = chunks[index]
+        runs = [EpisodeRun(episode, seed, failure_rate, scene_objects, size, appearance=appearance)
+                for episode in chunk]
+        planner.begin(chunk)
+        active = list(range(len(runs)))
+        while active:
+            subgoals = planner.plan(active, [runs[index] for index in active])
+            for index, subgoal in zip(active, subgoals, strict=True):
+                report = runs[index].execute(subgoal)
+                planner.executed(index, subgoal, report["success"], report.get("reason", ""))
+            active = [index for index in active if not runs[index].done]
+        return [(run.outcome(), None if finished is None else run.trace()) for run in runs]
+
     outcomes = []
     with tqdm(total=len(episodes), desc=f"rollout {planner.name}", unit="episode", disable=not progress) as bar:
-        for start in range(0, len(episodes), batch_episodes):
-            chunk = episodes[start:start + batch_episodes]
-            runs = [EpisodeRun(episode, seed, failure_rate, scene_objects, size, appearance=appearance)
-                    for episode in chunk]
-            planner.begin(chunk)
-            active = list(range(len(runs)))
-            while active:
-                subgoals = planner.plan(active, [runs[index] for index in active])
-                for index, subgoal in zip(active, subgoals, strict=True):
-                    report = runs[index].execute(subgoal)
-                    planner.executed(index, subgoal, report["success"], report.get("reason", ""))
-                active = [index for index in active if not runs[index].done]
-                bar.update(len(subgoals) - len(active))
-            outcomes.extend(run.outcome() for run in runs)
-            if finished is not None:
-                for run in runs:
-                    finished(run)
+        for results in in_workers(run_chunk, len(chunks), workers):
+            for outcome, trace in results:
+                outcomes.append(outcome)
+                if finished is not None:
+                    finished(trace)
+            bar.update(len(results))
     return outcomes

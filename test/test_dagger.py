@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -193,3 +194,13 @@ class StuckOnSofa(RefusedFirstPlanner):
 
     def plan(self, indices, runs) -> list[SubGoal]:
         return [SubGoal("PickupObject", "Sofa") for _ in indices]
+
+
+def test_collection_in_workers_is_the_collection_in_one_process(planner, episodes, scenes) -> None:
+    alone = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes, batch_episodes=1)
+    shared = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes, batch_episodes=1, workers=2)
+    assert (shared.episodes, shared.cut, shared.states) == (alone.episodes, alone.cut, alone.states)
+    for mine, theirs in zip(shared.sequences, alone.sequences, strict=True):
+        assert (mine.episode_id, mine.subgoals, mine.history, mine.recovery, mine.detections) == (
+            theirs.episode_id, theirs.subgoals, theirs.history, theirs.recovery, theirs.detections)
+        assert all(np.array_equal(a, b) for a, b in zip(mine.images, theirs.images, strict=True))

@@ -150,3 +150,27 @@ def test_rollout_command_refuses_bad_arguments(extra, message, tmp_path, capsys)
     code = cli.main(["rollout", *extra, "--alfred-dir", str(FIXTURE_ALFRED), "--split", "train",
                      "--scene-objects", str(scene_file)])
     assert code == 2 and message in capsys.readouterr().err
+
+
+def test_workers_give_the_outcomes_and_traces_of_one_process(fixture_episodes, scenes) -> None:
+    """Batches shared out to two forked processes (one torch thread each): the same outcomes and traces, in episode
+    order, as the batches run in this process on one thread."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        planner = CheckpointRollout(str(find_shipped_model("hapfi-full")))
+        runs = {}
+        for workers in (1, 2):
+            traces: list[dict] = []
+            outcomes = rollout(fixture_episodes[:3], planner, 4, 0.5, scenes, 64, batch_episodes=1, progress=False,
+                               finished=traces.append, workers=workers)
+            runs[workers] = (outcomes, traces)
+    finally:
+        torch.set_num_threads(threads)
+    assert runs[1] == runs[2]
+    assert [trace["episode"] for trace in runs[2][1]] == [episode.episode_id for episode in fixture_episodes[:3]]
+    assert [trace["outcome"] for trace in runs[2][1]] == runs[2][0]
+    with pytest.raises(InvalidInput, match="workers"):
+        rollout(fixture_episodes[:2], planner, workers=0, progress=False)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 from pathlib import Path
 from typing import TextIO
 
@@ -49,6 +50,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     command.add_argument("--history-length", type=int, help="l for a HAPFI checkpoint (default: its own)")
     command.add_argument("--batch-episodes", type=int, default=BATCH_EPISODES,
                          help=f"episodes run side by side, one forward per step (default {BATCH_EPISODES})")
+    command.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                         help="processes sharing the batches out, one torch thread each; the results and traces "
+                              "are those of one process (default: one per CPU core, here %(default)s)")
     command.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
     command.add_argument("--trace", type=Path, metavar="FILE",
                          help="write every episode's closed loop to FILE, one JSON object per line: instruction, "
@@ -78,6 +82,10 @@ def run_rollout(args: argparse.Namespace) -> int:
         args.checkpoint = args.checkpoint or DEFAULT_MODEL
     checkpoint = str(find_shipped_model(args.checkpoint)) if args.checkpoint else None
     classifier = str(find_shipped_model(args.classifier)) if args.classifier else None
+    if checkpoint:
+        import torch
+
+        torch.set_num_threads(1)  # one thread a process: two on 2 shared cores are several times slower
     planner = make_closed_loop_planner(checkpoint, args.planner, classifier, args.device, args.history_length)
     episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
     if args.train_holdout is not None:
@@ -88,7 +96,8 @@ def run_rollout(args: argparse.Namespace) -> int:
     with open_trace(args.trace) as trace:
         outcomes = rollout(episodes, planner, args.seed, args.failure_rate, scene_objects, args.size,
                            args.batch_episodes, appearance=Appearance(args.camera),
-                           finished=None if trace is None else lambda run: print(json.dumps(run.trace()), file=trace))
+                           finished=None if trace is None else lambda episode: print(json.dumps(episode), file=trace),
+                           workers=args.workers)
     summary = summarize(outcomes)
     identity = {"checkpoint": args.checkpoint} if args.checkpoint else {"planner": args.planner}
     if args.checkpoint:

@@ -19,6 +19,7 @@ was planned in is kept once, overwritten by the next step, so every history is o
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -29,7 +30,7 @@ from hapfi_ros.alfred.correction import ExpertPath, Oracle
 from hapfi_ros.alfred.executor import EpisodeRun
 from hapfi_ros.alfred.synth import load_scene_objects
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.closed_loop import BATCH_EPISODES, CheckpointRollout
+from hapfi_ros.closed_loop import BATCH_EPISODES, CheckpointRollout, in_workers
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import StepSequence
 
@@ -97,32 +98,40 @@ class Collection:
 
 def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int = 0, failure_rate: float = 0.5,
             scene_objects: dict[str, list[str]] | None = None, batch_episodes: int = BATCH_EPISODES,
-            size: int | None = None, progress: bool = False) -> Collection:
+            size: int | None = None, progress: bool = False, workers: int | None = None) -> Collection:
     """Roll ``planner`` out closed loop on ``episodes`` (frames of ``size`` pixels, default the planner's image
-    size) and label every state it reaches."""
+    size) and label every state it reaches; the batches are shared out to ``workers`` processes of one torch
+    thread (``closed_loop.in_workers``; default one per CPU core), the same sequences as in one."""
     started = time.time()
     scene_objects = load_scene_objects() if scene_objects is None else scene_objects
     size = planner.config.image_size if size is None else size
+    chunks = [episodes[start:start + batch_episodes] for start in range(0, len(episodes), batch_episodes)]
+    workers = (os.cpu_count() or 1) if workers is None else workers
+
+    def collect_chunk(number: int) -> tuple[list[StepSequence], int]:
+        chunk, cut = chunks[number], 0
+        traces = [Trace(EpisodeRun(episode, seed, failure_rate, scene_objects, size),
+                        Oracle(ExpertPath.of(episode, seed, scene_objects))) for episode in chunk]
+        planner.begin(chunk)
+        active = list(range(len(traces)))
+        while active:
+            labels = {index: traces[index].oracle.label(traces[index].run.executor) for index in active}
+            cut += sum(label is None for label in labels.values())
+            active = [index for index in active if labels[index] is not None]
+            if not active:
+                break
+            subgoals = planner.plan(active, [traces[index].run for index in active])
+            for index, subgoal in zip(active, subgoals, strict=True):
+                trace = traces[index]
+                success = trace.record(labels[index], subgoal)["success"]
+                planner.executed(index, trace.executed[-1], success)
+            active = [index for index in active if not traces[index].run.done]
+        return [trace.sequence() for trace in traces if trace.labels], cut
+
     sequences, cut = [], 0
     with tqdm(total=len(episodes), desc=f"closed loop {planner.name}", unit="episode", disable=not progress) as bar:
-        for start in range(0, len(episodes), batch_episodes):
-            chunk = episodes[start:start + batch_episodes]
-            traces = [Trace(EpisodeRun(episode, seed, failure_rate, scene_objects, size),
-                            Oracle(ExpertPath.of(episode, seed, scene_objects))) for episode in chunk]
-            planner.begin(chunk)
-            active = list(range(len(traces)))
-            while active:
-                labels = {index: traces[index].oracle.label(traces[index].run.executor) for index in active}
-                cut += sum(label is None for label in labels.values())
-                active = [index for index in active if labels[index] is not None]
-                if not active:
-                    break
-                subgoals = planner.plan(active, [traces[index].run for index in active])
-                for index, subgoal in zip(active, subgoals, strict=True):
-                    trace = traces[index]
-                    success = trace.record(labels[index], subgoal)["success"]
-                    planner.executed(index, trace.executed[-1], success)
-                active = [index for index in active if not traces[index].run.done]
-            sequences += [trace.sequence() for trace in traces if trace.labels]
-            bar.update(len(chunk))
+        for number, (collected, chunk_cut) in enumerate(in_workers(collect_chunk, len(chunks), workers)):
+            sequences += collected
+            cut += chunk_cut
+            bar.update(len(chunks[number]))
     return Collection(sequences, len(episodes), cut, time.time() - started)
