@@ -16,6 +16,10 @@ Built-ins:
 - ``monochrome``: the luma in all three channels;
 - ``low-light``: dark (a gain of 0.15 to 0.35 drawn per episode) with sensor noise;
 - ``jpeg``: JPEG compression at a quality of 8 to 30 drawn per episode.
+- ``heldout-lens``, ``heldout-sensor``: the held-out family (``HeldoutCamera``), for reports only: lens
+  geometry and shading, and a sensor's own colour response, transforms that neither ``PhotometricCamera``
+  nor the randomised scene style makes. No training or selection may see them: ``refuse_heldout`` is
+  called wherever training or selection takes a camera.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import argparse
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
@@ -136,6 +141,91 @@ def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
     return cv2.cvtColor(cv2.imdecode(encoded, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
+@dataclass(frozen=True)
+class HeldoutCamera:
+    """The held-out camera family: what no training and no selection sees, so that a report on it measures a
+    camera the planner was never fitted to. Lens (``heldout-lens``): radial ``distortion`` (k1 of r (1 + k1 r^2),
+    r normalised to the half-diagonal; > 0 barrel, < 0 pincushion), lateral chromatic ``aberration`` (red
+    magnified by 1 + a, blue by 1 - a) and ``vignetting`` (the share of light lost in the corners, as r^4).
+    Sensor (``heldout-sensor``): a Bayer ``mosaic`` demosaiced (colour fringes at edges), a ``hue_rotation``
+    (degrees about the grey axis) and split toning (``shadow_tint`` and ``highlight_tint`` levels added in
+    proportion to darkness and brightness), a colour response that depends on a pixel's luma."""
+
+    distortion: float = 0.0
+    aberration: float = 0.0
+    vignetting: float = 0.0
+    mosaic: bool = False
+    hue_rotation: float = 0.0
+    shadow_tint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    highlight_tint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @classmethod
+    def lens(cls, rng: np.random.Generator) -> HeldoutCamera:
+        """A wide or long lens of a cheap camera (the ``heldout-lens`` built-in)."""
+        return cls(distortion=float(rng.choice([-1.0, 1.0]) * rng.uniform(0.06, 0.14)),
+                   aberration=float(rng.uniform(0.004, 0.012)), vignetting=float(rng.uniform(0.3, 0.55)))
+
+    @classmethod
+    def sensor(cls, rng: np.random.Generator) -> HeldoutCamera:
+        """Another maker's sensor and colour science (the ``heldout-sensor`` built-in)."""
+        return cls(mosaic=True, hue_rotation=float(rng.choice([-1.0, 1.0]) * rng.uniform(20.0, 50.0)),
+                   shadow_tint=tuple(float(v) for v in rng.uniform(-25.0, 25.0, size=3)),
+                   highlight_tint=tuple(float(v) for v in rng.uniform(-25.0, 25.0, size=3)))
+
+    def __call__(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        import cv2
+
+        out = image
+        if self.distortion or self.aberration:
+            maps = _lens_maps(image.shape[0], image.shape[1], self.distortion, self.aberration)
+            out = np.stack([cv2.remap(np.ascontiguousarray(out[..., channel]), *maps[channel], cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_REFLECT) for channel in range(3)], axis=-1)
+        if self.mosaic:
+            bayer = np.zeros(out.shape[:2], np.uint8)
+            bayer[0::2, 0::2], bayer[0::2, 1::2] = out[0::2, 0::2, 0], out[0::2, 1::2, 1]
+            bayer[1::2, 0::2], bayer[1::2, 1::2] = out[1::2, 0::2, 1], out[1::2, 1::2, 2]
+            out = cv2.cvtColor(bayer, cv2.COLOR_BayerBG2RGB)
+        levels = out.astype(np.float32)
+        if self.hue_rotation:
+            levels = cv2.transform(levels, _hue_rotation(self.hue_rotation))
+        if any(self.shadow_tint) or any(self.highlight_tint):
+            luma = np.clip(levels.mean(axis=-1, keepdims=True) / 255.0, 0.0, 1.0)
+            levels = levels + (1.0 - luma) * np.float32(self.shadow_tint) + luma * np.float32(self.highlight_tint)
+        if self.vignetting:
+            levels = levels * _vignette(image.shape[0], image.shape[1], self.vignetting)[..., None]
+        return np.clip(np.round(levels), 0, 255).astype(np.uint8)
+
+
+@lru_cache(maxsize=16)
+def _lens_maps(height: int, width: int, distortion: float, aberration: float) -> tuple[tuple[np.ndarray, ...], ...]:
+    """cv2.remap's (map_x, map_y) per channel: where each output pixel reads the scene, red magnified by
+    1 + ``aberration``, blue by 1 - ``aberration``, all through the radial ``distortion``."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    centre_x, centre_y = (width - 1) / 2, (height - 1) / 2
+    dx, dy = xs - centre_x, ys - centre_y
+    radial = 1.0 + distortion * (dx ** 2 + dy ** 2) / (centre_x ** 2 + centre_y ** 2 + 1e-6)
+    return tuple((np.float32(centre_x + dx * radial * scale), np.float32(centre_y + dy * radial * scale))
+                 for scale in (1.0 + aberration, 1.0, 1.0 - aberration))
+
+
+@lru_cache(maxsize=16)
+def _vignette(height: int, width: int, strength: float) -> np.ndarray:
+    """The light reaching each pixel: 1 at the centre, 1 - ``strength`` in the corners (falling as r^4)."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    centre_x, centre_y = (width - 1) / 2, (height - 1) / 2
+    r2 = ((xs - centre_x) ** 2 + (ys - centre_y) ** 2) / (centre_x ** 2 + centre_y ** 2 + 1e-6)
+    return np.float32(1.0 - strength * r2 ** 2)
+
+
+def _hue_rotation(degrees: float) -> np.ndarray:
+    """The 3 x 3 matrix that turns RGB colours by ``degrees`` about the grey axis (greys stay grey)."""
+    angle = np.deg2rad(degrees)
+    axis = np.full(3, 1 / np.sqrt(3))
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rotation = np.cos(angle) * np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * np.outer(axis, axis)
+    return rotation.astype(np.float32)
+
+
 #: The built-in cameras: each makes an episode's camera from the episode's generator.
 CAMERAS: dict[str, Callable[[np.random.Generator], Camera]] = {
     "identity": lambda rng: identity,
@@ -143,7 +233,11 @@ CAMERAS: dict[str, Callable[[np.random.Generator], Camera]] = {
     "monochrome": lambda rng: monochrome,
     "low-light": PhotometricCamera.low_light,
     "jpeg": PhotometricCamera.jpeg,
+    "heldout-lens": HeldoutCamera.lens,
+    "heldout-sensor": HeldoutCamera.sensor,
 }
+#: The held-out family's names: for reports only (``refuse_heldout``).
+HELDOUT_CAMERAS = tuple(name for name in CAMERAS if name.startswith("heldout-"))
 DEFAULT_CAMERA = "identity"
 CAMERA_HELP = (f"what the camera does to every frame before the planner sees it (detections unchanged): a "
                f"built-in ({', '.join(CAMERAS)}) or package.module:function, a callable (image: uint8 HxWx3 RGB, "
@@ -215,6 +309,22 @@ def resolve_camera(spec: str) -> CameraSpec:
         raise
     except Exception as error:
         raise InvalidInput(f"camera {spec!r} fails on a 32x24 test frame: {type(error).__name__}: {error}") from None
+    return camera
+
+
+def is_heldout(camera: CameraSpec) -> bool:
+    """Whether ``camera`` is of the held-out family: a ``heldout-*`` built-in, or a ``module:function`` whose
+    episode cameras are ``HeldoutCamera`` ones."""
+    return camera.name in HELDOUT_CAMERAS or isinstance(camera.make(np.random.default_rng(0)), HeldoutCamera)
+
+
+def refuse_heldout(camera: CameraSpec, purpose: str) -> CameraSpec:
+    """``camera``, unless it is of the held-out family: then a clear error, since no training and no selection
+    may see those cameras (``purpose`` says which code path asked)."""
+    if is_heldout(camera):
+        raise InvalidInput(f"camera {camera.name!r} is of the held-out family ({', '.join(HELDOUT_CAMERAS)}), "
+                           f"kept out of every training and selection: {purpose} cannot use it; use it only to "
+                           "report (hapfi evaluate --bags / hapfi rollout --camera, benchmarks/cameras.py)")
     return camera
 
 

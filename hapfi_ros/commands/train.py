@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hapfi_ros.cameras import HELDOUT_CAMERAS
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg
 from hapfi_ros.model.config import ROWS
 from hapfi_ros.paths import find_shipped_model
@@ -18,11 +19,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "held-out slice of train trajectories (never valid_seen); the checkpoint with the best "
                     "selection score is kept in --out with train_log.jsonl and training.png. The selection score "
                     "is the hold-out Total, plus half the recovery-step Total where the hold-out is rendered "
-                    "with failures. Visual rows train on synthetic episodes rendered on the fly; with a frozen "
+                    "with failures; for rows that read RGB, the mean of that score on plain frames and through "
+                    "--selection-camera. Visual rows train on synthetic episodes rendered on the fly; with a frozen "
                     "RGB encoder (overrides freeze_rgb) each episode is rendered once and its frame inputs are "
                     "cached. Several processes: torchrun --nproc-per-node N -m hapfi_ros.cli train ...")
     add_alfred_args(parser, split=None)
-    parser.add_argument("--row", choices=ROWS, default="lang", help="Table 1 row (default lang)")
+    parser.add_argument("--row", choices=ROWS, default="lang",
+                        help="Table 1 row (default lang); boxes: the detector-only row (B_n, B_<n, S_<n, I), no RGB")
     parser.add_argument("--preset", choices=("small", "paper"), default="small", help="model size (default small)")
     parser.add_argument("--out", required=True, help="checkpoint folder to write, e.g. models/hapfi-lang")
     add_navigate_arg(parser)
@@ -68,6 +71,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(default 0: none)")
     parser.add_argument("--closed-loop-failure-rate", type=float, default=0.5,
                         help="share of the closed-loop episodes with injected failures (default 0.5)")
+    parser.add_argument("--frame-dropout", type=float, default=0.0, metavar="SHARE",
+                        help="modality dropout for rows that read RGB: in this share of the training sequences of "
+                             "each epoch (drawn with the seed) every RGB frame is replaced, in equal thirds, by a "
+                             "black frame, another training sequence's frame, or uniform noise; labels, history and "
+                             "boxes stay (default 0: none)")
+    parser.add_argument("--selection-camera", default="randomised", metavar="NAME|MODULE:FUNCTION",
+                        help="rows that read RGB: the hold-out is also scored through this camera (a built-in or "
+                             "module:function, as --camera elsewhere; never the held-out family "
+                             f"{', '.join(HELDOUT_CAMERAS)}) and selection takes the mean of both scores; none: "
+                             "plain frames only (default randomised)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -126,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
         recovery_weight=args.recovery_weight, vision_lr=args.vision_lr, bf16=args.bf16,
         closed_loop_from=closed_loop_from, closed_loop_episodes=args.closed_loop_episodes,
         closed_loop_failure_rate=args.closed_loop_failure_rate, save_epochs=args.save_epochs,
-        progress=not args.no_progress))
+        frame_dropout=args.frame_dropout, selection_camera=args.selection_camera, progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
     return 0
 
@@ -152,6 +165,8 @@ def register_average(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--holdout-failure-rate", type=float, default=0.5,
                         help="the run's --holdout-failure-rate (default 0.5)")
     parser.add_argument("--synthetic", action="store_true", help="the run's --synthetic (language rows)")
+    parser.add_argument("--selection-camera", default="randomised", metavar="NAME|MODULE:FUNCTION",
+                        help="the run's --selection-camera (rows that read RGB; default randomised)")
     parser.set_defaults(func=run_average)
 
 
@@ -168,7 +183,7 @@ def run_average(args: argparse.Namespace) -> int:
     _, holdout = run_episodes(args.alfred_dir, model.config.navigate_target, args.limit, args.seed, args.holdout)
     rendered = model.config.uses_vision or args.synthetic
     for folder in [Path(args.out), *folders]:
-        score = score_replaced(folder, holdout, rendered, args.holdout_failure_rate, "cpu")
+        score = score_replaced(folder, holdout, rendered, args.holdout_failure_rate, "cpu", args.selection_camera)
         recovery = f", recovery {score['recovery_total']:.2f} %" if score.get("recovery_steps") else ""
         print(f"{folder}: hold-out total {score['total']:.2f} %{recovery}, selection {score['selection']:.2f}")
     return 0

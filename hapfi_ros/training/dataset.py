@@ -9,8 +9,8 @@ reports it did), or for a sequence collected closed loop (``dagger``) the sub-go
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -192,3 +192,82 @@ def episode_batches(count: int, steps: Sequence[int], steps_per_batch: int, rng:
             batch, total = [], 0
     if batch:
         yield batch
+
+
+#: How ``FrameDropout`` replaces a sequence's RGB frames, in equal shares of the dropped sequences.
+FRAME_DROPOUT_MODES = ("blank", "swap", "noise")
+#: Random stream of ``FrameDropout`` (beside the trainer's ``CLOSED_LOOP_STREAM`` = 1).
+FRAME_DROPOUT_STREAM = 2
+#: Noise frames drawn once per run; each noised step shows one of them (so that a frozen encoder's E^O of
+#: them is computed once, as the cached frames' is).
+NOISE_FRAMES = 64
+
+
+def donor_steps(steps: int, donor_steps: int) -> list[int]:
+    """Which of a donor's ``donor_steps`` frames each of ``steps`` steps shows: its own index, the donor's last
+    frame past the donor's end."""
+    return [min(step, donor_steps - 1) for step in range(steps)]
+
+
+@dataclass
+class FrameDropout:
+    """Modality dropout: in ``share`` of the training sequences of each epoch every RGB frame says nothing, so
+    that the fusion learns to fall back on the boxes and the history where a frame is unlike its training
+    frames. A dropped sequence's frames are, in equal shares (``FRAME_DROPOUT_MODES``): ``blank`` (black),
+    ``swap`` (another training sequence's, cut to this one's length or its last frame repeated) or ``noise``
+    (uniform noise, one of ``NOISE_FRAMES`` drawn per step). Labels, sub-goal history, detections and box
+    masks are the sequence's own. It acts where the frames are: on the images before ``make_batch`` encodes
+    them, or, where a frozen encoder's E^O is cached (``cache_frames``), on that cache, with the same
+    encoder's E^O of the same blank and noise frames (``encode_with``). Which sequences, their modes, donors
+    and noise are drawn from (seed, epoch, sequence index): the same in every process and every run."""
+
+    share: float
+    seed: int
+    image_size: int
+    blank: np.ndarray = field(init=False, repr=False)
+    noise: np.ndarray = field(init=False, repr=False)
+    #: The frozen encoder's E^O (float16) of ``blank`` (1, P, Dv) and of ``noise`` (NOISE_FRAMES, P, Dv).
+    blank_embedding: torch.Tensor | None = field(default=None, init=False, repr=False)
+    noise_embedding: torch.Tensor | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.share <= 1.0:
+            raise InvalidInput(f"the frame dropout share must lie between 0 and 1, got {self.share}")
+        rng = np.random.default_rng([self.seed, FRAME_DROPOUT_STREAM])
+        size = self.image_size
+        self.blank = np.zeros((size, size, 3), np.uint8)
+        self.noise = rng.integers(0, 256, (NOISE_FRAMES, size, size, 3), dtype=np.uint8)
+
+    @torch.no_grad()
+    def encode_with(self, model) -> None:
+        """Compute the frozen RGB encoder's E^O of the blank and noise frames, for sequences whose E^O is cached."""
+        device = next(model.rgb.parameters()).device
+        frames = torch.stack([image_tensor(image, self.image_size) for image in [self.blank, *self.noise]])
+        embedding = model.rgb(frames.to(device)).cpu().half()
+        self.blank_embedding, self.noise_embedding = embedding[:1], embedding[1:]
+
+    def modes(self, count: int, epoch: int) -> dict[int, str]:
+        """The dropped sequences of ``epoch`` among ``count`` and their modes: round(share * count) of them drawn
+        with (seed, epoch), the modes in turn (equal shares, within one)."""
+        rng = np.random.default_rng([self.seed, FRAME_DROPOUT_STREAM, epoch])
+        chosen = rng.permutation(count)[:round(self.share * count)]
+        return {int(index): FRAME_DROPOUT_MODES[turn % len(FRAME_DROPOUT_MODES)] for turn, index in enumerate(chosen)}
+
+    def drop(self, sequence: StepSequence, mode: str, index: int, count: int, epoch: int,
+             fetch: Callable[[int], StepSequence]) -> StepSequence:
+        """``sequence`` (index ``index`` of ``count``) with its frames replaced as ``mode`` says; ``fetch(i)`` gives
+        sequence i as the source holds it (the donor of ``swap``). The sequence given is not changed."""
+        rng = np.random.default_rng([self.seed, FRAME_DROPOUT_STREAM, epoch, index])
+        steps = len(sequence.subgoals)
+        donor = fetch((index + 1 + int(rng.integers(count - 1))) % count) if mode == "swap" and count > 1 else sequence
+        picks = rng.integers(NOISE_FRAMES, size=steps) if mode == "noise" else donor_steps(steps, len(donor.subgoals))
+        if sequence.rgb_embedding is not None:
+            if self.blank_embedding is None:
+                raise ValueError("cached E^O needs the blank and noise frames encoded first (encode_with)")
+            embedding = {"blank": lambda: self.blank_embedding.expand(steps, -1, -1),
+                         "noise": lambda: self.noise_embedding[picks],
+                         "swap": lambda: donor.rgb_embedding[picks]}[mode]()
+            return replace(sequence, rgb_embedding=embedding)
+        images = {"blank": lambda: [self.blank] * steps, "noise": lambda: list(self.noise[picks]),
+                  "swap": lambda: [donor.images[pick] for pick in picks]}[mode]()
+        return replace(sequence, images=images)

@@ -26,16 +26,18 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
+from hapfi_ros.cameras import CameraSpec, refuse_heldout, resolve_camera
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.metrics import Scorer
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
-from hapfi_ros.model.config import ROWS, preset_config
+from hapfi_ros.model.config import ROWS, HAPFIConfig, preset_config
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import subgoal_loss, task_loss
 from hapfi_ros.model.tokenizer import train_tokenizer
 from hapfi_ros.training.dataset import (
     Batch,
+    FrameDropout,
     StepSequence,
     cache_frames,
     episode_batches,
@@ -52,6 +54,12 @@ HOLDOUT_SEED = 12345
 NOT_KEPT_LOG, NOT_KEPT_PLOT = "train_log.not_kept.jsonl", "training.not_kept.png"
 #: Second seed of the random stream that draws the closed-loop episodes (the first is the run's seed).
 CLOSED_LOOP_STREAM = 1
+#: The camera that the selection of rows reading RGB also scores the hold-out through (``--selection-camera``).
+SELECTION_CAMERA = "randomised"
+#: ``--selection-camera`` value that scores the plain hold-out only.
+NO_SELECTION_CAMERA = "none"
+#: What the selection keeps of the hold-out scored through the selection camera (``score_holdout``).
+CAMERA_SUMMARY_KEYS = ("total", "actions", "objects", "receptacles", "recovery_steps", "recovery_total", "selection")
 
 
 def state_folder(out: Path) -> Path:
@@ -94,6 +102,8 @@ class TrainOptions:
     closed_loop_episodes: int = 0   # train episodes it runs, drawn with the seed (0 = no closed-loop states)
     closed_loop_failure_rate: float = 0.5  # share of those episodes with injected failures
     save_epochs: bool = False       # also keep every epoch's checkpoint (``epoch_folder``), kept or not
+    frame_dropout: float = 0.0      # share of training sequences per epoch whose RGB frames say nothing (FrameDropout)
+    selection_camera: str = SELECTION_CAMERA  # rows reading RGB: the hold-out also scored through it ("none": not)
     progress: bool = True
 
 
@@ -128,11 +138,14 @@ class SequenceSource:
     """
 
     def __init__(self, episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
-                 cache_model: HAPFI | None = None, cache_seed: int = 0, progress: bool = False):
+                 cache_model: HAPFI | None = None, cache_seed: int = 0, progress: bool = False,
+                 camera: CameraSpec | None = None):
+        """``camera``: the frames are rendered through it (never one of the held-out family)."""
         self.episodes = list(episodes)
         self.rendered = rendered
         self.image_size = image_size
         self.failure_rate = failure_rate
+        self.camera = None if camera is None else refuse_heldout(camera, "training and selection")
         self.cached: list[StepSequence] | None = None
         self.added: list[StepSequence] = []
         if cache_model is not None:
@@ -149,10 +162,12 @@ class SequenceSource:
         return len(episode.steps) + (2 if self.rendered else 0)  # rough: failures add a step or two
 
     def _render(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
-        from hapfi_ros.alfred.synth import render_episode
+        from hapfi_ros.alfred.synth import Appearance, render_episode
         from hapfi_ros.training.dataset import from_synthetic
+        appearance = None if self.camera is None else Appearance(self.camera)
         return [from_synthetic(render_episode(self.episodes[index], seed=seed * 1_000_003 + index,
-                                              size=self.image_size, failure_rate=self.failure_rate))
+                                              size=self.image_size, failure_rate=self.failure_rate,
+                                              appearance=appearance))
                 for index in indices]
 
     def __len__(self) -> int:
@@ -178,30 +193,53 @@ class SequenceSource:
 
 
 class BatchDataset(torch.utils.data.Dataset):
-    """Item i is this rank's share of global batch i, ready as tensors (built in a loader worker)."""
+    """Item i is this rank's share of global batch i, ready as tensors (built in a loader worker); with a
+    ``dropout``, the sequences it drops in ``epoch`` have their frames replaced first."""
 
     def __init__(self, source: SequenceSource, batches: list[list[int]], seed: int, config, tokenizer,
-                 rank: int, world: int):
+                 rank: int, world: int, dropout: FrameDropout | None = None, epoch: int = 0):
         self.source, self.batches, self.seed = source, batches, seed
         self.config, self.tokenizer, self.rank, self.world = config, tokenizer, rank, world
+        self.dropout, self.epoch = dropout, epoch
+        self.dropped = dropout.modes(len(source), epoch) if dropout is not None else {}
 
     def __len__(self) -> int:
         return len(self.batches)
 
     def __getitem__(self, index: int) -> tuple[Batch, int]:
-        sequences = self.source.sequences(self.batches[index], self.seed)
+        indices = self.batches[index]
+        sequences = self.source.sequences(indices, self.seed)
+        if self.dropped:
+            sequences = [self.dropout.drop(sequence, self.dropped[at], at, len(self.source), self.epoch,
+                                           lambda donor: self.source.sequences([donor], self.seed)[0])
+                         if at in self.dropped else sequence for at, sequence in zip(indices, sequences, strict=True)]
         total = sum(len(sequence.subgoals) for sequence in sequences)
         local = sequences[self.rank::self.world]
         return make_batch(local, self.config, self.tokenizer), total
 
 
 def selection_score(holdout: dict) -> float:
-    """The one criterion that picks a checkpoint: hold-out Total plus half its recovery-step Total where the
-    hold-out has recovery steps (so a row that never recovers cannot win on a tenth of a point of Total),
-    else Total."""
+    """The criterion on one hold-out: its Total plus half its recovery-step Total where the hold-out has
+    recovery steps (so a row that never recovers cannot win on a tenth of a point of Total), else Total.
+    Rows reading RGB combine it over plain frames and the selection camera (``combined_selection``)."""
     if holdout.get("recovery_steps"):
         return holdout["total"] + 0.5 * holdout["recovery_total"]
     return holdout["total"]
+
+
+def combined_selection(plain: float, seen: float) -> float:
+    """The one criterion that picks a checkpoint of a row reading RGB: the mean of ``selection_score`` on the
+    plain hold-out and on the same hold-out through the selection camera, so that an epoch gains as much by
+    a point under that camera as by a point on the renderer's own frames."""
+    return 0.5 * (plain + seen)
+
+
+def selection_camera(name: str, uses_rgb: bool) -> CameraSpec | None:
+    """The camera ``--selection-camera`` names for a row (None: plain only, for rows that read no pixels or
+    with ``none``); a camera of the held-out family is refused."""
+    if not uses_rgb or name == NO_SELECTION_CAMERA:
+        return None
+    return refuse_heldout(resolve_camera(name), "--selection-camera")
 
 
 def check_closed_loop(options: TrainOptions) -> None:
@@ -240,6 +278,31 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
     if cache_model is None:
         return collection.sequences
     return [cache_frames(sequence, cache_model) for sequence in collection.sequences]
+
+
+def holdout_sources(episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
+                    camera: CameraSpec | None, cache_model: HAPFI | None = None,
+                    progress: bool = False) -> tuple[SequenceSource, SequenceSource | None]:
+    """The hold-out as selection scores it (render seed ``HOLDOUT_SEED``): plain, and through ``camera`` where
+    there is one (the same worlds, failures and detections; only the frames differ)."""
+    plain = SequenceSource(episodes, rendered, image_size, failure_rate, cache_model, HOLDOUT_SEED, progress)
+    seen = (None if camera is None else
+            SequenceSource(episodes, rendered, image_size, failure_rate, cache_model, HOLDOUT_SEED, progress, camera))
+    return plain, seen
+
+
+def score_holdout(model: HAPFI, tokenizer, plain: SequenceSource, seen: SequenceSource | None, device: str) -> dict:
+    """The hold-out summary that selects a checkpoint: ``validate`` on ``plain``; with ``seen`` (the hold-out
+    through the selection camera) its main figures under ``camera``, the plain criterion as
+    ``plain_selection`` and ``selection`` the ``combined_selection`` of both."""
+    summary = validate(model, tokenizer, plain, HOLDOUT_SEED, device)
+    if seen is not None:
+        camera = validate(model, tokenizer, seen, HOLDOUT_SEED, device)
+        summary["camera"] = {"name": seen.camera.name, **{key: camera[key] for key in CAMERA_SUMMARY_KEYS
+                                                          if key in camera}}
+        summary["plain_selection"] = summary["selection"]
+        summary["selection"] = combined_selection(summary["selection"], camera["selection"])
+    return summary
 
 
 def validate(model: HAPFI, tokenizer, source: SequenceSource, seed: int, device: str) -> dict:
@@ -281,9 +344,10 @@ def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
 
 
 def score_replaced(out: Path, holdout_episodes: Sequence[Episode], rendered: bool, failure_rate: float,
-                   device: str) -> dict | None:
+                   device: str, camera: str = SELECTION_CAMERA) -> dict | None:
     """The hold-out score of the checkpoint already in ``out`` (the one this run would replace), on the
-    same hold-out episodes and renders; None where there is none (or it does not load)."""
+    same hold-out episodes and renders, through the run's selection ``camera`` where its row reads RGB;
+    None where there is none (or it does not load)."""
     if not (out / "model.safetensors").is_file():
         return None
     try:
@@ -293,8 +357,9 @@ def score_replaced(out: Path, holdout_episodes: Sequence[Episode], rendered: boo
         return None
     if shipped.config.uses_vision and not rendered:
         return None
-    source = SequenceSource(holdout_episodes, rendered, shipped.config.image_size, failure_rate)
-    return validate(shipped, tokenizer, source, seed=HOLDOUT_SEED, device=device)
+    sources = holdout_sources(holdout_episodes, rendered, shipped.config.image_size, failure_rate,
+                              selection_camera(camera, shipped.config.uses_rgb))
+    return score_holdout(shipped, tokenizer, *sources, device)
 
 
 def save_state(folder: Path, model: HAPFI, optimizer: torch.optim.Optimizer, epoch: int, best: float) -> None:
@@ -376,11 +441,23 @@ class Processes:
     bf16: bool
 
 
+def check_frame_inputs(options: TrainOptions) -> None:
+    """``--frame-dropout`` is a share and applies to rows that read RGB; ``--selection-camera`` is a camera
+    outside the held-out family (checked before any data loads)."""
+    reads_rgb = HAPFIConfig(row=options.row).uses_rgb
+    if not 0.0 <= options.frame_dropout <= 1.0:
+        raise InvalidInput(f"--frame-dropout takes a share between 0 and 1, got {options.frame_dropout}")
+    if options.frame_dropout and not reads_rgb:
+        raise InvalidInput(f"--frame-dropout replaces RGB frames, which row {options.row!r} does not read")
+    selection_camera(options.selection_camera, reads_rgb)
+
+
 def start_processes(options: TrainOptions) -> Processes:
     """Check the options that need no data, join the torchrun group when there is one, choose bfloat16."""
     if options.row not in ROWS:
         raise ValueError(f"row must be one of {ROWS}")
     check_closed_loop(options)
+    check_frame_inputs(options)
     rank, world, device = setup_distributed(options.device)
     bf16 = options.bf16 and native_bf16(device)
     if options.bf16 and not bf16 and is_main():
@@ -429,9 +506,10 @@ def make_optimizer(options: TrainOptions, model: HAPFI, warm: set[str]) -> torch
 
 def data_sources(options: TrainOptions, model: HAPFI, train_episodes: Sequence[Episode],
                  holdout_episodes: Sequence[Episode], device: str,
-                 progress: bool) -> tuple[SequenceSource, SequenceSource]:
-    """(training, hold-out) sequences: rendered for a visual row or ``--synthetic``, their frames cached where
-    the RGB encoder does not train, the closed-loop states added to the training side."""
+                 progress: bool) -> tuple[SequenceSource, SequenceSource, SequenceSource | None]:
+    """(training, hold-out, hold-out through the selection camera or None) sequences: rendered for a visual
+    row or ``--synthetic``, their frames cached where the RGB encoder does not train, the closed-loop states
+    added to the training side."""
     config = model.config
     rendered = config.uses_vision or options.synthetic
     cache_model = model if config.uses_vision and (config.freeze_rgb or not config.uses_rgb) else None
@@ -440,9 +518,20 @@ def data_sources(options: TrainOptions, model: HAPFI, train_episodes: Sequence[E
     if options.closed_loop_episodes:
         train_source.add(closed_loop_sequences(options, train_episodes, config.image_size, cache_model, device,
                                                progress))
-    holdout_source = SequenceSource(holdout_episodes, rendered, config.image_size, options.holdout_failure_rate,
-                                    cache_model, cache_seed=HOLDOUT_SEED, progress=progress)
-    return train_source, holdout_source
+    return (train_source, *holdout_sources(holdout_episodes, rendered, config.image_size,
+                                           options.holdout_failure_rate,
+                                           selection_camera(options.selection_camera, config.uses_rgb),
+                                           cache_model, progress))
+
+
+def frame_dropout(options: TrainOptions, model: HAPFI, cached: bool) -> FrameDropout | None:
+    """The run's ``FrameDropout`` (None without ``--frame-dropout``), its frames encoded where E^O is ``cached``."""
+    if not options.frame_dropout:
+        return None
+    dropout = FrameDropout(options.frame_dropout, options.seed, model.config.image_size)
+    if cached:
+        dropout.encode_with(model)
+    return dropout
 
 
 def lr_schedule(optimizer: torch.optim.Optimizer, source: SequenceSource, options: TrainOptions,
@@ -455,12 +544,13 @@ def lr_schedule(optimizer: torch.optim.Optimizer, source: SequenceSource, option
 
 
 def epoch_loader(source: SequenceSource, options: TrainOptions, epoch: int, config, tokenizer,
-                 processes: Processes) -> torch.utils.data.DataLoader:
-    """This rank's batches of ``epoch``, shuffled from the seed and the epoch (rendered in a worker)."""
+                 processes: Processes, dropout: FrameDropout | None = None) -> torch.utils.data.DataLoader:
+    """This rank's batches of ``epoch``, shuffled from the seed and the epoch (rendered in a worker), the
+    frames of ``dropout``'s share of them replaced."""
     rng = np.random.default_rng(options.seed * 7919 + epoch)
     batches = list(episode_batches(len(source), source.steps, options.batch_steps, rng))
     dataset = BatchDataset(source, batches, options.seed * 104_729 + epoch, config, tokenizer, processes.rank,
-                           processes.world)
+                           processes.world, dropout, epoch)
     return torch.utils.data.DataLoader(dataset, batch_size=None, shuffle=False,
                                        num_workers=1 if source.rendered and source.cached is None else 0)
 
@@ -507,9 +597,15 @@ def describe_epoch(record: dict) -> str:
     holdout = record["holdout"]
     recovery = (f", recovery {holdout['recovery_total']:.2f} % of {holdout['recovery_steps']}"
                 if holdout.get("recovery_steps") else "")
+    seen = holdout.get("camera")
+    camera = ""
+    if seen is not None:
+        seen_recovery = f", recovery {seen['recovery_total']:.2f} %" if seen.get("recovery_steps") else ""
+        camera = (f"; through the {seen['name']} camera total {seen['total']:.2f} %{seen_recovery}; "
+                  f"plain selection {holdout['plain_selection']:.2f}, combined")
     return (f"epoch {record['epoch']}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.0f} steps/s, "
             f"hold-out total {holdout['total']:.2f} % (actions {holdout['actions']:.2f}, "
-            f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f}){recovery}, "
+            f"objects {holdout['objects']:.2f}, receptacles {holdout['receptacles']:.2f}){recovery}{camera}, "
             f"selection {holdout['selection']:.2f}")
 
 
@@ -583,8 +679,9 @@ def train(options: TrainOptions) -> dict:
     trainable = StepModel(model)
     if world > 1:
         trainable = torch.nn.parallel.DistributedDataParallel(trainable)
-    train_source, holdout_source = data_sources(options, model, train_episodes, holdout_episodes, device,
-                                                options.progress and is_main())
+    train_source, holdout_source, seen_source = data_sources(options, model, train_episodes, holdout_episodes,
+                                                             device, options.progress and is_main())
+    dropout = frame_dropout(options, model, cached=train_source.cached is not None)
     schedule = lr_schedule(optimizer, train_source, options, start_epoch)
     config = model.config
     if is_main():
@@ -595,13 +692,13 @@ def train(options: TrainOptions) -> dict:
     keeper = CheckpointKeeper(out, best)
     if start_epoch == 0 and is_main():
         keeper.start_afresh(score_replaced(out, holdout_episodes, train_source.rendered,
-                                           options.holdout_failure_rate, device))
+                                           options.holdout_failure_rate, device, options.selection_camera))
     for epoch in range(start_epoch, options.epochs):
-        loader = epoch_loader(train_source, options, epoch, config, tokenizer, processes)
+        loader = epoch_loader(train_source, options, epoch, config, tokenizer, processes, dropout)
         losses = train_epoch(trainable, model, optimizer, schedule, loader, options, processes,
                              f"epoch {epoch + 1}/{options.epochs}")
         if is_main():
-            holdout = validate(model, tokenizer, holdout_source, seed=HOLDOUT_SEED, device=device)
+            holdout = score_holdout(model, tokenizer, holdout_source, seen_source, device)
             record = {"epoch": epoch + 1, **losses, "holdout": holdout}
             metadata = {"training": {**asdict(options), "bf16": processes.bf16, "epoch": epoch + 1,
                                      "holdout": holdout, "replaced": keeper.replaced, "world_size": world,
