@@ -12,6 +12,7 @@ A refused sub-goal was not started (a precondition failed, the world is unchange
 - ``no_receptacle``: PutObject without a receptacle;
 - ``not_in_front``: the receptacle or object acted on is not in front of the agent;
 - ``not_openable`` / ``not_toggleable`` / ``not_sliceable``: the class does not open / switch / slice;
+- ``already_there``: Navigate to the place the agent stands at;
 - ``already_open`` / ``already_closed`` / ``already_on`` / ``already_off``: the action would change nothing;
 - ``no_knife``: SliceObject without a knife in hand.
 """
@@ -23,7 +24,7 @@ from hapfi_ros.errors import InvalidInput
 REFUSALS: tuple[str, ...] = (
     "not_in_room", "already_holding", "not_here", "inside_closed", "hand_full", "hand_empty", "not_held",
     "not_pickupable", "no_receptacle", "not_in_front", "not_openable", "not_toggleable", "not_sliceable",
-    "already_open", "already_closed", "already_on", "already_off", "no_knife",
+    "already_open", "already_closed", "already_on", "already_off", "no_knife", "already_there",
 )
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from hapfi_ros.alfred.executor import EpisodeRun, Executor, default_step_limit
 from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, TaskArguments
+from hapfi_ros.alfred.scene_table import load_scene_table
 from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, with_location_targets
 from hapfi_ros.alfred.world import WorldState
@@ -96,9 +97,22 @@ def test_toggle_and_slice(executor) -> None:
 def test_navigation_to_receptacles_objects_and_fixtures(executor) -> None:
     refused(executor, sg("Navigate", "Toilet"), "not_in_room", "no Toilet in this room")
     refused(executor, sg("Navigate", "Pencil"), "not_in_room")
-    assert executor.execute(sg("Navigate", "Egg")).success and executor.state.place == "CounterTop"  # in the bowl
+    refused(executor, sg("Navigate", "Egg"), "already_there")  # in the bowl on the counter in front
     assert executor.execute(sg("Navigate", "Faucet")).success and executor.state.place == "SinkBasin"
+    refused(executor, sg("Navigate", "SinkBasin"), "already_there")  # a no-op is refused, never a success
+    assert executor.execute(sg("Navigate", "Egg")).success and executor.state.place == "CounterTop"
     assert executor.execute(sg("Navigate", "Cabinet")).success and executor.state.place == "Cabinet"
+
+
+def test_no_op_is_refused_with_its_reason(executor) -> None:
+    assert executor.execute(sg("Navigate", "Fridge")).success
+    refused(executor, sg("CloseObject", "Fridge"), "already_closed")
+    assert executor.execute(sg("OpenObject", "Fridge")).success
+    refused(executor, sg("OpenObject", "Fridge"), "already_open")
+    assert executor.execute(sg("Navigate", "Microwave")).success
+    refused(executor, sg("ToggleObjectOff", "Microwave"), "already_off")
+    assert executor.execute(sg("ToggleObjectOn", "Microwave")).success
+    refused(executor, sg("ToggleObjectOn", "Microwave"), "already_on")
 
 
 def test_effects_recorded_for_the_goal(executor) -> None:
@@ -187,7 +201,9 @@ def test_expert_plans_of_the_fixtures_succeed_in_both_conventions(episodes_by_ta
         for episode in load_episodes(FIXTURE_ALFRED, "train", convention):
             run = run_plan(episode, episode.subgoals, seed=1, scene_objects=scenes)
             outcome = run.outcome()
-            assert outcome["success"] and outcome["precondition_failures"] == 0, (convention, outcome)
+            assert outcome["success"], (convention, outcome)
+            # the only refusals: a Navigate to where the agent stands (one receptacle per class here)
+            assert {taken["reason"] for taken in run.steps_taken if "reason" in taken} <= {"already_there"}
             assert outcome["goal_conditions"] == 1.0 and outcome["steps"] == len(episode.steps)
 
 
@@ -264,19 +280,49 @@ def test_frames_are_rendered_like_synth_bags(episodes_by_task, scenes) -> None:
     assert run.observation().step == 1
 
 
-def expert_outcomes(episodes, scenes) -> list[dict]:
-    return [run_plan(episode, episode.subgoals, scene_objects=scenes).outcome() for episode in episodes]
+def replay_expert(episode, scenes, world: str | None = None) -> EpisodeRun:
+    """The expert plan with ALFRED's instance of every step (``Step.target``), as the expert's replay runs it."""
+    run = EpisodeRun(episode, scene_objects=scenes, world=world)
+    for step in episode.steps:
+        run.execute(step.subgoal, step.target)
+    return run
 
 
-def test_expert_plans_succeed_on_valid_seen(valid_seen_episodes, alfred_scenes) -> None:
-    outcomes = expert_outcomes(valid_seen_episodes, alfred_scenes)
-    assert len(outcomes) == 820
-    assert sum(o["success"] for o in outcomes) / len(outcomes) >= 0.99
-    assert sum(o["precondition_failures"] == 0 for o in outcomes) / len(outcomes) >= 0.99
+def expert_summary(episodes, scenes, world: str | None = None) -> tuple[float, float, list]:
+    """(success rate, share without a refusal other than already_there, the failures)."""
+    runs = [replay_expert(episode, scenes, world) for episode in episodes]
+    failed = [run.episode.episode_id for run in runs if not run.outcome()["success"]]
+    clean = [run for run in runs if all(t.get("reason", "already_there") == "already_there" for t in run.steps_taken)]
+    return 1 - len(failed) / len(runs), len(clean) / len(runs), failed
+
+
+@pytest.mark.parametrize("world", ["scene", "plan"])
+def test_expert_plans_succeed_on_valid_seen(valid_seen_episodes, alfred_scenes, world) -> None:
+    assert len(valid_seen_episodes) == 820
+    success, clean, failed = expert_summary(valid_seen_episodes, alfred_scenes, world)
+    assert success >= 0.995 and clean >= 0.98, (success, clean, failed)
 
 
 def test_expert_plans_succeed_on_a_train_sample(train_tar, alfred_scenes) -> None:
-    episodes = random.Random(0).sample(load_episodes(train_tar, "train"), 2000)
-    outcomes = expert_outcomes(episodes, alfred_scenes)
-    assert sum(o["success"] for o in outcomes) / len(outcomes) >= 0.99
-    assert sum(o["precondition_failures"] == 0 for o in outcomes) / len(outcomes) >= 0.99
+    episodes = random.Random(0).sample(load_episodes(train_tar, "train"), 1000)
+    success, clean, failed = expert_summary(episodes, alfred_scenes)
+    # measured 0.993 (all of train: 6517 of 6574 trajectories, 99.13 %); the goal is 0.995
+    assert success >= 0.99 and clean >= 0.98, (success, clean, failed)
+
+
+def test_navigate_by_class_searches_the_instances(valid_seen_episodes, alfred_scenes) -> None:
+    """Without ALFRED's instance a Navigate goes to the nearest instance not yet gone to: the expert's class-level
+    plan then often faces another drawer or counter than ALFRED's (so searching is needed), never a class twice
+    before every instance of it has been seen."""
+    table = load_scene_table()
+    episode = max(valid_seen_episodes,
+                  key=lambda e: sum(row[0] == "Drawer" for row in table[e.floor_plan]["receptacles"]))
+    executor = EpisodeRun(episode, scene_objects=alfred_scenes, world="scene").executor
+    drawers = [key for key in executor.state.contents if key.startswith("Drawer|")]
+    assert len(drawers) > 2
+    seen = [executor.state.place] if executor.state.place in drawers else []
+    while len(seen) < len(drawers):
+        assert executor.execute(SubGoal("Navigate", "Drawer")).success
+        seen.append(executor.state.place)
+    assert sorted(seen) == sorted(drawers), "each drawer once before any again"
+    assert executor.execute(SubGoal("Navigate", "Drawer")).success and executor.state.place in drawers

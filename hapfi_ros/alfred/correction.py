@@ -51,16 +51,21 @@ class ExpertPath:
     places: tuple[str, ...]
 
     @classmethod
-    def of(cls, episode: Episode, seed: int = 0, scene_objects: dict[str, list[str]] | None = None) -> ExpertPath:
-        """The expert plan of ``episode`` (its own Navigate convention) executed in the room of ``seed``."""
-        executor = Executor(episode, seed, 0.0, scene_objects)
-        worlds, places = [], []
-        for subgoal in episode.subgoals:
-            worlds.append(world_key(executor.state, executor.changes))
-            places.append(executor.state.place)
-            if subgoal.action != "Stop":
-                executor.execute(subgoal)
-        return cls(tuple(episode.subgoals), tuple(worlds), tuple(places))
+    def of(cls, episode: Episode, seed: int = 0, scene_objects: dict[str, list[str]] | None = None,
+           world: str | None = None) -> ExpertPath:
+        """The expert plan of ``episode`` (its own Navigate convention) executed in the room of ``seed`` (its
+        ``world``), with ALFRED's instance of each step (``Step.target``); a step refused there (a Navigate to
+        where the expert stands) is left out of the path."""
+        executor = Executor(episode, seed, 0.0, scene_objects, world=world)
+        plan, worlds, places = [], [], []
+        for step in episode.steps:
+            world_before, place = world_key(executor.state, executor.changes), executor.state.place
+            if step.subgoal.action != "Stop" and not executor.execute(step.subgoal, step.target).success:
+                continue
+            plan.append(step.subgoal)
+            worlds.append(world_before)
+            places.append(place)
+        return cls(tuple(plan), tuple(worlds), tuple(places))
 
     def block(self, world: WorldKey, start: int) -> range | None:
         """The steps of the first block whose world is this one from step ``start`` on, else from the first

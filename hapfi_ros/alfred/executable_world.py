@@ -24,7 +24,16 @@ from __future__ import annotations
 import numpy as np
 
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.alfred.world import OPENABLE, OPENS, WorldBuilder, WorldState, is_fixed_receptacle, sliced_name
+from hapfi_ros.alfred.world import (
+    FIXTURES,
+    OPENABLE,
+    OPENS,
+    STANDALONE,
+    WorldBuilder,
+    WorldState,
+    is_fixed_receptacle,
+    sliced_name,
+)
 from hapfi_ros.subgoal import SubGoal
 
 #: Sub-goals that name a fixed receptacle the agent must face, and turn it to one that stands nearby.
@@ -148,6 +157,32 @@ class ExecutableWorldBuilder(WorldBuilder):
     def faces(self, state: WorldState, receptacle: str) -> bool:
         """``receptacle`` is the place in front or stands next to it."""
         return receptacle == state.place or receptacle in self.nearby.get(state.place, ())
+
+    def in_reach(self, state: WorldState, name: str) -> str | None:
+        """The receptacle a sub-goal naming ``name`` acts on: ``name`` where it ``faces``, else None."""
+        return name if self.faces(state, name) else None
+
+    def key(self, state: WorldState, name: str) -> str:
+        """The ``contents`` / ``opened`` / ``toggled_on`` key of ``name``: the class itself (one per class)."""
+        return name
+
+    def destination(self, state: WorldState, name: str, target: str = "") -> str | None:
+        """The place the agent faces once it has gone to ``name`` (one receptacle per class: ``target`` changes
+        nothing); None where ``name`` is not in the room."""
+        if is_fixed_receptacle(name) or name in STANDALONE:
+            return name if name in state.contents or name in self.scene else None
+        basins = [basin for basin, fixture in FIXTURES.items() if fixture == name and basin in state.contents]
+        if basins:
+            return basins[0]
+        return self.place_of(state, name)
+
+    def near(self, state: WorldState, name: str) -> str | None:
+        """The container of one ``name`` at the place (``WorldState.at_place``)."""
+        return state.at_place(name)
+
+    def lies_hidden(self, state: WorldState, name: str) -> bool:
+        """Never: ``destination`` goes behind closed doors too."""
+        return False
 
     def apply(self, state: WorldState, step_index: int, subgoal: SubGoal) -> WorldState:
         action, name = subgoal.action, subgoal.object

@@ -1,7 +1,10 @@
 """A symbolic ALFRED executor: any sub-goal applied to the simulated world, one step at a time, closed loop.
 
-The world is ``hapfi synth``'s world model (``world``), its starting places inferred so that ALFRED's own
-plan can be executed (``executable_world``), from the trajectory under the ``location`` convention and the
+Two worlds (``world``, WORLDS): ``scene``, the episode's own room as ALFRED set it (``scene_world``: every
+object of its ``scene.object_poses`` on or in its receptacle instance; the default where the episode carries
+its scene), and ``plan``, ``hapfi synth``'s world model (``world``) with starting places inferred so that
+ALFRED's own plan can be executed (``executable_world``; the default for episodes without their scene, such
+as the bundled bags), from the trajectory under the ``location`` convention and the
 random stream of ``hapfi synth`` (``synth.episode_rng``): a seed gives every planner, under either Navigate
 convention, the same room and the same failures. Frames are drawn by synth's renderer with its detector
 noise. Effects are the world model's own (``WorldBuilder.apply``); the executor adds ALFRED's
@@ -9,7 +12,10 @@ preconditions. A sub-goal whose precondition fails changes nothing and reports s
 a word of ``refusals.REFUSALS`` (and the words for a reader, ``Result.detail``):
 - Navigate X: X is a receptacle of the room (or a standing lamp of the floor plan), the fixture of one
   (Faucet: its basin), or an object of the room, and the agent goes to where X lies (``location`` and
-  ``object`` conventions alike); with X (or a piece of it) in hand it is refused (``already_holding``);
+  ``object`` conventions alike; which instance: ``scene_world.SceneWorldBuilder.destination``, with the
+  instance ALFRED's plan names where the caller passes it, ``execute(subgoal, target)``); with X (or a piece
+  of it) in hand it is refused (``already_holding``), where X lies only behind closed doors in the scene world
+  ``inside_closed``;
 - PickupObject X: the hand is empty, X can be carried and lies at the current place, not behind a closed door;
 - PutObject X R: X is in hand, R is in front (the place, a receptacle next to it, or a movable receptacle
   lying at it) and open if it opens;
@@ -18,6 +24,10 @@ a word of ``refusals.REFUSALS`` (and the words for a reader, ``Result.detail``):
   its basin in front);
 - SliceObject X: a knife (Knife or ButterKnife) in hand, X sliceable and in front;
 - Stop ends the episode (``EpisodeRun``).
+A sub-goal that would change nothing is refused, so that a no-op never counts as progress (a planner clears
+its refusals on a success): a Navigate to the place the agent stands at (``already_there``), an Open of what
+is open, a Close of what is closed, switching on what is on or off what is off (``already_open``,
+``already_closed``, ``already_on``, ``already_off``).
 Besides the scene it records what ALFRED's environment records for the goal (``goals.Changes``): what lies
 in the microwave when it is switched on is heated, in the basin when its faucet is switched on cleaned, in
 the fridge when it is closed cooled.
@@ -40,6 +50,8 @@ import numpy as np
 from hapfi_ros.alfred.executable_world import ExecutableWorldBuilder
 from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, is_pickupable
 from hapfi_ros.alfred.render import RENDER_VERSION, stable_hash
+from hapfi_ros.alfred.scene_table import load_scene_table
+from hapfi_ros.alfred.scene_world import SceneRoom, SceneWorldBuilder, has_scene
 from hapfi_ros.alfred.synth import (
     DROP,
     WRONG_NAVIGATION,
@@ -57,7 +69,7 @@ from hapfi_ros.alfred.world import (
     OPENS,
     SLICE_PIECES,
     SLICEABLE,
-    STANDALONE,
+    class_of,
     initial_world,
     is_fixed_receptacle,
     sliced_name,
@@ -69,6 +81,22 @@ from hapfi_ros.vocab import EMPTY, OPENABLE
 KNIVES: tuple[str, ...] = ("Knife", "ButterKnife")
 #: What switches on and off in ALFRED's plans.
 TOGGLEABLE: tuple[str, ...] = ("DeskLamp", "FloorLamp", "Faucet", "Microwave")
+#: The worlds an episode can be executed in (module docstring).
+WORLDS: tuple[str, ...] = ("scene", "plan")
+
+
+def world_of(episode: Episode, world: str | None, table: dict[str, dict] | None = None) -> str:
+    """The world an episode runs in: ``world``, or (None) ``scene`` where it carries its scene, else ``plan``."""
+    if world is not None and world not in WORLDS:
+        raise InvalidInput(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
+    if world == "plan" or (world is None and not episode.scene.get("object_poses")):
+        return "plan"
+    if not has_scene(episode, load_scene_table() if table is None else table):
+        if world is None:
+            return "plan"
+        raise InvalidInput(f"episode {episode.episode_id} has no ALFRED scene of {episode.floor_plan} (its "
+                           "object_poses, and the floor plan in the scene table): use the plan world")
+    return "scene"
 
 
 @dataclass(frozen=True)
@@ -110,56 +138,83 @@ class Executor:
 
     def __init__(self, episode: Episode, seed: int = 0, failure_rate: float = 0.0,
                  scene_objects: dict[str, list[str]] | None = None, size: int = 300,
-                 appearance: Appearance | None = None) -> None:
+                 appearance: Appearance | None = None, world: str | None = None) -> None:
         plan = with_location_targets(episode)
         self.seed = seed
         self.episode_id = episode.episode_id
         self.scene = (load_scene_objects() if scene_objects is None else scene_objects).get(episode.floor_plan, [])
         self.rng = episode_rng(plan, seed)
-        self.builder = ExecutableWorldBuilder(plan, self.scene, self.rng, Goal.from_episode(plan).start_places(plan))
-        self.state, _ = initial_world(plan, self.scene, self.rng, self.builder)
-        self.renderer = FrameRenderer.for_episode(plan, seed, size, self.state.receptacles, self.scene, appearance)
+        self.world = world_of(plan, world)
+        self.builder: ExecutableWorldBuilder | SceneWorldBuilder
+        if self.world == "scene":
+            self.builder = SceneWorldBuilder(plan, SceneRoom(plan.floor_plan, load_scene_table(), self.scene), self.rng)
+            self.state = self.builder.initial_state()
+        else:
+            self.builder = ExecutableWorldBuilder(plan, self.scene, self.rng,
+                                                  Goal.from_episode(plan).start_places(plan))
+            self.state, _ = initial_world(plan, self.scene, self.rng, self.builder)
+        self.renderer = FrameRenderer.for_episode(plan, seed, size, self.state.class_view().receptacles, self.scene,
+                                                  appearance)
         self.failures = planned_failures(plan, plan_failures(plan, self.rng, failure_rate, self.state.receptacles))
         self.changes = Changes()
         self.executed: Counter[str] = Counter()
 
     def render(self, stamp_ns: int) -> tuple[np.ndarray, dict]:
         """The frame of the current state and its detections message, with detector noise."""
-        image, detections, _ = self.renderer.render(self.state, stamp_ns, self.rng)
+        image, detections, _ = self.renderer.render(self.state.class_view(), stamp_ns, self.rng)
         return image, detections
 
-    def _open(self, name: str) -> bool:
-        return name not in OPENABLE or name in self.state.opened
+    def _open(self, key: str) -> bool:
+        return class_of(key) not in OPENABLE or key in self.state.opened
 
     def _at_hand(self, name: str) -> bool:
         """One ``name`` lies at the current place, on it or in a movable receptacle there, no closed door between."""
         container = self.state.at_place(name)
         return container is not None and self._open(self.state.place) and self._open(container)
 
+    def _within_reach(self, name: str) -> bool:
+        """One ``name`` lies at the place or a receptacle within reach (``near``), no closed door between."""
+        container = self.builder.near(self.state, name)
+        if container is None:
+            return False
+        top = container if is_fixed_receptacle(container) else self.state.top_container(container)
+        return self._open(container) and (top is None or self._open(top))
+
+    def _basin(self, fixture: str) -> str | None:
+        """The basin whose ``fixture`` (Faucet) the agent can switch: the place's, else one within reach."""
+        if FIXTURES.get(class_of(self.state.place)) == fixture:
+            return self.state.place
+        return next((key for basin, of in FIXTURES.items() if of == fixture
+                     if (key := self.builder.in_reach(self.state, basin)) is not None), None)
+
     def _in_front(self, name: str) -> bool:
-        return name == self.state.place or FIXTURES.get(self.state.place) == name or self._at_hand(name)
+        return (self.builder.in_reach(self.state, name) is not None or self._basin(name) is not None
+                or self._within_reach(name))
 
-    def destination(self, name: str) -> str | None:
-        """The place the agent faces once it has gone to ``name``; None where ``name`` is not in the room."""
-        state = self.state
-        if is_fixed_receptacle(name) or name in STANDALONE:
-            return name if name in state.contents or name in self.scene else None
-        basins = [basin for basin, fixture in FIXTURES.items() if fixture == name and basin in state.contents]
-        if basins:
-            return basins[0]
-        return self.builder.place_of(state, name)
+    def _addressed(self, name: str) -> str | None:
+        """The key of the receptacle (or movable receptacle at the place) that a sub-goal naming ``name`` acts
+        on; None where none is in front."""
+        key = self.builder.in_reach(self.state, name)
+        if key is not None or self._at_hand(name):
+            return key or name
+        return name if self._within_reach(name) and self._open(name) else None
 
-    def check(self, subgoal: SubGoal) -> tuple[str, str]:
+    def check(self, subgoal: SubGoal, target: str = "") -> tuple[str, str]:
         """Why ``subgoal`` cannot be done now: (a word of ``refusals.REFUSALS``, the words for a reader); ("", "")
-        when its preconditions hold."""
+        when its preconditions hold. ``target``: a Navigate's instance hint (``Step.target``)."""
         state, action, name, receptacle = self.state, subgoal.action, subgoal.object, subgoal.receptacle
         if action == "Stop":
             return "", ""
         if action == "Navigate":
             if state.held is not None and state.held in (name, sliced_name(name)):
                 return "already_holding", f"{state.held} is in hand"
-            if self.destination(name) is None:
+            place = self.builder.destination(state, name, target)
+            if place is None and self.builder.lies_hidden(state, name):
+                return "inside_closed", f"every {name} of this room is behind a closed door"
+            if place is None:
                 return "not_in_room", f"there is no {name} in this room"
+            if place == state.place:
+                return "already_there", f"the agent stands at {name} already"
             return "", ""
         if action == "PickupObject":
             if state.held is not None:
@@ -178,17 +233,32 @@ class Executor:
                 return "not_held", f"{name} is not in hand: the hand holds {state.held}"
             if receptacle == EMPTY:
                 return "no_receptacle", "PutObject needs a receptacle"
-            if self.builder.faces(state, receptacle) or self._at_hand(receptacle):
-                return ("", "") if self._open(receptacle) else ("inside_closed", f"{receptacle} is closed")
-            return "not_in_front", f"{receptacle} is not in front"
+            key = self._addressed(receptacle)
+            if key is None:
+                return "not_in_front", f"{receptacle} is not in front"
+            return ("", "") if self._open(key) else ("inside_closed", f"{receptacle} is closed")
         if action in ("OpenObject", "CloseObject"):
             if name not in OPENS:
                 return "not_openable", f"{name} does not open"
-            if not (self.builder.faces(state, name) or self._at_hand(name)):
+            key = self._addressed(name)
+            if key is None:
                 return "not_in_front", f"{name} is not in front"
+            if action == "OpenObject" and key in state.opened:
+                return "already_open", f"{name} is open"
+            if action == "CloseObject" and key not in state.opened:
+                return "already_closed", f"{name} is closed"
             return "", ""
-        if action in ("ToggleObjectOn", "ToggleObjectOff") and name not in TOGGLEABLE:
-            return "not_toggleable", f"{name} does not switch on or off"
+        if action in ("ToggleObjectOn", "ToggleObjectOff"):
+            if name not in TOGGLEABLE:
+                return "not_toggleable", f"{name} does not switch on or off"
+            if not self._in_front(name):
+                return "not_in_front", f"{name} is not in front"
+            on = self.builder.key(state, name) in state.toggled_on
+            if action == "ToggleObjectOn" and on:
+                return "already_on", f"{name} is on"
+            if action == "ToggleObjectOff" and not on:
+                return "already_off", f"{name} is off"
+            return "", ""
         if action == "SliceObject":
             if state.held is None:
                 return "hand_empty", "slicing needs a knife in hand: the hand is empty"
@@ -198,10 +268,11 @@ class Executor:
                 return "not_sliceable", f"{name} cannot be sliced"
         return ("", "") if self._in_front(name) else ("not_in_front", f"{name} is not in front")
 
-    def execute(self, subgoal: SubGoal) -> Result:
+    def execute(self, subgoal: SubGoal, target: str = "") -> Result:
         """Apply ``subgoal``: unchanged world and success false where a precondition fails, else its effect
-        (or the failure injected into it, reported as success)."""
-        reason, detail = self.check(subgoal)
+        (or the failure injected into it, reported as success). ``target``: a Navigate's instance hint, the
+        ``Step.target`` of ALFRED's plan (the expert's replay passes it)."""
+        reason, detail = self.check(subgoal, target)
         if reason:
             return Result(False, reason, detail)
         action = subgoal.action
@@ -210,7 +281,7 @@ class Executor:
         if failure is not None and failure.kind == DROP:
             return Result(True, failure={"kind": DROP, "object": subgoal.object})
         if action == "Navigate":
-            place = self.destination(subgoal.object)
+            place = self.builder.destination(self.state, subgoal.object, target)
             if failure is not None and failure.kind == WRONG_NAVIGATION:
                 intended = place
                 rng = np.random.default_rng([self.seed, stable_hash(self.episode_id, failure.kind, failure.ordinal)])
@@ -220,8 +291,11 @@ class Executor:
                 return Result(True, failure=injected)
             self.state.location, self.state.place = subgoal.object, place
             self.state.contents.setdefault(place, [])
+            self.builder.arrived(place)
         else:
             self._move_marks(subgoal)
+            if target and isinstance(self.builder, SceneWorldBuilder):
+                self.builder.track(self.state, subgoal, target)
             self.state = self.builder.apply(self.state, 0, subgoal)
         self._mark(subgoal)
         return Result(True)
@@ -230,10 +304,10 @@ class Executor:
         """Keep ``changes`` aligned with what ``builder.apply`` is about to do to the contents."""
         state, changes, action, name = self.state, self.changes, subgoal.action, subgoal.object
         if action == "PutObject":
-            changes.of(state, subgoal.receptacle).append(changes.held)
+            changes.of(state, self.builder.key(state, subgoal.receptacle)).append(changes.held)
             changes.held = set()
         elif action in ("PickupObject", "SliceObject"):
-            container = state.at_place(name)
+            container = state.at_place(name) if action == "PickupObject" else self.builder.near(state, name)
             marks = changes.of(state, container)
             index = state.contents[container].index(name)
             if action == "PickupObject":
@@ -245,11 +319,11 @@ class Executor:
         """What ALFRED's environment records: heated, cleaned, cooled (``goals.Changes``)."""
         state, action, name = self.state, subgoal.action, subgoal.object
         if action == "ToggleObjectOn" and name == "Microwave":
-            receptacle, change = "Microwave", HEATED
-        elif action == "ToggleObjectOn" and name == FIXTURES.get(state.place):
-            receptacle, change = state.place, CLEANED
+            receptacle, change = self.builder.key(state, name), HEATED
+        elif action == "ToggleObjectOn" and self._basin(name) is not None:
+            receptacle, change = self._basin(name), CLEANED
         elif action == "CloseObject" and name == "Fridge":
-            receptacle, change = "Fridge", COOLED
+            receptacle, change = self.builder.key(state, name), COOLED
         else:
             return
         for marks in self.changes.of(state, receptacle):
@@ -277,8 +351,10 @@ class EpisodeRun:
 
     def __init__(self, episode: Episode, seed: int = 0, failure_rate: float = 0.0,
                  scene_objects: dict[str, list[str]] | None = None, size: int = 300,
-                 step_limit: int | None = None, appearance: Appearance | None = None) -> None:
+                 step_limit: int | None = None, appearance: Appearance | None = None,
+                 world: str | None = None) -> None:
         self.episode = episode
+        self.world = world_of(episode, world)
         self.seed, self.failure_rate, self.size = seed, failure_rate, size
         self.appearance = appearance or Appearance()
         self.scene_objects = load_scene_objects() if scene_objects is None else scene_objects
@@ -291,7 +367,7 @@ class EpisodeRun:
     def reset(self) -> None:
         """The episode from its first step, its world as at the start."""
         self.executor = Executor(self.episode, self.seed, self.failure_rate, self.scene_objects, self.size,
-                                 self.appearance)
+                                 self.appearance, self.world)
         self.stopped = False
         #: Every step executed: where the agent stood and what it held before, the sub-goal, its report and
         #: the failure injected into it.
@@ -322,7 +398,7 @@ class EpisodeRun:
         and step limit of the closed loop."""
         return {**self.episode.metadata("synthetic"), "closed_loop": True, "seed": self.seed,
                 "failure_rate": self.failure_rate, "size": self.size, "step_limit": self.step_limit,
-                "render_version": RENDER_VERSION, **self.appearance.metadata()}
+                "world": self.world, "render_version": RENDER_VERSION, **self.appearance.metadata()}
 
     def observation(self) -> Observation:
         """The current step's frame and detections (rendered once per step)."""
@@ -332,9 +408,9 @@ class EpisodeRun:
             self._observation = Observation(self.steps, stamp, image, detections, self.episode.instruction)
         return self._observation
 
-    def execute(self, subgoal: SubGoal) -> dict:
+    def execute(self, subgoal: SubGoal, target: str = "") -> dict:
         """Execute the planner's sub-goal of this step: ``{"step", "success", "done"}`` (and ``"reason"`` where a
-        precondition failed)."""
+        precondition failed); ``target``: a Navigate's instance hint (``Executor.execute``)."""
         if self.done:
             raise InvalidInput(f"episode {self.episode.episode_id} is over (call reset() to run it again)")
         step = self.steps
@@ -342,7 +418,7 @@ class EpisodeRun:
         if subgoal.action == "Stop":
             self.stopped, result = True, Result(True)
         else:
-            result = self.executor.execute(subgoal)
+            result = self.executor.execute(subgoal, target)
         self._observation = None
         taken = {**before, "subgoal": subgoal.words(), "step": step, "success": result.success}
         if result.reason:

@@ -18,8 +18,9 @@ ALFRED matches them, by substring of the object id (``get_objects_with_name_and_
 is also met by its slices, ``Knife`` by a ButterKnife, ``Sink`` by a SinkBasin. Heated, cooled and cleaned
 are marks on each object (``Changes``), set as ALFRED's environment sets them: what lies in the microwave
 when it is switched on, in the fridge when it is closed, in the basin when its faucet is switched on.
-The world has one receptacle per class (``world``), so "two in one receptacle" counts all cabinets as
-one. In view means the lamp is the place the agent faces or stands on it.
+The plan's world has one receptacle per class (``world``), so there "two in one receptacle" counts all
+cabinets as one; the episode's own room (``scene_world``) has one per instance. In view means the lamp is
+the place the agent faces or stands on it.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.alfred.world import FIXTURES, STANDALONE, WorldState, is_fixed_receptacle
+from hapfi_ros.alfred.world import FIXTURES, STANDALONE, WorldState, class_of, is_fixed_receptacle
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, RECEPTACLE_INDEX, TASK_TYPES
 
@@ -87,11 +88,13 @@ class Changes:
 
 def is_pickupable(name: str) -> bool:
     """An object the agent can carry (not a fixed receptacle, a standing lamp or a fixture)."""
+    name = class_of(name)
     return not is_fixed_receptacle(name) and name not in STANDALONE and name not in FIXTURES.values()
 
 
 def is_receptacle(name: str) -> bool:
-    return name in RECEPTACLE_INDEX and name != EMPTY
+    """A receptacle class or instance (``world.class_of``)."""
+    return class_of(name) in RECEPTACLE_INDEX and class_of(name) != EMPTY
 
 
 def instances(state: WorldState, changes: Changes) -> list[tuple[str, str | None, set[str]]]:

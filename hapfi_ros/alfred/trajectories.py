@@ -19,6 +19,8 @@ from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import CANONICAL_NAME, EMPTY, INTERACTIONS, NAVIGATE_TARGETS, RECEPTACLE_INDEX, TASK_TYPES
 
 TRAJECTORY_FILE = "traj_data.json"
+#: What an episode keeps of the trajectory's ``scene`` (``Episode.scene``).
+SCENE_FIELDS: tuple[str, ...] = ("object_poses", "object_toggles", "dirty_and_empty", "init_action")
 
 
 @dataclass(frozen=True)
@@ -32,6 +34,10 @@ class Step:
     image_index: int
     #: ALFRED's GotoLocation destination the agent is at once this sub-goal is done.
     location: str
+    #: Of a Navigate: where ALFRED's next action acts, ``Class|x|y|z`` (its ``coordinateReceptacleObjectId``,
+    #: else its object's id), the expert's instance hint; of an interaction: the id of its object; "" where
+    #: unknown (``scene_world``).
+    target: str = ""
 
 
 @dataclass(frozen=True)
@@ -48,6 +54,9 @@ class Episode:
     navigate_target: str
     steps: tuple[Step, ...]
     pddl_params: dict[str, Any] = field(default_factory=dict, compare=False)
+    #: ALFRED's ``scene`` of the trajectory (``object_poses``, ``object_toggles``, ``dirty_and_empty``,
+    #: ``init_action``); {} where unknown (older bags).
+    scene: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @property
     def subgoals(self) -> list[SubGoal]:
@@ -62,8 +71,10 @@ class Episode:
             "instruction": self.instruction, "floor_plan": self.floor_plan,
             "navigate_target": self.navigate_target, "steps": len(self.steps), "source": source,
             "pddl_params": self.pddl_params,
-            "plan": [step.subgoal.to_dict(location=step.location, high_idx=step.high_idx,
-                                          image_index=step.image_index) for step in self.steps],
+            "plan": [step.subgoal.to_dict(location=step.location, high_idx=step.high_idx, image_index=step.image_index,
+                                          **({"target": step.target} if step.target else {}))
+                     for step in self.steps],
+            **({"scene": self.scene} if self.scene else {}),
         }
 
     @classmethod
@@ -74,11 +85,11 @@ class Episode:
                                "pddl_params (a bag rendered before they were added: render it again with hapfi synth)")
         try:
             steps = tuple(Step(SubGoal.from_dict(step), int(step["high_idx"]), int(step["image_index"]),
-                               str(step["location"])) for step in metadata["plan"])
+                               str(step["location"]), str(step.get("target", ""))) for step in metadata["plan"])
             return cls(str(metadata["episode"]), str(metadata["task_id"]), str(metadata["task_type"]),
                        str(metadata["split"]), int(metadata["annotation"]), str(metadata["instruction"]),
                        str(metadata["floor_plan"]), str(metadata["navigate_target"]), steps,
-                       dict(metadata["pddl_params"]))
+                       dict(metadata["pddl_params"]), dict(metadata.get("scene") or {}))
         except (KeyError, TypeError, ValueError) as error:
             raise InvalidInput(f"bad alfred/episode metadata of {metadata.get('episode', '?')}: "
                                f"{type(error).__name__}: {error}") from None
@@ -154,10 +165,23 @@ def _first_images(images: list[dict], name: str) -> dict[int, int]:
     return first
 
 
-def raw_steps(traj: dict, name: str, unmapped: Counter) -> list[tuple[str, str, str, int, int, str]] | None:
+def navigate_target_id(high: list[dict], index: int) -> str:
+    """``Step.target`` of the GotoLocation ``high[index]``: where the next high-level action acts."""
+    if index + 1 >= len(high):
+        return ""
+    planner = high[index + 1].get("planner_action", {})
+    receptacle = planner.get("coordinateReceptacleObjectId")
+    if isinstance(receptacle, list) and len(receptacle) == 2 and len(receptacle[1]) == 6:
+        x, z, y = receptacle[1][0] / 4, receptacle[1][2] / 4, receptacle[1][4] / 4
+        return f"{receptacle[0]}|{x:.2f}|{y:.2f}|{z:.2f}"
+    object_id = planner.get("objectId")
+    return object_id if isinstance(object_id, str) and object_id.count("|") >= 3 else ""
+
+
+def raw_steps(traj: dict, name: str, unmapped: Counter) -> list[tuple[str, str, str, int, int, str, str]] | None:
     """The trajectory's sub-goals under the ``location`` convention, with their links.
 
-    Returns ``(action, object, receptacle, high_idx, image_index, location)`` tuples, or
+    Returns ``(action, object, receptacle, high_idx, image_index, location, target)`` tuples, or
     ``None`` where a target does not map into the vocabularies (counted in ``unmapped``).
     """
     high = _field(traj, "plan.high_pddl", name)
@@ -172,10 +196,10 @@ def raw_steps(traj: dict, name: str, unmapped: Counter) -> list[tuple[str, str, 
     def image_at(low_idx: int) -> int:
         return first_image.get(low_idx, last_image)
 
-    steps: list[tuple[str, str, str, int, int, str]] = []
+    steps: list[tuple[str, str, str, int, int, str, str]] = []
     location = EMPTY
     ok = True
-    for high_action in high:
+    for high_index, high_action in enumerate(high):
         high_idx = int(_field(high_action, "high_idx", name))
         kind = _field(high_action, "discrete_action.action", name)
         if kind == "GotoLocation":
@@ -185,7 +209,8 @@ def raw_steps(traj: dict, name: str, unmapped: Counter) -> list[tuple[str, str, 
                 continue
             location = destination
             steps.append(("Navigate", destination, EMPTY, high_idx,
-                          image_at(first_low_of_high.get(high_idx, len(low))), location))
+                          image_at(first_low_of_high.get(high_idx, len(low))), location,
+                          navigate_target_id(high, high_index)))
             continue
         for low_idx, action in enumerate(low):
             if int(action["high_idx"]) != high_idx:
@@ -203,9 +228,10 @@ def raw_steps(traj: dict, name: str, unmapped: Counter) -> list[tuple[str, str, 
             if target is None or receptacle is None:
                 ok = False
                 continue
-            steps.append((api["action"], target, receptacle, high_idx, image_at(low_idx), location))
+            steps.append((api["action"], target, receptacle, high_idx, image_at(low_idx), location,
+                          str(api["objectId"])))
     final_high = int(_field(high[-1], "high_idx", name)) if high else 0
-    steps.append(("Stop", EMPTY, EMPTY, final_high, last_image, location))
+    steps.append(("Stop", EMPTY, EMPTY, final_high, last_image, location, ""))
     return steps if ok else None
 
 
@@ -244,13 +270,14 @@ def episodes_from_trajectory(traj: dict, name: str, split: str, navigate_target:
     if navigate_target == "object":
         raw = navigate_to_object(raw)
     try:
-        steps = tuple(Step(SubGoal(a, o, r), high_idx, image, location)
-                      for a, o, r, high_idx, image, location in raw)
+        steps = tuple(Step(SubGoal(a, o, r), high_idx, image, location, target)
+                      for a, o, r, high_idx, image, location, target in raw)
     except InvalidInput as error:
         raise InvalidInput(f"{name}: {error}") from None
     task_id = str(_field(traj, "task_id", name))
     trial = Path(name).parent.name or task_id
     anns = _field(traj, "turk_annotations.anns", name)
+    scene = {key: value for key, value in traj.get("scene", {}).items() if key in SCENE_FIELDS}
     episodes = []
     for index, ann in enumerate(anns):
         instruction = _field(ann, "task_desc", name)
@@ -261,6 +288,7 @@ def episodes_from_trajectory(traj: dict, name: str, split: str, navigate_target:
             task_type=str(_field(traj, "task_type", name)), split=split, annotation_index=index,
             instruction=instruction.strip(), floor_plan=str(traj.get("scene", {}).get("floor_plan", "")),
             navigate_target=navigate_target, steps=steps, pddl_params=dict(traj.get("pddl_params", {})),
+            scene=scene,
         ))
     return episodes
 

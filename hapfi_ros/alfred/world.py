@@ -2,8 +2,10 @@
 
 The state is what a camera could see: where the agent stands, which receptacle is in front
 of it (``place``), what it holds, what lies on or in every receptacle, what is open, on or
-sliced. One receptacle per class (ALFRED rooms can hold two counters; the plans name
-classes, not instances, so one stands for all).
+sliced. Here one receptacle per class (ALFRED rooms can hold two counters; the plans name
+classes, not instances, so one stands for all). A receptacle key may also name an instance,
+``Class|x|y|z`` (``class_of``): the episode's own room (``scene_world``) keeps one per instance,
+and ``WorldState.class_view`` shows such a state class by class (what the renderer draws).
 
 Where things start is inferred from the plan itself (``initial_world``): an object lies
 where the agent stood when it was first picked up or sliced (the ``location`` of the
@@ -40,8 +42,14 @@ OPENS: tuple[str, ...] = (*OPENABLE, "Laptop")
 FIXTURES: dict[str, str] = {"SinkBasin": "Faucet", "BathtubBasin": "Faucet"}
 
 
+def class_of(name: str) -> str:
+    """The class of a receptacle key: ``CounterTop|-1.20|0.90|0.30`` -> ``CounterTop``; a class is its own."""
+    return name.split("|", 1)[0]
+
+
 def is_fixed_receptacle(name: str) -> bool:
-    """A receptacle that stays where it is (a place the agent can stand in front of)."""
+    """A receptacle (class or instance) that stays where it is (a place the agent can stand in front of)."""
+    name = class_of(name)
     return name in RECEPTACLE_INDEX and name != EMPTY and name not in MOVABLE_RECEPTACLES
 
 
@@ -69,7 +77,7 @@ class WorldState:
     @property
     def receptacles(self) -> list[str]:
         """Every fixed receptacle of this world (the places the agent can face), sorted."""
-        return sorted(name for name in self.contents if is_fixed_receptacle(name) or name in STANDALONE)
+        return sorted(name for name in self.contents if is_fixed_receptacle(name) or class_of(name) in STANDALONE)
 
     def container_of(self, name: str) -> str | None:
         """The receptacle that directly holds one ``name`` (None where nothing does)."""
@@ -99,9 +107,10 @@ class WorldState:
                     found.append((receptacle, top))
         return found
 
-    def at_place(self, name: str) -> str | None:
-        """The container of one ``name`` lying at the current place (directly or in a movable receptacle)."""
-        stack = [self.place]
+    def at_place(self, name: str, place: str | None = None) -> str | None:
+        """The container of one ``name`` lying at the current place (or ``place``), directly or in a movable
+        receptacle."""
+        stack = [self.place if place is None else place]
         while stack:
             receptacle = stack.pop()
             objects = self.contents.get(receptacle, [])
@@ -112,9 +121,23 @@ class WorldState:
 
     def visible_contents(self, receptacle: str) -> list[str]:
         """What lies on or in ``receptacle`` that a camera in front of it sees (closed ones hide theirs)."""
-        if receptacle in OPENABLE and receptacle not in self.opened:
+        if class_of(receptacle) in OPENABLE and receptacle not in self.opened:
             return []
         return list(self.contents.get(receptacle, []))
+
+    def class_view(self) -> WorldState:
+        """This state class by class: each instance key as its class, the place's own instance for its class
+        and the first instance in ``contents`` order for every other (the state itself where keys are classes)."""
+        if not any("|" in key for key in self.contents):
+            return self
+        chosen: dict[str, str] = {class_of(self.place): self.place}
+        for key in self.contents:
+            chosen.setdefault(class_of(key), key)
+        return WorldState(class_of(self.location), class_of(self.place), self.held,
+                          {name: list(self.contents[key]) for name, key in chosen.items() if key in self.contents},
+                          {name for name, key in chosen.items() if key in self.opened} | {
+                              key for key in self.opened if "|" not in key},
+                          {class_of(key) for key in self.toggled_on}, set(self.sliced))
 
 
 class WorldBuilder:
@@ -158,6 +181,9 @@ class WorldBuilder:
     def probed(self) -> None:
         """The probe is over: the spawns it recorded are the initial state."""
         self.initial = {}
+
+    def arrived(self, place: str) -> None:
+        """The agent now stands at ``place`` (a subclass may remember it)."""
 
     def spawn(self, state: WorldState, receptacle: str, name: str) -> None:
         """Put ``name`` on ``receptacle`` now and in the initial state (it was there from the start)."""
