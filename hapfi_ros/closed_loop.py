@@ -93,10 +93,18 @@ class PlanReplay:
     name: str
     plan_of: Callable[[Episode], list[SubGoal]]
     uses_frames: bool = False
+    #: ALFRED's instance of each plan step (``Step.target``; the expert's replay), else none.
+    targets_of: Callable[[Episode], list[str]] | None = None
     plans: list[list[SubGoal]] = field(default_factory=list, repr=False)
+    targets: list[list[str]] = field(default_factory=list, repr=False)
 
     def begin(self, episodes: Sequence[Episode]) -> None:
         self.plans = [self.plan_of(episode) for episode in episodes]
+        self.targets = [self.targets_of(episode) if self.targets_of else [] for episode in episodes]
+
+    def target(self, index: int, step: int) -> str:
+        """The instance hint of episode ``index``'s step ``step`` ("" where none)."""
+        return self.targets[index][step] if step < len(self.targets[index]) else ""
 
     def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
         return [self.plans[index][run.steps] if run.steps < len(self.plans[index]) else STOP
@@ -158,7 +166,8 @@ def make_closed_loop_planner(checkpoint: str | None = None, planner: str | None 
     if checkpoint is not None:
         return CheckpointRollout(checkpoint, device, history_length)
     if planner == EXPERT:
-        return PlanReplay(EXPERT, lambda episode: episode.subgoals)
+        return PlanReplay(EXPERT, lambda episode: episode.subgoals,
+                          targets_of=lambda episode: [step.target for step in episode.steps])
     if planner not in TEMPLATE_PLANNERS:
         raise InvalidInput(f"unknown planner {planner!r}; expected one of {', '.join(CLOSED_LOOP_PLANNERS)}")
     templates = make_template_planner(planner, classifier)
@@ -169,11 +178,13 @@ def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int =
             scene_objects: dict[str, list[str]] | None = None, size: int = 300,
             batch_episodes: int = BATCH_EPISODES, progress: bool = True,
             finished: Callable[[dict], None] | None = None, appearance: Appearance | None = None,
-            workers: int = 1) -> list[dict]:
+            workers: int = 1, world: str | None = None) -> list[dict]:
     """Run every episode closed loop to Stop or its step limit; the ``EpisodeRun.outcome`` of each.
     ``finished`` is given every run's ``trace`` in episode order (e.g. to write it); ``appearance``: what the
     frames look like (``synth.Appearance``: the camera); ``workers`` > 1: the batches of ``batch_episodes``
-    are shared out to that many processes (``in_workers``), each batch run as in one process."""
+    are shared out to that many processes (``in_workers``), each batch run as in one process; ``world``:
+    ``executor.WORLDS`` (None: the scene world where the episode carries its scene); the expert's replay goes
+    to ALFRED's instances (``Step.target``)."""
     from tqdm import tqdm
 
     from hapfi_ros.alfred.executor import EpisodeRun
@@ -184,14 +195,15 @@ def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int =
 
     def run_chunk(index: int) -> list[tuple[dict, dict | None]]:
         chunk = chunks[index]
-        runs = [EpisodeRun(episode, seed, failure_rate, scene_objects, size, appearance=appearance)
+        runs = [EpisodeRun(episode, seed, failure_rate, scene_objects, size, appearance=appearance, world=world)
                 for episode in chunk]
         planner.begin(chunk)
         active = list(range(len(runs)))
         while active:
             subgoals = planner.plan(active, [runs[index] for index in active])
             for index, subgoal in zip(active, subgoals, strict=True):
-                report = runs[index].execute(subgoal)
+                target = planner.target(index, runs[index].steps) if isinstance(planner, PlanReplay) else ""
+                report = runs[index].execute(subgoal, target)
                 planner.executed(index, subgoal, report["success"], report.get("reason", ""))
             active = [index for index in active if not runs[index].done]
         return [(run.outcome(), None if finished is None else run.trace()) for run in runs]
