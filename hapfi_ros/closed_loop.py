@@ -137,7 +137,7 @@ class CheckpointRollout:
         self.planners = [StreamingPlanner(self.model, self.tokenizer, self.history_length, self.device)
                          for _ in episodes]
         for planner, episode in zip(self.planners, episodes, strict=True):
-            planner.reset(episode.instruction)
+            planner.reset(episode.instruction, episode.step_instructions)
 
     def plan(self, indices: Sequence[int], runs: Sequence[EpisodeRun]) -> list[SubGoal]:
         from hapfi_ros.streaming import PlannerInput, step_together

@@ -24,14 +24,14 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.ros_io import Detections, ExecutedReport, ns_to_stamp
+from hapfi_ros.ros_io import Detections, ExecutedReport, Instruction, ns_to_stamp
 from hapfi_ros.step_assembler import NO_DETECTIONS, Frame, StepAssembler, StepReady
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import CAMERA, DETECTIONS, EXECUTED, INSTRUCTION
@@ -73,7 +73,7 @@ class StepPlanner(Protocol):
 
     score_threshold: float
 
-    def reset(self, instruction: str) -> None: ...
+    def reset(self, instruction: str, steps: Sequence[str] = ()) -> None: ...
 
     def executed(self, subgoal: SubGoal, success: bool = True, reason: str = "") -> None: ...
 
@@ -123,17 +123,22 @@ class PlanningSession:
         self._recent: deque[tuple[int, str, str, int]] = deque(maxlen=HEALTH_EVENTS)
 
     # -- inputs --------------------------------------------------------------------------------------
-    def on_instruction(self, instruction: str, now_ns: int) -> list[dict[str, Any]]:
-        """A new instruction: a new episode (history emptied), step 0 asked for."""
+    def on_instruction(self, instruction: Instruction | str, now_ns: int) -> list[dict[str, Any]]:
+        """A new instruction (``ros_io.parse_instruction``'s, or the goal as text): a new episode (history
+        emptied), step 0 asked for. Its step-by-step instructions go to the planner, which reads them where its
+        model was trained with them (``instructions: goal+steps``)."""
+        if isinstance(instruction, str):
+            instruction = Instruction(instruction)
         try:
-            self.planner.reset(instruction)
+            self.planner.reset(instruction.goal, instruction.steps)
         except InvalidInput as error:
             self.reject(INSTRUCTION, error, now_ns)
             return []
-        self.instruction = instruction
+        self.instruction = instruction.goal
         self.last_failure = None
         self.episode_id = self._matching_episode_id()
-        self.logger.info(f"new instruction: {instruction!r:.120}")
+        steps = f" and {len(instruction.steps)} step-by-step instructions" if instruction.steps else ""
+        self.logger.info(f"new instruction: {instruction.goal!r:.120}{steps}")
         return self._plan_all(self.assembler.reset(now_ns), now_ns)
 
     def on_episode(self, episode: dict[str, Any]) -> None:

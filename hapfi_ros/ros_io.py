@@ -9,6 +9,7 @@ can count it and go on.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -254,14 +255,48 @@ def parse_executed(text: str, limit: int = MAX_REPORT_BYTES) -> ExecutedReport:
                           reason)
 
 
-def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> str:
-    """The instruction text, stripped; empty or oversized instructions are rejected."""
+@dataclass(frozen=True)
+class Instruction:
+    """An ``instruction`` message: the goal and, in its JSON form, the step-by-step instructions."""
+
+    goal: str
+    steps: tuple[str, ...] = ()
+
+
+#: The keys of the instruction's JSON form.
+INSTRUCTION_KEYS = ("goal", "steps")
+
+
+def parse_instruction(text: str, limit: int = MAX_INSTRUCTION_BYTES) -> Instruction:
+    """An ``instruction`` message: plain text is the goal alone (stripped); a text starting with ``{`` is the
+    JSON form ``{"goal": "...", "steps": ["...", ...]}`` (``steps`` optional, blank steps dropped). Empty,
+    oversized or malformed instructions are rejected."""
     if len(text.encode("utf-8")) > limit:
         raise InvalidInput(f"instruction longer than {limit} bytes")
-    instruction = text.strip()
-    if not instruction:
+    stripped = text.strip()
+    if not stripped:
         raise InvalidInput("instruction is empty")
-    return instruction
+    if not stripped.startswith("{"):
+        return Instruction(stripped)
+    form = 'the JSON form {"goal": "...", "steps": ["...", ...]}'
+    data = read_json_object(stripped, f"instruction starting with '{{' ({form})")
+    unknown = sorted(set(data) - set(INSTRUCTION_KEYS))
+    if unknown:
+        raise InvalidInput(f"instruction JSON has unknown key(s) {', '.join(map(repr, unknown)):.80}; {form}")
+    goal, steps = data.get("goal"), data.get("steps", [])
+    if not isinstance(goal, str) or not goal.strip():
+        raise InvalidInput(f"instruction JSON: goal must be a non-empty string, got {goal!r:.80}")
+    if not isinstance(steps, list) or not all(isinstance(step, str) for step in steps):
+        raise InvalidInput(f"instruction JSON: steps must be a list of strings, got {steps!r:.80}")
+    return Instruction(goal.strip(), tuple(step.strip() for step in steps if step.strip()))
+
+
+def instruction_message(goal: str, steps: Sequence[str] = ()) -> str:
+    """The ``instruction`` message of a goal and its step-by-step instructions: plain text without steps, else
+    the JSON form (what :func:`parse_instruction` reads back; also for a goal that starts with ``{``)."""
+    if not steps and not goal.lstrip().startswith("{"):
+        return goal
+    return json.dumps({"goal": goal, "steps": list(steps)}, ensure_ascii=False)
 
 
 def parse_episode(text: str, limit: int = MAX_REPORT_BYTES) -> dict[str, Any]:

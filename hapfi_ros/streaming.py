@@ -21,7 +21,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode_avoiding
 from hapfi_ros.model.inputs import box_mask, image_tensor
-from hapfi_ros.model.tokenizer import encode_texts, trim_padding
+from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string
 
 
@@ -132,11 +132,14 @@ class StreamingPlanner:
         """Steps answered since the last reset."""
         return self._steps
 
-    def reset(self, instruction: str) -> None:
-        """New episode: history emptied, the instruction encoded once and cached."""
+    def reset(self, instruction: str, steps: Sequence[str] = ()) -> None:
+        """New episode: history emptied, the instruction encoded once and cached. ``steps``: the step-by-step
+        instructions, which a goal+steps model reads after the goal (``instruction_text``) and others ignore."""
         if not isinstance(instruction, str) or not instruction.strip():
             raise InvalidInput("the instruction is empty; publish the task's high-level instruction text")
-        ids, mask = trim_padding(*encode_texts(self.tokenizer, [instruction], self.model.config.max_instruction_tokens))
+        config = self.model.config
+        text = instruction_text(instruction, steps, config.instructions)
+        ids, mask = trim_padding(*encode_texts(self.tokenizer, [text], config.max_instruction_tokens))
         ids, mask = ids.to(self.device), mask.to(self.device)
         with torch.inference_mode():
             self._instruction = (self.model.encode_instruction(ids, mask), mask)

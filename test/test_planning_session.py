@@ -42,7 +42,7 @@ class FakePlanner:
         self.reasons: list[str] = []
         self.fail_next = False
 
-    def reset(self, instruction: str) -> None:
+    def reset(self, instruction: str, steps=()) -> None:
         self.history = []
         self.calls.append(("reset", instruction))
 

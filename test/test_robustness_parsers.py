@@ -111,9 +111,12 @@ def test_parse_instruction_accepts_or_raises_invalid_input(text):
     try:
         instruction = parse_instruction(text)
     except InvalidInput:
-        assert not text.strip() or len(text.encode()) > MAX_INSTRUCTION_BYTES
+        assert not text.strip() or len(text.encode()) > MAX_INSTRUCTION_BYTES or text.strip().startswith("{")
         return
-    assert instruction == text.strip() and instruction and len(instruction.encode()) <= MAX_INSTRUCTION_BYTES
+    if text.strip().startswith("{"):  # the JSON form
+        assert instruction.goal and all(isinstance(step, str) and step for step in instruction.steps)
+        return
+    assert instruction.goal == text.strip() and not instruction.steps and len(text.encode()) <= MAX_INSTRUCTION_BYTES
 
 
 @PROPERTY
@@ -257,7 +260,7 @@ def test_boxes_outside_the_image_and_unknown_labels_are_accepted_then_clipped_or
 
 def test_instructions_non_ascii_bounded_in_bytes_and_in_tokens():
     text = "  Lege den Apfel in den Kühlschrank — 冷蔵庫に入れて 🍎 \n"
-    assert parse_instruction(text) == text.strip()
+    assert parse_instruction(text).goal == text.strip()
     with pytest.raises(InvalidInput, match="longer than"):
         parse_instruction("€" * (MAX_INSTRUCTION_BYTES // 3 + 1))  # fewer characters than bytes: bytes count
     from hapfi_ros.streaming import StreamingPlanner
@@ -267,7 +270,7 @@ def test_instructions_non_ascii_bounded_in_bytes_and_in_tokens():
     tokenizer = tiny_tokenizer()
     model = tiny_model("lang", tokenizer)
     planner = StreamingPlanner(model, tokenizer)
-    longest = parse_instruction("put the apple in the fridge " * (MAX_INSTRUCTION_BYTES // 29))
+    longest = parse_instruction("put the apple in the fridge " * (MAX_INSTRUCTION_BYTES // 29)).goal
     planner.reset(longest)  # tokenization is bounded by the model's max_instruction_tokens
     assert planner._instruction[1].shape[1] <= model.config.max_instruction_tokens
     planner.reset(text)

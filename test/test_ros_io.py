@@ -206,7 +206,7 @@ def test_stamps_round_trip():
 
 
 def test_instruction_and_episode_messages():
-    assert parse_instruction("  Put an apple in the fridge. \n") == "Put an apple in the fridge."
+    assert parse_instruction("  Put an apple in the fridge. \n").goal == "Put an apple in the fridge."
     for bad in ("   ", "x" * 20000):
         with pytest.raises(InvalidInput):
             parse_instruction(bad)

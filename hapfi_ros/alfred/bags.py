@@ -10,6 +10,8 @@ just before frame n. Compression is zstd per chunk (``CompressionMode.STORAGE``)
 The ``alfred/episode`` metadata carries the ALFRED episode itself (``Episode.metadata``: task type,
 ``pddl_params``, the plan) and, for rendered bags, the floor plan's ``scene_objects``, so that
 ``alfred_sim`` runs a bag's episode closed loop without the ALFRED data (``executable_episodes``).
+Where the episode has step-by-step instructions (``step_instructions`` in the metadata), the ``instruction``
+message is its JSON form ``{"goal", "steps"}`` (``ros_io.instruction_message``), as a robot would send them.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from hapfi_ros.alfred.synth import T0_NS, EpisodeStep, SyntheticEpisode, execute
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
-from hapfi_ros.ros_io import rgb_from_image_msg, stamp_to_ns
+from hapfi_ros.ros_io import instruction_message, parse_instruction, rgb_from_image_msg, stamp_to_ns
 from hapfi_ros.subgoal import SubGoal
 
 STRING = "std_msgs/msg/String"
@@ -118,7 +120,9 @@ def write_episode_bag(folder: str | Path, episode: SyntheticEpisode) -> Path:
     reports = executed_reports(episode)
     with BagWriter(folder) as bag:
         bag.write_string("alfred/episode", json.dumps(episode.metadata, sort_keys=True), first - 200_000_000)
-        bag.write_string("instruction", episode.instruction, first - 100_000_000)
+        bag.write_string("instruction", instruction_message(episode.instruction,
+                                                           episode.metadata.get("step_instructions", ())),
+                         first - 100_000_000)
         report_at = {report["step"] + 1: (stamp, report) for stamp, report in reports}
         for step in episode.steps:
             if step.step in report_at:
@@ -207,7 +211,16 @@ def read_episode_bag(folder: str | Path) -> SyntheticEpisode:
             raise BagError(f"bag {folder}: bad expert sub-goal ({error})") from None
         steps.append(EpisodeStep(int(expert.get("step", len(steps))), stamp_ns, image, detections[stamp_ns],
                                  subgoal, bool(expert.get("recovery", False))))
-    return SyntheticEpisode(metadata or {}, instruction or "", steps)
+    metadata = metadata or {}
+    if instruction is None:
+        return SyntheticEpisode(metadata, "", steps)
+    try:
+        parsed = parse_instruction(instruction)
+    except InvalidInput as error:
+        raise BagError(f"bag {folder}: bad instruction message ({error})") from None
+    if parsed.steps and "step_instructions" not in metadata:  # a recording whose metadata does not carry them
+        metadata["step_instructions"] = list(parsed.steps)
+    return SyntheticEpisode(metadata, parsed.goal, steps)
 
 
 def read_episode_metadata(folder: str | Path) -> dict:

@@ -57,6 +57,9 @@ class Episode:
     #: ALFRED's ``scene`` of the trajectory (``object_poses``, ``object_toggles``, ``dirty_and_empty``,
     #: ``init_action``); {} where unknown (older bags).
     scene: dict[str, Any] = field(default_factory=dict, compare=False)
+    #: The annotation's step-by-step instructions (ALFRED's ``high_descs``, stripped, empty ones dropped); as many
+    #: as the annotator wrote, which is not always one per GotoLocation/interaction of the plan; () where unknown.
+    step_instructions: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def subgoals(self) -> list[SubGoal]:
@@ -75,6 +78,7 @@ class Episode:
                                           **({"target": step.target} if step.target else {}))
                      for step in self.steps],
             **({"scene": self.scene} if self.scene else {}),
+            **({"step_instructions": list(self.step_instructions)} if self.step_instructions else {}),
         }
 
     @classmethod
@@ -89,7 +93,8 @@ class Episode:
             return cls(str(metadata["episode"]), str(metadata["task_id"]), str(metadata["task_type"]),
                        str(metadata["split"]), int(metadata["annotation"]), str(metadata["instruction"]),
                        str(metadata["floor_plan"]), str(metadata["navigate_target"]), steps,
-                       dict(metadata["pddl_params"]), dict(metadata.get("scene") or {}))
+                       dict(metadata["pddl_params"]), dict(metadata.get("scene") or {}),
+                       step_instructions_of(metadata.get("step_instructions") or [], "step_instructions"))
         except (KeyError, TypeError, ValueError) as error:
             raise InvalidInput(f"bad alfred/episode metadata of {metadata.get('episode', '?')}: "
                                f"{type(error).__name__}: {error}") from None
@@ -102,6 +107,13 @@ class LoadReport:
     trajectories: int = 0
     skipped_without_plan: int = 0
     unmapped: Counter = field(default_factory=Counter)
+
+
+def step_instructions_of(descriptions: Any, what: str) -> tuple[str, ...]:
+    """A list of step-by-step instruction texts, stripped, empty ones dropped; anything else is an error."""
+    if not isinstance(descriptions, list) or not all(isinstance(text, str) for text in descriptions):
+        raise InvalidInput(f"{what} must be a list of texts")
+    return tuple(text.strip() for text in descriptions if text.strip())
 
 
 def object_type(object_id: str) -> str:
@@ -289,6 +301,8 @@ def episodes_from_trajectory(traj: dict, name: str, split: str, navigate_target:
             instruction=instruction.strip(), floor_plan=str(traj.get("scene", {}).get("floor_plan", "")),
             navigate_target=navigate_target, steps=steps, pddl_params=dict(traj.get("pddl_params", {})),
             scene=scene,
+            step_instructions=step_instructions_of(ann.get("high_descs", []),
+                                                   f"{name}: field 'turk_annotations.anns.{index}.high_descs'"),
         ))
     return episodes
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from hapfi_ros.cameras import HELDOUT_CAMERAS
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg
-from hapfi_ros.model.config import ROWS
+from hapfi_ros.model.config import INSTRUCTIONS, ROWS, STEPS_INSTRUCTION_TOKENS
 from hapfi_ros.paths import find_shipped_model
 from hapfi_ros.training.holdout import HOLDOUT_FRACTION
 
@@ -27,6 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--row", choices=ROWS, default="lang",
                         help="Table 1 row (default lang); boxes: the detector-only row (B_n, B_<n, S_<n, I), no RGB")
     parser.add_argument("--preset", choices=("small", "paper"), default="small", help="model size (default small)")
+    parser.add_argument("--instructions", choices=INSTRUCTIONS, default="goal",
+                        help="the instruction the row reads: goal (ALFRED's task_desc, default) or goal+steps (also "
+                             "its step-by-step high_descs, FILM's other setting; max_instruction_tokens "
+                             f"{STEPS_INSTRUCTION_TOKENS} unless --overrides says)")
     parser.add_argument("--out", required=True, help="checkpoint folder to write, e.g. models/hapfi-lang")
     add_navigate_arg(parser)
     parser.add_argument("--epochs", type=int, default=3, help="epochs (default 3)")
@@ -131,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
     from hapfi_ros.training.trainer import TrainOptions, train
 
     result = train(TrainOptions(
-        alfred_dir=args.alfred_dir, out=args.out, row=args.row, preset=args.preset,
+        alfred_dir=args.alfred_dir, out=args.out, row=args.row, preset=args.preset, instructions=args.instructions,
         navigate_target=args.navigate_target, epochs=args.epochs, batch_steps=args.batch_size, lr=args.lr,
         seed=args.seed, resume=args.resume, holdout_fraction=args.holdout, limit=args.limit,
         failure_rate=args.failure_rate, synthetic=args.synthetic, init_from=init_from, device=args.device,

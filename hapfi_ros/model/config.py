@@ -15,6 +15,11 @@ from hapfi_ros.vocab import ACTIONS, NAVIGATE_TARGETS, OBJECTS, RECEPTACLES
 #: (it reads no pixel of a frame, so no camera changes what it predicts).
 ROWS: tuple[str, ...] = ("lang", "current", "rgb-history", "full", "boxes")
 PRESETS: tuple[str, ...] = ("small", "paper")
+#: What the instruction I is: the goal alone (the paper's setting), or the goal and ALFRED's step-by-step
+#: instructions (FILM's other setting; ``tokenizer.instruction_text``).
+INSTRUCTIONS: tuple[str, ...] = ("goal", "goal+steps")
+#: ``max_instruction_tokens`` of a goal+steps row: 99.8 % of ALFRED train annotations fit (median 87 tokens).
+STEPS_INSTRUCTION_TOKENS = 256
 
 _ROW_INPUTS: dict[str, dict[str, bool]] = {
     "lang": {"rgb": False, "boxes": False, "visual_history": False, "subgoals": True},
@@ -61,6 +66,7 @@ class HAPFIConfig:
     max_subgoal_tokens: int = 96     # the sub-goal history keeps its most recent tokens when longer
     history_length: int = 4          # l, default for inference; any l >= 1 works (parameter-free mean)
     navigate_target: str = "location"
+    instructions: str = "goal"       # INSTRUCTIONS; a checkpoint written before it reads as "goal"
     text_vocab_size: int = 0         # set from the tokenizer: tokenizer.get_vocab_size()
     n_actions: int = len(ACTIONS)
     n_objects: int = len(OBJECTS)
@@ -85,6 +91,8 @@ class HAPFIConfig:
         if self.navigate_target not in NAVIGATE_TARGETS:
             raise InvalidInput(f"unknown navigate_target {self.navigate_target!r}; "
                                f"choose one of {', '.join(NAVIGATE_TARGETS)}")
+        if self.instructions not in INSTRUCTIONS:
+            raise InvalidInput(f"unknown instructions {self.instructions!r}; choose one of {', '.join(INSTRUCTIONS)}")
         if self.image_size % self.patch_size:
             raise InvalidInput(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         for width, heads in (("vision_width", "rgb_heads"), ("vision_width", "box_heads"),

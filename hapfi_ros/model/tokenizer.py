@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections import Counter
 from collections.abc import Iterable, Sequence
 
@@ -14,6 +15,32 @@ from hapfi_ros.vocab import ACTIONS, EMPTY, OBJECTS, RECEPTACLES
 PAD, UNK, CLS, SEP = "[PAD]", "[UNK]", "[CLS]", "[SEP]"
 SPECIAL_TOKENS: tuple[str, ...] = (PAD, UNK, CLS, SEP)  # ids 0, 1, 2, 3
 KEEP_CHOICES: tuple[str, ...] = ("start", "end")
+#: Between the goal and the step-by-step instructions in a goal+steps instruction: one token that no ALFRED
+#: annotation uses, so the model can tell where the goal ends.
+STEPS_SEPARATOR = " | "
+
+
+class GoalOnlyWarning(UserWarning):
+    """A goal+steps model was given the goal without step-by-step instructions (it plans from the goal)."""
+
+
+def instruction_text(goal: str, steps: Sequence[str], instructions: str) -> str:
+    """The instruction I as a model of ``instructions`` (``config.INSTRUCTIONS``) reads it.
+
+    ``goal``: the goal itself; ``goal+steps``: ``goal | step 1 step 2 ...`` (the steps joined by spaces), or the
+    goal alone, with a :class:`GoalOnlyWarning` (shown once per process), where there are no steps. Too long a
+    text is cut at its end by ``encode_texts`` (``max_instruction_tokens``).
+    """
+    if instructions == "goal":
+        return goal
+    if instructions != "goal+steps":
+        raise InvalidInput(f"instructions must be goal or goal+steps, got {instructions!r}")
+    steps = [step.strip() for step in steps if step.strip()]
+    if not steps:
+        warnings.warn("a goal+steps planner was given the goal without step-by-step instructions: it plans from "
+                      "the goal alone (said once)", GoalOnlyWarning, stacklevel=2)
+        return goal
+    return goal + STEPS_SEPARATOR + " ".join(steps)
 
 
 def train_tokenizer(texts: Iterable[str], vocab_size: int = 4000, min_count: int = 2) -> Tokenizer:

@@ -39,7 +39,7 @@ from hapfi_ros.evaluation.recording import PlanPairer
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, detection2d_array, image_message, import_vision_msgs
 from hapfi_ros.nodes.qos import CAMERA_PUBLISHER, EVERY_MESSAGE, LATCHED, RELIABLE
-from hapfi_ros.ros_io import ns_to_stamp
+from hapfi_ros.ros_io import instruction_message, ns_to_stamp
 from hapfi_ros.topics import CAMERA, DETECTIONS, EPISODE, EXECUTED, EXPERT_SUBGOAL, INSTRUCTION, SUBGOAL
 
 NODE_NAME = "alfred_player"
@@ -171,7 +171,8 @@ class AlfredPlayer(Node):
         self.wait_for_planner(executor, timeout_s)
         self.answers.clear()
         self.episode_pub.publish(String(data=metadata_text))
-        self.instruction_pub.publish(String(data=episode.instruction))
+        self.instruction_pub.publish(String(data=instruction_message(
+            episode.instruction, episode.metadata.get("step_instructions", ()))))
         logger = self.get_logger()
         logger.info(f"{episode_id}: {len(episode.steps)} steps: {episode.instruction!r:.100}")
         steps = episode.steps

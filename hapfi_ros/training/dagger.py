@@ -79,7 +79,7 @@ class Trace:
         episode = self.run.episode
         return StepSequence(episode.episode_id, episode.task_type, episode.instruction, self.labels, self.recovery,
                             self.images, self.detections, history=self.executed,
-                            pddl_params=episode.pddl_params)
+                            pddl_params=episode.pddl_params, step_instructions=episode.step_instructions)
 
 
 @dataclass

@@ -17,11 +17,11 @@ import numpy as np
 import torch
 
 from hapfi_ros.alfred.goals import Goal
-from hapfi_ros.alfred.trajectories import Episode
+from hapfi_ros.alfred.trajectories import Episode, step_instructions_of
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.inputs import box_mask, image_tensor
-from hapfi_ros.model.tokenizer import encode_texts, trim_padding
+from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
 
@@ -32,6 +32,7 @@ class StepSequence:
 
     ``history`` is what was executed before each step (step n has ``history[:n]``); None is teacher forcing
     (the expert's sub-goals). ``pddl_params`` (ALFRED's) are for the training-only task heads.
+    ``step_instructions`` (ALFRED's ``high_descs``) join the instruction of a goal+steps row (``make_batch``).
     """
 
     episode_id: str
@@ -46,6 +47,7 @@ class StepSequence:
     box_masks: torch.Tensor | None = None
     history: list[SubGoal] | None = None
     pddl_params: dict[str, Any] = field(default_factory=dict)
+    step_instructions: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.recovery:
@@ -63,16 +65,19 @@ class StepSequence:
 def from_episode(episode: Episode) -> StepSequence:
     """A json_2.1.0 episode (no frames) as a step sequence."""
     return StepSequence(episode.episode_id, episode.task_type, episode.instruction, episode.subgoals,
-                        pddl_params=episode.pddl_params)
+                        pddl_params=episode.pddl_params, step_instructions=episode.step_instructions)
 
 
 def from_synthetic(episode) -> StepSequence:
-    """A rendered or bag-read ``SyntheticEpisode`` as a step sequence with its frames."""
+    """A rendered or bag-read ``SyntheticEpisode`` as a step sequence with its frames (its step-by-step
+    instructions from its ``alfred/episode`` metadata, where that has them)."""
     return StepSequence(
         episode.metadata["episode"], episode.metadata.get("task_type", ""), episode.instruction,
         [step.expert for step in episode.steps], [step.recovery for step in episode.steps],
         [step.image for step in episode.steps], [step.detections for step in episode.steps],
-        pddl_params=episode.metadata.get("pddl_params", {}))
+        pddl_params=episode.metadata.get("pddl_params", {}),
+        step_instructions=step_instructions_of(episode.metadata.get("step_instructions", []),
+                                               f"episode {episode.metadata['episode']}: step_instructions"))
 
 
 def history_strings(subgoals: Sequence[SubGoal], words: bool = False) -> list[str]:
@@ -122,7 +127,8 @@ class Batch:
 def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer) -> Batch:
     """Tokenize and (where the row uses them) convert frames and boxes for a list of episodes."""
     instruction_ids, instruction_mask = trim_padding(*encode_texts(
-        tokenizer, [sequence.instruction for sequence in sequences], config.max_instruction_tokens))
+        tokenizer, [instruction_text(sequence.instruction, sequence.step_instructions, config.instructions)
+                    for sequence in sequences], config.max_instruction_tokens))
     lengths = [len(sequence.subgoals) for sequence in sequences]
     episode_of_step = torch.repeat_interleave(torch.arange(len(sequences)), torch.tensor(lengths))
     subgoal_ids = subgoal_mask = rgb = boxes = None

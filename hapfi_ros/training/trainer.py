@@ -31,10 +31,10 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.metrics import Scorer
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
-from hapfi_ros.model.config import ROWS, HAPFIConfig, preset_config
+from hapfi_ros.model.config import ROWS, STEPS_INSTRUCTION_TOKENS, HAPFIConfig, preset_config
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import subgoal_loss, task_loss
-from hapfi_ros.model.tokenizer import train_tokenizer
+from hapfi_ros.model.tokenizer import instruction_text, train_tokenizer
 from hapfi_ros.training.dataset import (
     Batch,
     FrameDropout,
@@ -81,6 +81,7 @@ class TrainOptions:
     row: str = "lang"
     preset: str = "small"
     navigate_target: str = "location"
+    instructions: str = "goal"      # config.INSTRUCTIONS: the goal alone or the goal and the step-by-step ones
     epochs: int = 3
     batch_steps: int = 256          # steps per global batch (whole episodes are kept together)
     lr: float = 5e-4
@@ -475,7 +476,10 @@ def build_model(options: TrainOptions, train_episodes: Sequence[Episode], device
     tokenizer of ``--init-from`` or one trained on the instructions, and the new model (its language side and
     heads copied from ``--init-from``)."""
     overrides = read_json_object(options.overrides, "--overrides") if options.overrides else {}
-    config = preset_config(options.preset, options.row, navigate_target=options.navigate_target, **overrides)
+    steps_tokens = {"max_instruction_tokens": STEPS_INSTRUCTION_TOKENS} if options.instructions == "goal+steps" else {}
+    config = preset_config(options.preset, options.row, **{"navigate_target": options.navigate_target,
+                                                          "instructions": options.instructions, **steps_tokens,
+                                                          **overrides})
     source = None
     if options.init_from:
         source, tokenizer, _ = load_checkpoint(options.init_from)
@@ -485,7 +489,8 @@ def build_model(options: TrainOptions, train_episodes: Sequence[Episode], device
         if "subgoal_words" not in overrides:
             config.subgoal_words = source.config.subgoal_words  # the history spelled as its text side learned it
     else:
-        tokenizer = train_tokenizer(sorted({episode.instruction for episode in train_episodes}))
+        tokenizer = train_tokenizer(sorted({instruction_text(episode.instruction, episode.step_instructions,
+                                                             config.instructions) for episode in train_episodes}))
     config.text_vocab_size = tokenizer.get_vocab_size()
     model = HAPFI(config).to(device)
     warm: set[str] = set()
