@@ -32,8 +32,9 @@ $(STAMP): requirements.txt setup.py
 
 setup: $(STAMP)
 
-## The main job: planner + player over ROS 2, the bundled bags replayed, the score table printed; then the
-## same planner closed loop through the bundled episodes (alfred_sim, failures injected), tasks completed.
+## The main job: planner + player over ROS 2, the bundled bags (every 5th episode of the Table 1 protocol)
+## replayed, the score table printed; then the same planner closed loop through the bundled episodes
+## (alfred_sim, failures injected), tasks completed; both beside the full protocol's figures (about a minute).
 demo: setup
 	$(HAPFI) demo
 

@@ -1,18 +1,22 @@
 """``hapfi demo``: the main job. Planner + player over ROS, the bundled bags replayed, the score table; then
-the same planner closed loop through the bundled episodes with failures injected.
+the same planner closed loop through the bundled episodes with failures injected; then both beside what the
+full protocol gives.
 
 Starts the planner (its ``planner`` entry point, as ``ros2 run`` would) with the shipped parameters
 and model, replays the bundled episode bags with ``alfred_player --record`` and prints the player's score
 table (teacher forced, the paper's metric); then runs the bags' episodes with ``alfred_sim --record``
 (the planner's own sub-goals executed, failures injected at ``--failure-rate``, seed ``--seed``) and prints
-each episode's outcome, the rollout table and the tasks completed and failures recovered. Shuts the
-planner down with SIGINT (then waits for it). Discovery stays on this machine
+each episode's outcome and the rollout table. Last, a table puts the demo's replay Total and closed-loop
+task success beside the full protocol's (``bags/protocol.json``, copied from docs/results.md and
+docs/closed_loop.md; the bundle is every 5th episode of the protocol's 150, bags/README.md) and says how to
+rerun those. Shuts the planner down with SIGINT (then waits for it). Discovery stays on this machine
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) unless set otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import signal
@@ -26,6 +30,8 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model, find_shipped_path
 
 SHUTDOWN_WAIT_S = 15.0
+#: The full protocol's figures, beside the bundled bags.
+PROTOCOL_FILE = "protocol.json"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -79,16 +85,41 @@ def _run_beside(planner: subprocess.Popen, planner_log: Path, command: list[str]
     return status
 
 
-def closed_loop_line(record: Path, failure_rate: float, seed: int) -> str:
-    """Tasks completed and failures recovered in a closed-loop recording."""
-    from hapfi_ros.evaluation.outcomes import summarize
-    from hapfi_ros.evaluation.recording import read_plan_bags
+def load_protocol() -> dict:
+    """The full protocol's figures (``bags/protocol.json``), with the file's ``path``."""
+    path = find_shipped_path("bags", PROTOCOL_FILE)
+    return {**json.loads(path.read_text()), "path": str(path)}
 
-    summary = summarize(read_plan_bags([record]).outcomes)
-    return (f"closed loop (failure rate {failure_rate:g}, seed {seed}): {summary['episodes_succeeded']} of "
-            f"{summary['episodes']} tasks completed; {summary['failures_injected']} failures injected in "
-            f"{summary['episodes_with_failures']} episodes, {summary['failures_recovered']} of them recovered "
-            f"({summary['episodes_recovered']} of those episodes completed their task)")
+
+def comparison_table(replay: dict, closed: dict, failure_rate: float, seed: int, protocol: dict,
+                     checkpoint: str) -> str:
+    """The demo's replay Total and closed-loop task success (``Scorer.summary``, ``outcomes.summarize``)
+    beside the full protocol's for ``checkpoint`` (a model name), and how to rerun the protocol."""
+    taught, looped = protocol["replay"], protocol["closed_loop"]
+    taught_row, looped_row = taught["checkpoints"].get(checkpoint), looped["checkpoints"].get(checkpoint)
+    rows = [("", f"this demo ({replay['episodes']} bundled episodes)",
+             "the full protocol"),
+            ("replay Total", f"{replay['total']:.2f} ({replay['steps']} steps)",
+             f"{taught_row['total']:.2f} ({taught['episodes']} episodes x {len(taught['seeds'])} render seeds)"
+             if taught_row else "-"),
+            ("  recovery steps", f"{replay['recovery_total']:.2f} ({replay['recovery_steps']} steps)",
+             f"{taught_row['recovery_total']:.2f}" if taught_row else "-"),
+            (f"closed loop at {failure_rate:g}, seed {seed}",
+             f"{closed['episodes_succeeded']} of {closed['episodes']} tasks ({closed['success_rate']:.1f} %)",
+             f"{looped_row['success']:.1f} % of {looped['episodes']} tasks (at {looped['failure_rate']:g}, seed "
+             f"{looped['seed']})" if looped_row
+             else "-"),
+            ("  failure episodes recovered", f"{closed['episodes_recovered']} of {closed['episodes_with_failures']}",
+             f"{looped_row['episodes_recovered']} of {looped_row['episodes_with_failures']}" if looped_row else "-")]
+    widths = [max(len(row[column]) for row in rows) for column in range(2)]
+    lines = [f"{label:<{widths[0]}}  {demo:<{widths[1]}}  {full}".rstrip() for label, demo, full in rows]
+    if not (taught_row or looped_row):
+        lines.append(f"no protocol figures for {checkpoint} in {protocol['path']}")
+    lines += [f"the protocol's figures: {taught['source'].split(',')[0]} (Table 1) and "
+              f"{looped['source'].split(',')[0]}, copied in {protocol['path']}",
+              f"rerun them: `{taught['rerun']}` (teacher forced), `{looped['rerun']}` (closed loop)",
+              f"({replay['episodes']} episodes leave several points of sampling noise either way)"]
+    return "\n".join(lines)
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -122,8 +153,13 @@ def run_demo(args: argparse.Namespace) -> int:
     finally:
         planner_status = _stop(planner)
     if status == 0:
-        print(closed_loop_line(closed_loop, args.failure_rate, args.seed))
-        print(f"recorded closed loop: {closed_loop} (hapfi score {closed_loop})")
+        from hapfi_ros.evaluation.outcomes import summarize
+        from hapfi_ros.evaluation.recording import read_plan_bags
+
+        print(f"recorded closed loop: {closed_loop} (hapfi score {closed_loop})\n")
+        replay = read_plan_bags([record]).scorer().summary("recorded")
+        closed = summarize(read_plan_bags([closed_loop]).outcomes)
+        print(comparison_table(replay, closed, args.failure_rate, args.seed, load_protocol(), checkpoint.name))
     if planner_status not in (0, -signal.SIGINT):
         print(f"planner exited with code {planner_status}; see {planner_log}", file=sys.stderr)
     return status

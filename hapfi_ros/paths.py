@@ -61,8 +61,9 @@ def find_shipped_path(kind: str, spec: str = "") -> Path:
     if not folders:
         raise FileNotFoundError(f"{spec!r} is no path, and no shipped {kind}/ folder was found (looked in "
                                 + ", ".join(map(str, share_candidates())) + ")")
-    names = sorted(entry.name for entry in folders[0].iterdir()
-                   if not entry.name.startswith(".") and entry.name != "README.md")
+    entries = [entry for entry in folders[0].iterdir() if not entry.name.startswith(".")]
+    names = sorted(entry.name for entry in [entry for entry in entries if entry.is_dir()] or entries
+                   if entry.name != "README.md")
     listed = ", ".join(names[:LISTED_NAMES]) + (f" and {len(names) - LISTED_NAMES} more"
                                                 if len(names) > LISTED_NAMES else "")
     raise FileNotFoundError(f"{spec!r} is neither a path nor a shipped name under {kind}/; shipped in "

@@ -22,7 +22,6 @@ from hapfi_ros.alfred.executor import EpisodeRun
 from hapfi_ros.alfred.synth import render_episode
 from hapfi_ros.alfred.trajectories import Episode, load_episodes, spread_over_task_types
 from hapfi_ros.closed_loop import CheckpointRollout, make_closed_loop_planner, rollout
-from hapfi_ros.demo import closed_loop_line
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.outcomes import summarize
 from hapfi_ros.evaluation.recording import PlanPairer
@@ -232,7 +231,5 @@ def test_score_reports_the_task_outcomes_of_a_closed_loop_recording(fixture_epis
     assert "per task type" in out and "Actions" not in out
     result = json.loads(out.strip().splitlines()[-1])
     assert result["closed_loop"] == summarize(outcomes) and result["bags"] == 1
-    succeeded = sum(outcome["success"] for outcome in outcomes)
-    assert f"{succeeded} of {len(outcomes)} tasks completed" in closed_loop_line(tmp_path / "closed_loop", 1.0, 1)
     with pytest.raises(InvalidInput, match="without task_type"):
         PlanPairer().add(OUTCOME, json.dumps({key: value for key, value in outcomes[0].items() if key != "task_type"}))

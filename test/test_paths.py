@@ -6,7 +6,7 @@ import pytest
 
 from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model, find_shipped_path, share_candidates, shipped_name
 
-EPISODE = "trial_T20190906_190942_706186_0"
+EPISODE = "trial_T20190907_054906_608944_0"
 
 
 @pytest.fixture

@@ -38,7 +38,7 @@ from .ros_shell import (
 )
 
 #: The shortest bundled episode (5 steps), given by name: the player finds it in the installed bags/.
-EPISODE = "trial_T20190906_190942_706186_0"
+EPISODE = "trial_T20190907_054906_608944_0"
 #: How long the planner may take to load its model and become active on a loaded 2-core machine.
 ACTIVE_TIMEOUT_S = 120
 

@@ -14,7 +14,7 @@ from .conftest import FIXTURE_ALFRED
 
 HAPFI = Path(sys.prefix) / "bin" / "hapfi"
 #: The shortest bundled episode (5 steps).
-EPISODE = "trial_T20190906_190942_706186_0"
+EPISODE = "trial_T20190907_054906_608944_0"
 
 
 def hapfi(cwd: Path, *args: str) -> subprocess.CompletedProcess:

@@ -84,7 +84,10 @@ def run_synth(args: argparse.Namespace) -> int:
     out = Path(args.out)
     _check_out(out)
     scene_objects = load_scene_objects(args.scene_objects, args.alfred_dir)
-    episodes = spread_over_task_types(load_episodes(args.alfred_dir, args.split, args.navigate_target), args.limit)
+    if args.every < 1:
+        raise InvalidInput(f"--every must be at least 1, got {args.every}")
+    episodes = spread_over_task_types(load_episodes(args.alfred_dir, args.split, args.navigate_target),
+                                      args.limit)[::args.every]
     if not episodes:
         raise InvalidInput(f"no episodes in split {args.split!r} of {args.alfred_dir}")
     appearance = Appearance(args.camera)
@@ -129,6 +132,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_alfred_args(synth)
     synth.add_argument("--out", required=True, help="folder to write the bag folders into (new or empty)")
     synth.add_argument("--limit", type=int, help="only N episodes, spread over the seven task types")
+    synth.add_argument("--every", type=int, default=1, metavar="K",
+                       help="then keep every K-th of them, in that order (e.g. a 1-in-5 sample of a protocol set, "
+                            "each bag the same as in the whole set); default 1: all")
     synth.add_argument("--failure-rate", type=float, default=0.0,
                        help="probability that an episode gets injected failures (default 0)")
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
