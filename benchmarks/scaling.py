@@ -5,8 +5,8 @@
 - History length: cached per-step time for l = 1 .. 200 (window full, the same six sub-goals executed), and
   the history buffer's size.
 - Long run: 10,000 steps (episodes of 50 steps, reset between them) with resident memory sampled every
-  500 steps, and one 2,000-step episode; both with a narrow random model (the planner's bookkeeping is
-  what is measured; the model's cost does not change with the step count).
+  500 steps, and one 2,000-step episode; both with a narrow random model on one torch thread (the planner's
+  bookkeeping is what is measured; the model's cost does not change with the step count).
 
     .venv/bin/python benchmarks/scaling.py [--quick]
 """
@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from common import (
     bundled_episodes,
     current_rss_mib,
@@ -97,6 +98,8 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     narrow_model, narrow_tokenizer = random_model("small", "full", **NARROW)
     long_steps, episode_steps = (1_000, 200) if quick else (10_000, 2_000)
     planner = StreamingPlanner(narrow_model, narrow_tokenizer, 4)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the narrow model's ops are too small for two threads (they only wait for each other)
     run_episode(planner, frames, experts, 50, instruction)  # warm-up
     started = time.perf_counter()
     long_run = run_episode(planner, frames, experts, long_steps, instruction, reset=50, sample_every=500)
@@ -109,13 +112,14 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     one_episode = run_episode(planner, frames, experts, episode_steps, instruction, sample_every=1)
     points = tuple(p for p in (1, 100, 200, 500, 1000, 2000) if p <= episode_steps)
     one_episode_rows = at_points(one_episode, points)
+    torch.set_num_threads(threads)
     for row in one_episode_rows:
         print(f"  one {episode_steps}-step episode, step {row['step']:5d}: {row['p50_ms']:7.2f} ms/step, "
               f"RSS {row['rss_mib']:7.1f} MiB")
     result = {"machine": info, "quick": quick, "row": "full",
               "episode_length": {"preset": "small", "history_length": 4, "points": episode_rows},
               "history_length": {"preset": "small", "rows": history_rows},
-              "long_run": {"model": "narrow random full row", "steps": long_steps, "episode_steps": 50,
+              "long_run": {"model": "narrow random full row", "threads": 1, "steps": long_steps, "episode_steps": 50,
                            "rss_samples": memory, "rss_growth_after_first_tenth_mib": round(growth, 2),
                            "steps_per_s": round(long_steps / long_s, 1), "goal_flat": abs(growth) <= 5.0},
               "one_long_episode": {"model": "narrow random full row", "steps": episode_steps,

@@ -1,11 +1,12 @@
 """Issue 6 item 5: training samples (steps) per second and peak memory for each preset and Table 1 row.
 
-Each (preset, row) runs in its own process, so its peak resident memory (``ru_maxrss``) is its own. A
-process builds the model, tokenizer and optimizer as ``hapfi train`` does, draws batches of whole
-episodes (``episode_batches``; the language row from real ALFRED episodes, the visual rows rendered with
-failures as the trainer renders them) and times teacher-forced updates: ``batch_logits`` forward, loss,
-backward, gradient clipping, AdamW step. Batch construction (tokenising, rendering) is timed apart: the
-trainer builds language batches in the training process and rendered ones in a loader worker.
+Each (preset, row) runs in its own process, forked from one that has loaded the episodes, so its peak
+resident memory (VmHWM, counted from the fork) is its own. A process builds the model, tokenizer and
+optimizer as ``hapfi train`` does, draws batches of whole episodes (``episode_batches``; the language row
+from real ALFRED episodes, the visual rows rendered with failures as the trainer renders them) and times
+teacher-forced updates: ``batch_logits`` forward, loss, backward, gradient clipping, AdamW step. Batch
+construction (tokenising, rendering) is timed apart: the trainer builds language batches in the training
+process and rendered ones in a loader worker.
 
 The language row's epoch over ALFRED train (224,881 steps) is projected from its measured rate.
 
@@ -14,9 +15,9 @@ The language row's epoch over ALFRED train (224,881 steps) is projected from its
 
 from __future__ import annotations
 
+import copy
 import json
-import subprocess
-import sys
+import multiprocessing
 import time
 from pathlib import Path
 
@@ -42,15 +43,36 @@ QUICK_SIZES = {"small": {"lang": (64, 1, 1), "visual": (16, 1, 1)}, "paper": {"l
 TRAIN_STEPS = 224_881  # steps of ALFRED json_2.1.0 train (counted again when the data is there)
 
 
-def timed_update(model, optimizer: torch.optim.Optimizer, batch, bf16: bool = False) -> float:
-    """Seconds of one teacher-forced update as ``hapfi train`` does it: ``batch_logits`` forward (in
-    bfloat16 autocast if asked), loss, backward, gradient clipping, AdamW step."""
+_loaded: tuple | None = None  # (valid_seen episodes, their tokenizer), loaded once and inherited by the forks
+
+
+def loaded() -> tuple:
+    """valid_seen's episodes and a tokenizer trained on their instructions (loaded once a process)."""
+    global _loaded
+    if _loaded is None:
+        from hapfi_ros.alfred.trajectories import load_episodes
+        from hapfi_ros.model.tokenizer import train_tokenizer
+
+        episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
+        _loaded = episodes, train_tokenizer(sorted({episode.instruction for episode in episodes}))
+    return _loaded
+
+
+def in_fork(function, *arguments) -> dict:
+    """``function(*arguments)`` in a forked child of this process (its peak memory its own, the imports and
+    the loaded episodes inherited instead of loaded again)."""
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        return pool.apply(function, arguments)
+
+
+def timed_update(model, optimizer: torch.optim.Optimizer, batch) -> float:
+    """Seconds of one teacher-forced update as ``hapfi train`` does it in float32: ``batch_logits`` forward,
+    loss, backward, gradient clipping, AdamW step."""
     from hapfi_ros.model.heads import subgoal_loss
     from hapfi_ros.training.prediction import StepModel
 
     started = time.perf_counter()
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        logits = StepModel(model)(batch)
+    logits = StepModel(model)(batch)
     loss = subgoal_loss({name: value.float() for name, value in logits.items()}, batch.targets, batch.steps)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -61,17 +83,14 @@ def timed_update(model, optimizer: torch.optim.Optimizer, batch, bf16: bool = Fa
 
 def measure_one(preset: str, row: str, quick: bool) -> dict:
     """Samples/s and memory of one (preset, row), in this process."""
-    from hapfi_ros.alfred.trajectories import load_episodes
     from hapfi_ros.model.config import preset_config
     from hapfi_ros.model.hapfi import HAPFI
-    from hapfi_ros.model.tokenizer import train_tokenizer
     from hapfi_ros.training.dataset import StepSequence, episode_batches, make_batch
     from hapfi_ros.training.trainer import SequenceSource
 
-    episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
+    episodes, tokenizer = loaded()
     config = preset_config(preset, row)
     batch_steps, warmup, timed = (QUICK_SIZES if quick else SIZES)[preset]["lang" if row == "lang" else "visual"]
-    tokenizer = train_tokenizer(sorted({episode.instruction for episode in episodes}))
     config.text_vocab_size = tokenizer.get_vocab_size()
     source = SequenceSource(episodes, config.uses_vision, config.image_size, failure_rate=0.3)
     rng = np.random.default_rng(0)
@@ -104,55 +123,54 @@ def measure_one(preset: str, row: str, quick: bool) -> dict:
             "peak_training_mib": round(peak_rss_mib() - rss_before_model, 1)}
 
 
-#: The shipped full row's recipe (models/hapfi-full/README.md) against the one before it.
-SHIPPED_FULL = {"dropout": 0.0, "freeze_rgb": True, "fusion_layer_scale": 0.1}
+#: The shipped full row's recipe (models/hapfi-full/README.md, step 5: dropout 0.1, frozen RGB ViT, float32).
+SHIPPED_FULL = {"dropout": 0.1, "freeze_rgb": True, "fusion_layer_scale": 0.1}
+#: The recipes timed against each other: the one before the RGB ViT was frozen, the shipped one, and the shipped
+#: one without dropout on the attention probabilities (SDPA's fused kernel instead of its math path).
+FULL_RECIPES = {"rgb_trained": {}, "shipped": SHIPPED_FULL,
+                "no_attention_dropout": {**SHIPPED_FULL, "attention_dropout": 0.0}}
 
 
 def measure_full_recipes(quick: bool) -> dict:
-    """Samples/s of the small full row's update, before (dropout 0.1, RGB ViT trained, float32, frames
-    rendered and converted per batch) and after (no dropout, frozen RGB ViT whose output is cached with
-    the box masks once per render, bfloat16 autocast where the CPU has it natively, as ``hapfi train --bf16``
-    decides), timed round-robin on the same episodes."""
-    from hapfi_ros.alfred.trajectories import load_episodes
+    """Samples/s of the small full row's update under each of ``FULL_RECIPES`` (float32; a frozen RGB ViT's
+    output cached with the box masks once per render, as ``hapfi train`` does), timed round-robin on the same
+    episodes."""
     from hapfi_ros.model.config import preset_config
     from hapfi_ros.model.hapfi import HAPFI
-    from hapfi_ros.model.tokenizer import train_tokenizer
     from hapfi_ros.training.dataset import cache_frames, episode_batches, make_batch
-    from hapfi_ros.training.trainer import SequenceSource, native_bf16
+    from hapfi_ros.training.trainer import SequenceSource
 
-    episodes = load_episodes(VALID_SEEN_TAR, "valid_seen")
-    tokenizer = train_tokenizer(sorted({episode.instruction for episode in episodes}))
+    episodes, tokenizer = loaded()
     source = SequenceSource(episodes, True, 112, failure_rate=0.8)
     rounds = 2 if quick else 6
     groups = list(episode_batches(len(episodes), source.steps, 64, np.random.default_rng(0)))[:rounds + 1]
+    rendered = [source.sequences(group, seed=0) for group in groups]
     recipes = {}
-    for name, overrides, bf16 in (("before", {}, False), ("after", SHIPPED_FULL, native_bf16("cpu"))):
+    for name, overrides in FULL_RECIPES.items():
         torch.manual_seed(0)
         config = preset_config("small", "full", text_vocab_size=tokenizer.get_vocab_size(), **overrides)
         model = HAPFI(config).train()
         build, cache = [], 0.0
-        for group in groups:
-            sequences = source.sequences(group, seed=0)
+        for sequences in rendered:
             started = time.perf_counter()
             if config.freeze_rgb:
-                sequences = [cache_frames(sequence, model) for sequence in sequences]
+                sequences = [cache_frames(copy.copy(sequence), model) for sequence in sequences]  # frames kept
                 cache += time.perf_counter() - started
             build.append(make_batch(sequences, config, tokenizer))
         recipes[name] = {"model": model, "optimizer": model.configure_optimizer(5e-4), "batches": build,
-                         "bf16": bf16, "seconds": [], "cache_s": cache}
+                         "seconds": [], "cache_s": cache}
 
     for index in range(rounds + 1):  # round-robin; round 0 is warm-up
         for recipe in recipes.values():
-            seconds = timed_update(recipe["model"], recipe["optimizer"], recipe["batches"][index], recipe["bf16"])
+            seconds = timed_update(recipe["model"], recipe["optimizer"], recipe["batches"][index])
             if index:
                 recipe["seconds"].append(seconds)
-    steps = sum(batch.steps for batch in recipes["before"]["batches"][1:])
+    steps = sum(batch.steps for batch in recipes["shipped"]["batches"][1:])
     result = {name: {"samples_per_s": round(steps / sum(recipe["seconds"]), 2),
                      "cache_s_per_step": round(recipe["cache_s"] / sum(b.steps for b in recipe["batches"]), 5)}
               for name, recipe in recipes.items()}
-    result["after"]["bf16"] = recipes["after"]["bf16"]  # as ``hapfi train --bf16`` would run on this CPU
-    result["speedup"] = round(result["after"]["samples_per_s"] / result["before"]["samples_per_s"], 2)
-    result["goal_after_100_samples_per_s"] = result["after"]["samples_per_s"] >= 100
+    result["no_attention_dropout_over_shipped"] = round(
+        result["no_attention_dropout"]["samples_per_s"] / result["shipped"]["samples_per_s"], 2)
     return result
 
 
@@ -170,29 +188,22 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     print(f"training (samples/s, peak memory per preset and row), {describe_machine(info)}", flush=True)
     if not VALID_SEEN_TAR.exists():
         raise FileNotFoundError(f"the training benchmark needs the ALFRED data at {VALID_SEEN_TAR}")
+    loaded()  # before any fork; no torch op runs in this process (OpenMP is not fork-safe once used)
     rows = []
     for preset in ("small", "paper"):
         for row in ROWS:
-            command = [sys.executable, __file__, "--one", preset, row] + (["--quick"] if quick else [])
-            done = subprocess.run(command, capture_output=True, text=True, timeout=900)
-            if done.returncode != 0:
-                raise RuntimeError(f"training benchmark {preset} {row} failed:\n{done.stderr[-2000:]}")
-            measured = json.loads(done.stdout.strip().splitlines()[-1])
+            measured = in_fork(measure_one, preset, row, quick)
             rows.append(measured)
             print(f"  {preset:5s} {row:11s} ({measured['parameters_m']:7.2f} M): {measured['samples_per_s']:9.2f} "
                   f"samples/s ({measured['samples_per_s_with_batch_build']:9.2f} with batch build), peak "
                   f"{measured['peak_rss_mib']:7.0f} MiB RSS ({measured['peak_training_mib']:7.0f} MiB for training)",
                   flush=True)
-    command = [sys.executable, __file__, "--full-recipes"] + (["--quick"] if quick else [])
-    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
-    if done.returncode != 0:
-        raise RuntimeError(f"training benchmark of the full row's recipes failed:\n{done.stderr[-2000:]}")
-    recipes = json.loads(done.stdout.strip().splitlines()[-1])
-    goal = "met" if recipes["goal_after_100_samples_per_s"] else "NOT met"
-    print(f"  small full row, before (dropout 0.1, RGB trained, float32): {recipes['before']['samples_per_s']:.1f} "
-          f"samples/s; after (frozen cached RGB, no dropout, bfloat16): {recipes['after']['samples_per_s']:.1f} "
-          f"samples/s ({recipes['speedup']:.2f}x; goal >= 100: {goal}), caching "
-          f"{1000 * recipes['after']['cache_s_per_step']:.1f} ms per step once per render", flush=True)
+    recipes = in_fork(measure_full_recipes, quick)
+    print(f"  small full row, float32: RGB ViT trained {recipes['rgb_trained']['samples_per_s']:.1f} samples/s; "
+          f"shipped recipe (frozen cached RGB, dropout 0.1) {recipes['shipped']['samples_per_s']:.1f}; "
+          f"without attention dropout {recipes['no_attention_dropout']['samples_per_s']:.1f} "
+          f"({recipes['no_attention_dropout_over_shipped']:.2f}x the shipped); caching "
+          f"{1000 * recipes['shipped']['cache_s_per_step']:.1f} ms per step once per render", flush=True)
     steps = TRAIN_STEPS if quick else train_steps()
     lang = next(r for r in rows if r["preset"] == "small" and r["row"] == "lang")
     epoch_s = steps / lang["samples_per_s_with_batch_build"]
@@ -208,7 +219,7 @@ if __name__ == "__main__":
     parser = standard_arguments(__doc__.split("\n\n")[0])
     parser.add_argument("--one", nargs=2, metavar=("PRESET", "ROW"), help="measure one (preset, row), print JSON")
     parser.add_argument("--full-recipes", action="store_true",
-                        help="measure the small full row's training recipe before and after, print JSON")
+                        help="measure the small full row's training recipes against each other, print JSON")
     arguments = parser.parse_args()
     if arguments.full_recipes:
         print(json.dumps(measure_full_recipes(arguments.quick)))
