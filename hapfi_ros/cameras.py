@@ -20,6 +20,9 @@ Built-ins:
   geometry and shading, and a sensor's own colour response, transforms that neither ``PhotometricCamera``
   nor the randomised scene style makes. No training or selection may see them: ``refuse_heldout`` is
   called wherever training or selection takes a camera.
+
+The renderer's scene styles (``SCENE_STYLES``, ``--scene-style``; drawn by ``alfred.render``) are named here
+beside the cameras, so that a command line takes both without loading the renderer.
 """
 
 from __future__ import annotations
@@ -116,13 +119,25 @@ class PhotometricCamera:
             out = cv2.transform(out, np.array(self.mixing, np.float32))
         out = cv2.LUT(out, self.response_table())
         if self.noise_sigma > 0.0:
-            noise = rng.standard_normal(out.shape, dtype=np.float32) * np.float32(self.noise_sigma)
-            out = np.clip(out.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+            out = sensor_noise(out, self.noise_sigma, rng)
         if self.monochrome:
             out = monochrome(out, rng)
         if self.jpeg_quality is not None:
             out = _jpeg(out, self.jpeg_quality)
         return out
+
+
+#: The standard deviation of the sum of two uniform bytes less 255 (a triangular stand-in for a Gaussian).
+_TRIANGULAR_SD = float(np.sqrt(2 * (256**2 - 1) / 12))
+
+
+def sensor_noise(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """``image`` plus zero-mean noise of standard deviation ``sigma`` (levels) in every pixel and channel,
+    drawn from ``rng`` as two random bytes per value (a triangular distribution: 5x faster than a normal)."""
+    raw = np.frombuffer(rng.bytes(2 * image.size), np.uint8).reshape(2, *image.shape)
+    scale = int(round(sigma / _TRIANGULAR_SD * 256))
+    noise = ((raw[0].astype(np.int16) + raw[1] - 255) * scale + 128) >> 8
+    return np.clip(image + noise, 0, 255).astype(np.uint8)
 
 
 def monochrome(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -334,6 +349,21 @@ def camera_argument(spec: str) -> CameraSpec:
         return resolve_camera(spec)
     except InvalidInput as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+
+
+#: How the renderer can draw a scene (``render.scene_style``).
+SCENE_STYLES = ("plain", "randomised")
+#: Plain until the shipped rows are retrained on randomised scenes.
+DEFAULT_SCENE_STYLE = "plain"
+
+
+def add_scene_style_arg(parser: argparse.ArgumentParser) -> None:
+    """``--scene-style``, as every command that renders scenes takes it."""
+    parser.add_argument("--scene-style", choices=SCENE_STYLES, default=DEFAULT_SCENE_STYLE,
+                        help="how scenes are drawn: plain (every class one look everywhere, what the shipped "
+                             "checkpoints were trained on) or randomised (domain randomisation per episode: class "
+                             "colours and textures, walls, floors, clutter, light and camera drawn anew, no class "
+                             f"of a fixed colour; boxes and detections as plain); default {DEFAULT_SCENE_STYLE}")
 
 
 def add_camera_arg(parser: argparse.ArgumentParser) -> None:

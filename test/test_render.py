@@ -1,17 +1,33 @@
 """Rendered synthetic episodes: determinism, honest frames, detections, injected failures."""
 
+import hashlib
 import json
 
+import cv2
 import numpy as np
+import pytest
 
-from hapfi_ros.alfred.render import Drawn, class_look, detect, place_view, render_view
+from hapfi_ros.alfred.render import (
+    PLAIN_STYLE,
+    RANDOMISED_STYLE_VERSION,
+    RENDER_VERSION,
+    Drawn,
+    RandomisedStyle,
+    class_look,
+    detect,
+    place_view,
+    render_view,
+    scene_style,
+)
 from hapfi_ros.alfred.synth import (
     REPORT_LEAD_NS,
+    Appearance,
     executed_reports,
     render_episode,
     step_stamp,
 )
 from hapfi_ros.alfred.world import WorldState
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
 
 
@@ -144,7 +160,7 @@ def test_confusable_partners_lie_in_the_room_and_never_the_episode_classes(valid
 
 
 def test_frame_labels_say_what_is_in_front_and_in_hand(valid_seen_episodes, alfred_scenes):
-    from hapfi_ros.alfred.render import LABEL_GRID, RENDER_VERSION
+    from hapfi_ros.alfred.render import LABEL_GRID
 
     rendered = render_episode(valid_seen_episodes[7], 0, 112, 0.0, alfred_scenes)
     assert rendered.metadata["render_version"] == RENDER_VERSION
@@ -158,3 +174,73 @@ def test_frame_labels_say_what_is_in_front_and_in_hand(valid_seen_episodes, alfr
             assert labels["held"] in labels["in_view"]
     assert held_somewhere
     assert len({step.labels["place"] for step in rendered.steps}) > 1  # the agent moves, the label follows
+
+
+def frames_digest(rendered) -> str:
+    digest = hashlib.sha256()
+    for step in rendered.steps:
+        digest.update(step.image.tobytes())
+        digest.update(json.dumps(step.detections, sort_keys=True).encode())
+    return digest.hexdigest()[:16]
+
+
+def test_plain_frames_stay_bit_for_bit_those_of_renderer_version_2(fixture_episodes, scenes):
+    """The shipped checkpoints and bags were made by these frames: the plain style must not move a bit
+    (digests taken before the randomised style was added)."""
+    assert RENDER_VERSION == 2
+    digests = [frames_digest(render_episode(episode, 5, 96, 1.0, scenes)) for episode in fixture_episodes[:3]]
+    assert digests == ["f1306c87ca7d8c51", "7f162f2e81952d99", "a14a7e7f10005dec"]
+    explicit = render_episode(fixture_episodes[0], 5, 96, 1.0, scenes, Appearance(scene_style="plain"))
+    assert frames_digest(explicit) == digests[0]
+
+
+def test_plain_frames_of_real_episodes_stay_bit_for_bit(valid_seen_episodes, alfred_scenes):
+    cases = [(100, 3, 64, 0.5, "1905fc0411965fbd"), (7, 0, 112, 0.0, "041dcdae804e37cd"),
+             (250, 11, 300, 0.5, "b0dcd33ba2cb4d8d")]
+    for index, seed, size, failure_rate, digest in cases:
+        assert frames_digest(render_episode(valid_seen_episodes[index], seed, size, failure_rate, alfred_scenes)) \
+            == digest
+
+
+def apple_colour(style, seed: int = 0) -> np.ndarray:
+    """The mean colour of the Apple's box in a frame of a counter with an apple, drawn in ``style``."""
+    view = place_view(7, "CounterTop", ["CounterTop", "Fridge"])
+    state = WorldState("CounterTop", "CounterTop", contents={"CounterTop": ["Apple"], "Fridge": []})
+    image, drawn = render_view(state, view, 128, np.random.default_rng(seed), style)
+    x0, y0, x1, y1 = next(thing.box for thing in drawn if thing.label == "Apple")
+    return image[y0:y1, x0:x1].reshape(-1, 3).mean(axis=0)
+
+
+def test_randomised_style_recolours_a_class_per_episode_and_repeats_for_the_same_one():
+    plain = [apple_colour(PLAIN_STYLE), apple_colour(scene_style("plain", 2))]
+    assert np.array_equal(plain[0], plain[1])
+    first, again, other = (apple_colour(RandomisedStyle(key)) for key in (1, 1, 2))
+    assert np.array_equal(first, again)
+    assert np.abs(first - other).sum() > 30 and np.abs(first - plain[0]).sum() > 30
+    # Over episodes the Apple's hue goes all round the circle: no fixed colour tells the class.
+    hues = [cv2.cvtColor(np.uint8([[RandomisedStyle(key).look("Apple").color]]), cv2.COLOR_RGB2HSV)[0, 0, 0]
+            for key in range(40)]
+    assert np.histogram(hues, bins=6, range=(0, 180))[0].min() >= 2
+    assert RandomisedStyle(3).look("AppleSliced").color == RandomisedStyle(3).look("Apple").color
+    assert RandomisedStyle(3).look("Apple").shape == class_look("Apple").shape
+
+
+def test_randomised_episodes_are_deterministic_and_change_only_the_pixels(fixture_episodes, scenes):
+    episode = fixture_episodes[2]
+    randomised = Appearance(scene_style="randomised")
+    plain = render_episode(episode, 4, 64, 1.0, scenes)
+    first = render_episode(episode, 4, 64, 1.0, scenes, randomised)
+    again = render_episode(episode, 4, 64, 1.0, scenes, randomised)
+    other_seed = render_episode(episode, 5, 64, 1.0, scenes, randomised)
+    assert frames_digest(first) == frames_digest(again) != frames_digest(other_seed)
+    assert first.metadata == {**plain.metadata, "scene_style": "randomised", "style_version": RANDOMISED_STYLE_VERSION}
+    assert plain.metadata["scene_style"] == "plain" and "style_version" not in plain.metadata
+    for a, b in zip(plain.steps, first.steps, strict=True):
+        assert a.detections == b.detections and a.expert == b.expert and a.recovery == b.recovery
+        assert {k: v for k, v in a.labels.items() if k != "patch_classes"} == \
+            {k: v for k, v in b.labels.items() if k != "patch_classes"}
+        assert np.array_equal(a.labels["patch_classes"], b.labels["patch_classes"])
+        assert b.image.shape == a.image.shape and b.image.dtype == np.uint8
+        assert np.abs(a.image.astype(int) - b.image).mean() > 10
+    with pytest.raises(InvalidInput, match="plain, randomised"):
+        Appearance(scene_style="cartoon")

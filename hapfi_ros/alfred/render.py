@@ -17,8 +17,30 @@ What a frame shows (and nothing else):
   and episode; lighting gain, tint, a low-frequency shading field and a small camera shift
   drawn per frame, so that no fixed pixel carries the answer.
 
-Every class has one look everywhere: a colour, an accent colour, a shape and a texture derived
-from its name (``class_look``).
+Two scene styles (``cameras.SCENE_STYLES``, ``hapfi synth --scene-style``) draw the same scene:
+- ``plain`` (``PLAIN_STYLE``, the default until the shipped rows are retrained; what they were trained
+  on): every class has one look everywhere, a colour, an accent colour, a shape and a texture derived
+  from its name (``class_look``); fixed colours for glow, water, the hand and dark details;
+- ``randomised`` (``RandomisedStyle``, domain randomisation, drawn per episode from its own stream):
+  every class's hue shifted anywhere on the circle, its saturation and brightness scaled, its texture
+  and pattern size drawn anew (shapes and sizes kept); walls and floors of any colour with patterns
+  (stripes, tiles, grids, mottling) and clutter that is no class; glow, water, hand and dark details
+  recoloured; a light level, tint and gradient over the frame; a camera
+  (``cameras.PhotometricCamera.randomised``: resolution, blur, colour response, sensor noise,
+  sometimes monochrome or JPEG). No class can be told by a fixed colour.
+The randomised style changes how things look, never where they are: it draws from its own streams,
+so the world, the failures, the boxes, the frame labels and the detections of an episode are the
+same in both styles at a seed, and the plain frames stay bit for bit what they were.
+``docs/randomised_grid.png`` (one episode a row, its detections drawn) was made with ``hapfi synth
+--alfred-dir ../shared/data/alfred/alfred-json_2.1.0-valid_seen.tar.xz --out /tmp/randomised --limit 7
+--failure-rate 0.5 --seed 3 --scene-style randomised --grid docs/randomised_grid.png``.
+
+``RENDER_VERSION`` counts changes to what both styles share (the world drawn, its layout, boxes and
+detections) and to the plain look; each bag records it beside its ``scene_style`` (``synth.Appearance``).
+The randomised style came with version 2 unchanged, because the plain frames, the detections and the
+shipped checkpoints and bags made of them are unchanged: bumping it would mark every version-2 bag
+stale for nothing. A later change to the randomised look bumps ``RANDOMISED_STYLE_VERSION``, recorded
+beside the style in randomised bags.
 """
 
 from __future__ import annotations
@@ -31,16 +53,23 @@ import cv2
 import numpy as np
 
 from hapfi_ros.alfred.world import FIXTURES, STANDALONE, WorldState
+from hapfi_ros.cameras import SCENE_STYLES, PhotometricCamera
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import OBJECT_INDEX, OPENABLE
 
-#: Bumped whenever what a frame or a detection shows changes; cached renders of another version are stale.
+#: Bumped whenever what a plain frame or a detection shows changes (module docstring); cached renders of another
+#: version are stale.
 #: 2: distractors include classes confusable with the episode's own (``world.CONFUSABLE``).
 RENDER_VERSION = 2
+#: Bumped whenever the randomised style's look changes (recorded in randomised bags as ``style_version``).
+RANDOMISED_STYLE_VERSION = 1
 #: Side of the grid of ``frame_labels``' patch classes (the model's 14 x 14 patch grid).
 LABEL_GRID = 14
 
 SHAPES = ("rect", "ellipse", "triangle", "diamond", "capsule", "hexagon")
 TEXTURES = ("solid", "hstripes", "vstripes", "dots", "checker", "diagonal")
+#: The textures the randomised style draws from (objects and backgrounds).
+RANDOM_TEXTURES = (*TEXTURES, "grid", "mottled")
 #: How many other receptacles a room view shows at a distance, with these probabilities.
 BACKGROUND_COUNT_P = (0.30, 0.35, 0.25, 0.10)
 LARGE_OBJECTS = frozenset(("Laptop", "Pillow", "BasketBall", "TennisRacket", "BaseballBat", "Box", "Pot", "Pan",
@@ -50,6 +79,8 @@ SMALL_OBJECTS = frozenset(("CreditCard", "KeyChain", "Pen", "Pencil", "CD", "Wat
 GLOW = (255, 236, 140)
 WATER = (90, 160, 255)
 SKIN = (214, 170, 140)
+HANDLE = (40, 40, 40)
+WINDOW_OFF = (30, 30, 36)
 
 
 def stable_hash(*parts: object) -> int:
@@ -65,6 +96,8 @@ class Look:
     texture: str
     aspect: float
     scale: float
+    #: The pattern's period is the sprite's smaller side divided by this.
+    period_divisor: int = 5
 
 
 def _hsv_rgb(hue: float, saturation: float, value: float) -> tuple[int, int, int]:
@@ -108,9 +141,10 @@ def _shape_mask(shape: str, height: int, width: int) -> np.ndarray:
     return mask.astype(bool)
 
 
-def _texture(texture: str, height: int, width: int) -> np.ndarray:
+def _texture(texture: str, height: int, width: int, divisor: int = 5, seed: int = 0) -> np.ndarray:
+    """Where the accent colour goes (bool, height x width); ``seed`` draws the mottling."""
     yy, xx = np.ogrid[:height, :width]
-    period = max(3, min(height, width) // 5)
+    period = max(3, min(height, width) // divisor)
     if texture == "hstripes":
         return (yy // period) % 2 == 1
     if texture == "vstripes":
@@ -123,26 +157,31 @@ def _texture(texture: str, height: int, width: int) -> np.ndarray:
         return ((yy % period) - period // 2) ** 2 + ((xx % period) - period // 2) ** 2 <= (period // 3) ** 2
     if texture == "core":
         return ((yy - height / 2) / (height / 3 + 1e-6)) ** 2 + ((xx - width / 2) / (width / 3 + 1e-6)) ** 2 <= 1
+    if texture == "grid":
+        return (yy % period < max(1, period // 4)) | (xx % period < max(1, period // 4))
+    if texture == "mottled":
+        coarse = np.random.default_rng(seed).normal(size=(height // period + 2, width // period + 2))
+        return cv2.resize(coarse.astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC) > 0
     return np.zeros((height, width), bool)
 
 
-@lru_cache(maxsize=4096)
-def _sprite(name: str, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """(RGB patch, mask) of one class at one pixel size."""
-    look = class_look(name)
+@lru_cache(maxsize=8192)
+def _sprite(look: Look, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(RGB patch, mask) of one look at one pixel size."""
     mask = _shape_mask(look.shape, height, width)
-    pattern = np.broadcast_to(_texture(look.texture, height, width), (height, width))
+    texture = _texture(look.texture, height, width, look.period_divisor, stable_hash(look))
+    pattern = np.broadcast_to(texture, (height, width))
     patch = np.where(pattern[..., None], np.uint8(look.accent), np.uint8(look.color)).astype(np.uint8)
     return patch, mask
 
 
-def _paste(image: np.ndarray, name: str, box: tuple[float, float, float, float]) -> tuple[int, int, int, int] | None:
-    """Draw a class sprite into ``box`` (pixels), clipped to the image; returns the drawn box."""
+def _paste(image: np.ndarray, look: Look, box: tuple[float, float, float, float]) -> tuple[int, int, int, int] | None:
+    """Draw a sprite of ``look`` into ``box`` (pixels), clipped to the image; returns the drawn box."""
     size_y, size_x = image.shape[:2]
     x0, y0, x1, y1 = (int(round(v)) for v in box)
     if x1 - x0 < 2 or y1 - y0 < 2:
         return None
-    patch, mask = _sprite(name, y1 - y0, x1 - x0)
+    patch, mask = _sprite(look, y1 - y0, x1 - x0)
     cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, size_x), min(y1, size_y)
     if cx1 - cx0 < 1 or cy1 - cy0 < 1:
         return None
@@ -202,42 +241,42 @@ def _object_box(name: str, anchor_x: float, base_y: float, unit: float) -> tuple
 
 
 def _draw_receptacle(image: np.ndarray, state: WorldState, name: str, box: tuple[float, float, float, float],
-                     key: int, role: str, drawn: list[Drawn]) -> None:
+                     key: int, role: str, drawn: list[Drawn], style: SceneStyle) -> None:
     """A receptacle with what is visible on/in it; ``box`` in pixels."""
     x0, y0, x1, y1 = box
     width, height = x1 - x0, y1 - y0
-    placed = _paste(image, name, box)
+    placed = _paste(image, style.look(name), box)
     if placed is None:
         return
     drawn.append(Drawn(name, placed, role))
     inner = (int(x0 + 0.1 * width), int(y0 + 0.12 * height), int(x1 - 0.1 * width), int(y0 + 0.7 * height))
     if name in OPENABLE:
         if name in state.opened:
-            color = tuple(int(c * 0.3) for c in class_look(name).color)
+            color = tuple(int(c * 0.3) for c in style.look(name).color)
             cv2.rectangle(image, inner[:2], inner[2:], color, -1)
             door = np.array([[x0, y0], [x0 - 0.18 * width, y0 + 0.08 * height],
                              [x0 - 0.18 * width, y1 - 0.08 * height], [x0, y1]], np.int32)
-            cv2.fillPoly(image, [door], class_look(name).accent)
+            cv2.fillPoly(image, [door], style.look(name).accent)
         else:
             cv2.rectangle(image, (int(x1 - 0.14 * width), int(y0 + 0.3 * height)),
-                          (int(x1 - 0.1 * width), int(y0 + 0.6 * height)), (40, 40, 40), -1)
+                          (int(x1 - 0.1 * width), int(y0 + 0.6 * height)), style.handle, -1)
         if name == "Microwave":
-            window = GLOW if name in state.toggled_on else (30, 30, 36)
+            window = style.glow if name in state.toggled_on else style.window
             if name not in state.opened:
                 cv2.rectangle(image, (inner[0], inner[1]), (int(x1 - 0.3 * width), inner[3]), window, -1)
             elif name in state.toggled_on:
-                cv2.rectangle(image, inner[:2], inner[2:], GLOW, 2)
+                cv2.rectangle(image, inner[:2], inner[2:], style.glow, 2)
     elif name in state.toggled_on:
-        cv2.circle(image, (int((x0 + x1) / 2), int(y0)), int(0.3 * width), GLOW, -1)
+        cv2.circle(image, (int((x0 + x1) / 2), int(y0)), int(0.3 * width), style.glow, -1)
     fixture = FIXTURES.get(name)
     if fixture is not None:
         fx = (x0 + 0.42 * width, y0 - 0.18 * height, x0 + 0.58 * width, y0 + 0.05 * height)
-        spot = _paste(image, fixture, fx)
+        spot = _paste(image, style.look(fixture), fx)
         if spot is not None:
             drawn.append(Drawn(fixture, spot, "fixture"))
             if fixture in state.toggled_on:
                 cv2.rectangle(image, (int(fx[0] + 0.35 * (fx[2] - fx[0])), int(fx[3])),
-                              (int(fx[2] - 0.35 * (fx[2] - fx[0])), int(y0 + 0.5 * height)), WATER, -1)
+                              (int(fx[2] - 0.35 * (fx[2] - fx[0])), int(y0 + 0.5 * height)), style.water, -1)
     contents = state.visible_contents(name)
     if not contents:
         return
@@ -250,43 +289,45 @@ def _draw_receptacle(image: np.ndarray, state: WorldState, name: str, box: tuple
         anchor = inner[0] + (inner[2] - inner[0]) * (0.08 + 0.84 * spot)
         item_box = _object_box(item, anchor, base_y, unit)
         if item in state.contents and item not in STANDALONE:
-            _draw_receptacle(image, state, item, item_box, key, role if role == "background" else "content", drawn)
+            _draw_receptacle(image, state, item, item_box, key, role if role == "background" else "content", drawn,
+                             style)
             continue
-        placed = _paste(image, item, item_box)
+        placed = _paste(image, style.look(item), item_box)
         if placed is not None:
             drawn.append(Drawn(item, placed, role if role == "background" else "content"))
             if item in state.opened:
                 lid = (item_box[0], item_box[1] - 0.8 * (item_box[3] - item_box[1]), item_box[2], item_box[1])
                 cv2.rectangle(image, tuple(int(v) for v in lid[:2]), tuple(int(v) for v in lid[2:]),
-                              class_look(item).accent, -1)
+                              style.look(item).accent, -1)
             if item in state.toggled_on:
-                cv2.circle(image, (int(anchor), int(item_box[1])), int(0.5 * (item_box[2] - item_box[0])), GLOW, -1)
+                cv2.circle(image, (int(anchor), int(item_box[1])), int(0.5 * (item_box[2] - item_box[0])), style.glow,
+                           -1)
 
 
-def render_view(state: WorldState, view: PlaceView, size: int,
-                rng: np.random.Generator) -> tuple[np.ndarray, list[Drawn]]:
-    """The frame the agent sees in ``state`` (RGB uint8, size x size) and the things drawn into it."""
+def render_view(state: WorldState, view: PlaceView, size: int, rng: np.random.Generator,
+                style: SceneStyle | None = None) -> tuple[np.ndarray, list[Drawn]]:
+    """The frame the agent sees in ``state`` (RGB uint8, size x size) drawn in ``style`` (default
+    ``PLAIN_STYLE``), and the things drawn into it (the same in every style)."""
+    style = PLAIN_STYLE if style is None else style
     image = np.empty((size, size, 3), np.uint8)
     shift_x, shift_y = rng.uniform(-0.02, 0.02, size=2)
-    horizon = int((view.horizon + shift_y) * size)
-    image[:max(horizon, 0)] = view.wall
-    image[max(horizon, 0):] = view.floor
+    style.backdrop(image, view, max(int((view.horizon + shift_y) * size), 0))
     drawn: list[Drawn] = []
     for name, (bx0, by0, bx1, by1) in view.background:
         box = ((bx0 + shift_x) * size, (by0 + shift_y) * size, (bx1 + shift_x) * size, (by1 + shift_y) * size)
-        _draw_receptacle(image, state, name, box, view.key, "background", drawn)
+        _draw_receptacle(image, state, name, box, view.key, "background", drawn, style)
     x0, y0, x1, y1 = view.box
     box = ((x0 + shift_x) * size, (y0 + shift_y) * size, (x1 + shift_x) * size, (y1 + shift_y) * size)
     if state.place in STANDALONE:
         centre = (box[0] + box[2]) / 2
         box = (centre - 0.15 * size, box[1] - 0.25 * size, centre + 0.15 * size, box[3])
-    _draw_receptacle(image, state, state.place, box, view.key, "place", drawn)
+    _draw_receptacle(image, state, state.place, box, view.key, "place", drawn, style)
     if state.held is not None:
         cv2.ellipse(image, (int(0.8 * size), int(1.02 * size)), (int(0.16 * size), int(0.1 * size)), -20, 0, 360,
-                    SKIN, -1)
+                    style.skin, -1)
         held_box = _object_box(state.held, 0.74 * size, 0.97 * size, 0.24 * size)
-        _draw_receptacle(image, state, state.held, held_box, view.key, "held", drawn)
-    return _light(image, rng), drawn
+        _draw_receptacle(image, state, state.held, held_box, view.key, "held", drawn, style)
+    return style.finish(image, rng), drawn
 
 
 def frame_labels(state: WorldState, drawn: list[Drawn], size: int) -> dict[str, object]:
@@ -312,15 +353,143 @@ def frame_labels(state: WorldState, drawn: list[Drawn], size: int) -> dict[str, 
             "in_view": sorted({OBJECT_INDEX[thing.label] for thing in drawn if thing.label in OBJECT_INDEX})}
 
 
-def _light(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Per-frame lighting: gain, tint and a smooth shading field."""
+def _light(image: np.ndarray, rng: np.random.Generator, episode_light: np.ndarray | None = None) -> np.ndarray:
+    """Per-frame lighting: gain, tint and a smooth shading field (times ``episode_light``, size x size x 3)."""
     size = image.shape[0]
     field = cv2.resize(rng.normal(0.0, 0.08, size=(4, 4)).astype(np.float32), (size, size),
                        interpolation=cv2.INTER_LINEAR)
     gain = (rng.uniform(0.75, 1.2) * rng.uniform(0.92, 1.08, size=3)).astype(np.float32)
     lit = image.astype(np.float32) * gain * (1.0 + field[..., None])
+    if episode_light is not None:
+        lit *= episode_light
     return np.clip(lit, 0, 255).astype(np.uint8)
 
+
+
+class SceneStyle:
+    """How a scene is drawn: this base is the plain style (``class_look``, the fixed colours, ``_light``)."""
+
+    name = "plain"
+    glow, water, skin, handle, window = GLOW, WATER, SKIN, HANDLE, WINDOW_OFF
+
+    def look(self, name: str) -> Look:
+        """How a class looks in this style (its geometry, ``shape``, ``aspect`` and ``scale``, is ``class_look``'s)."""
+        return class_look(name)
+
+    def backdrop(self, image: np.ndarray, view: PlaceView, horizon: int) -> None:
+        """Fill ``image`` with the wall above row ``horizon`` and the floor below it."""
+        image[:horizon] = view.wall
+        image[horizon:] = view.floor
+
+    def finish(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The drawn frame as the camera gives it (``rng``: the episode's stream, drawn from as in every style)."""
+        return _light(image, rng)
+
+
+PLAIN_STYLE = SceneStyle()
+
+
+class RandomisedStyle(SceneStyle):
+    """Domain randomisation: one episode's look, drawn from (``episode_key``, the class or place) only, so the
+    world's own stream, and with it every box and detection, is the plain style's (module docstring)."""
+
+    name = "randomised"
+
+    def __init__(self, episode_key: int) -> None:
+        rng = np.random.default_rng([episode_key, stable_hash("style")])
+        self.key = episode_key
+        self.glow = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0.1, 0.6), 1.0)
+        self.water = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0.3, 0.8), rng.uniform(0.7, 1.0))
+        self.skin = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0.0, 0.7), rng.uniform(0.2, 0.95))
+        self.handle = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0.0, 0.6), rng.uniform(0.05, 0.3))
+        self.window = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0.0, 0.6), rng.uniform(0.05, 0.25))
+        #: The light of the episode: level and tint per channel, and a gradient across the frame.
+        self.light = (rng.uniform(0.65, 1.3) * rng.uniform(0.8, 1.2, size=3)).astype(np.float32)
+        self.light_direction = float(rng.uniform(0, 2 * np.pi))
+        self.light_slope = float(rng.uniform(0.0, 0.7))
+        self.camera = PhotometricCamera.randomised(rng)
+        #: Per-frame draws (the camera's noise), in frame order.
+        self.frame_rng = np.random.default_rng([episode_key, stable_hash("style frames")])
+        self._looks: dict[str, Look] = {}
+        self._backdrops: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._light_fields: dict[int, np.ndarray] = {}
+
+    def look(self, name: str) -> Look:
+        """``class_look`` with the hue turned anywhere on the circle, saturation and value scaled, and the texture
+        and its period drawn anew, per (episode, class); sliced pieces keep their whole's colours."""
+        look = self._looks.get(name)
+        if look is None:
+            base = name[:-len("Sliced")] if name.endswith("Sliced") else name
+            plain = class_look(name)
+            rng = np.random.default_rng([self.key, stable_hash("look", base)])
+            shift, saturation, value = rng.uniform(0, 1), rng.uniform(0.35, 1.6), rng.uniform(0.55, 1.5)
+            color, accent = (_shifted(colour, shift, saturation, value) for colour in (plain.color, plain.accent))
+            texture = RANDOM_TEXTURES[int(rng.integers(len(RANDOM_TEXTURES)))]
+            divisor = int(rng.integers(3, 10))
+            if name != base:
+                accent = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0.05, 0.5), rng.uniform(0.7, 1.0))
+                texture, divisor = plain.texture, plain.period_divisor
+            look = self._looks[name] = Look(color, accent, plain.shape, texture, plain.aspect, plain.scale, divisor)
+        return look
+
+    def backdrop(self, image: np.ndarray, view: PlaceView, horizon: int) -> None:
+        size = image.shape[0]
+        wall, floor = self._backdrops.get((view.key, size)) or self._draw_backdrop(view, size)
+        image[:horizon] = wall[:horizon]
+        image[horizon:] = floor[horizon:]
+
+    def _draw_backdrop(self, view: PlaceView, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """The wall and the floor of the view at ``view`` (size x size each, patterned), the wall with clutter."""
+        rng = np.random.default_rng([self.key, view.key, stable_hash("backdrop")])
+        surfaces = []
+        for value_range in ((0.3, 0.95), (0.15, 0.75)):
+            hue, saturation, value = rng.uniform(0, 1), rng.uniform(0.0, 0.7), rng.uniform(*value_range)
+            base = np.uint8(_hsv_rgb(hue, saturation, value))
+            contrast = rng.choice([-1, 1]) * rng.uniform(0.08, 0.3)
+            other = np.uint8(_hsv_rgb(hue + rng.uniform(-0.1, 0.1), saturation, float(np.clip(value + contrast, 0, 1))))
+            texture = RANDOM_TEXTURES[int(rng.integers(len(RANDOM_TEXTURES)))]
+            pattern = _texture(texture, size, size, int(rng.integers(4, 17)), int(rng.integers(2**31)))
+            surfaces.append(np.where(np.broadcast_to(pattern, (size, size))[..., None], other, base).astype(np.uint8))
+        wall = surfaces[0]
+        for _ in range(int(rng.integers(0, 5))):  # posters, windows, frames: no class of the vocabulary
+            width, height = (rng.uniform(0.06, 0.28, size=2) * size).astype(int) + 2
+            left, top = int(rng.uniform(0, size - width)), int(rng.uniform(0, 0.45) * size)
+            colour = np.uint8(_hsv_rgb(rng.uniform(0, 1), rng.uniform(0, 1), rng.uniform(0.1, 1)))
+            mask = _shape_mask(SHAPES[int(rng.integers(len(SHAPES)))], height, width)
+            region = wall[top:top + height, left:left + width]
+            region[mask[:region.shape[0], :region.shape[1]]] = colour
+        self._backdrops[(view.key, size)] = wall, surfaces[1]
+        return wall, surfaces[1]
+
+    def finish(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        size = image.shape[0]
+        field = self._light_fields.get(size)
+        if field is None:
+            along = np.linspace(-0.5, 0.5, size, dtype=np.float32)
+            ramp = np.cos(self.light_direction) * along[None, :] + np.sin(self.light_direction) * along[:, None]
+            field = self._light_fields[size] = (1.0 + self.light_slope * ramp)[..., None] * self.light
+        return self.camera(_light(image, rng, field), self.frame_rng)
+
+
+def scene_style(name: str, episode_key: int) -> SceneStyle:
+    """The style ``name`` (one of ``SCENE_STYLES``) of the episode whose key is ``episode_key``."""
+    if name == "plain":
+        return PLAIN_STYLE
+    if name == "randomised":
+        return RandomisedStyle(episode_key)
+    raise InvalidInput(f"unknown scene style {name!r}; expected one of {', '.join(SCENE_STYLES)}")
+
+
+def style_metadata(name: str) -> dict[str, object]:
+    """What a bag records of the scene style ``name``: the style, and the randomised style's version."""
+    return {"scene_style": name, **({"style_version": RANDOMISED_STYLE_VERSION} if name == "randomised" else {})}
+
+
+def _shifted(colour: tuple[int, int, int], hue_shift: float, saturation: float,
+             value: float) -> tuple[int, int, int]:
+    """``colour`` with its hue turned by ``hue_shift`` (of a turn), saturation and value scaled (clipped)."""
+    hue, sat, val = cv2.cvtColor(np.uint8([[colour]]), cv2.COLOR_RGB2HSV)[0, 0] / np.array([180.0, 255.0, 255.0])
+    return _hsv_rgb((hue + hue_shift) % 1, float(np.clip(sat * saturation, 0, 1)), float(np.clip(val * value, 0, 1)))
 
 #: Detector noise: miss rates by the smaller side of a box (pixels), box jitter, false positives.
 MISS_RATE_BY_SIDE = ((6, 0.95), (12, 0.5), (24, 0.15), (10**9, 0.05))

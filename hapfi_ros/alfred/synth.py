@@ -23,18 +23,22 @@ from typing import Any
 import numpy as np
 
 from hapfi_ros.alfred.render import (
+    PLAIN_STYLE,
     RENDER_VERSION,
     Drawn,
     PlaceView,
+    SceneStyle,
     detect,
     frame_labels,
     place_view,
     render_view,
+    scene_style,
     stable_hash,
+    style_metadata,
 )
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
-from hapfi_ros.cameras import IDENTITY_CAMERA, CameraSpec, EpisodeCamera
+from hapfi_ros.cameras import DEFAULT_SCENE_STYLE, IDENTITY_CAMERA, SCENE_STYLES, CameraSpec, EpisodeCamera
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.ros_io import ns_to_stamp
@@ -151,13 +155,19 @@ def camera_rng(seed: int, episode_id: str) -> np.random.Generator:
 
 @dataclass(frozen=True)
 class Appearance:
-    """What the frames look like: what the camera does to each frame once drawn (``--camera``)."""
+    """What the frames look like: how the scene is drawn (``--scene-style``, ``render.SCENE_STYLES``) and what
+    the camera does to each frame once drawn (``--camera``)."""
 
     camera: CameraSpec = IDENTITY_CAMERA
+    scene_style: str = DEFAULT_SCENE_STYLE
+
+    def __post_init__(self) -> None:
+        if self.scene_style not in SCENE_STYLES:
+            raise InvalidInput(f"unknown scene style {self.scene_style!r}; expected one of {', '.join(SCENE_STYLES)}")
 
     def metadata(self) -> dict[str, Any]:
         """What a bag's ``alfred/episode`` metadata records of it."""
-        return {"camera": self.camera.name}
+        return {"camera": self.camera.name, **style_metadata(self.scene_style)}
 
 
 def through_camera(episode: SyntheticEpisode, camera: CameraSpec) -> SyntheticEpisode:
@@ -187,6 +197,7 @@ class FrameRenderer:
     size: int
     #: What the camera does to each frame once drawn (None: the frames as drawn).
     camera: EpisodeCamera | None = None
+    style: SceneStyle = PLAIN_STYLE
     views: dict[str, PlaceView] = field(default_factory=dict)
 
     @classmethod
@@ -199,8 +210,9 @@ class FrameRenderer:
         appearance = appearance or Appearance()
         camera = None if appearance.camera.is_identity else appearance.camera.for_episode(
             camera_rng(seed, episode.episode_id))
-        return cls(stable_hash(seed, episode.episode_id), receptacles,
-                   sorted(name for name in set(scene) if name in OBJECT_INDEX), size, camera)
+        key = stable_hash(seed, episode.episode_id)
+        return cls(key, receptacles, sorted(name for name in set(scene) if name in OBJECT_INDEX), size, camera,
+                   scene_style(appearance.scene_style, key))
 
     def render(self, state: WorldState, stamp_ns: int,
                rng: np.random.Generator) -> tuple[np.ndarray, dict, list[Drawn]]:
@@ -208,7 +220,7 @@ class FrameRenderer:
         view = self.views.get(state.place)
         if view is None:
             view = self.views[state.place] = place_view(self.episode_key, state.place, self.receptacles)
-        image, drawn = render_view(state, view, self.size, rng)
+        image, drawn = render_view(state, view, self.size, rng, self.style)
         detections = detect(drawn, self.size, rng, self.scene_labels)
         if self.camera is not None:
             image = self.camera(image)

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TextIO
 
 from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
-from hapfi_ros.cameras import add_camera_arg
+from hapfi_ros.cameras import add_camera_arg, add_scene_style_arg
 from hapfi_ros.closed_loop import BATCH_EPISODES, CLOSED_LOOP_PLANNERS
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
@@ -42,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               "closed loop without valid_seen")
     command.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
     command.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
+    add_scene_style_arg(command)
     add_camera_arg(command)
     add_navigate_arg(command, default_help="location; the Navigate convention of the expert plan replayed")
     command.add_argument("--classifier", help="instruction classifier for --planner film: a folder or a shipped "
@@ -95,7 +96,7 @@ def run_rollout(args: argparse.Namespace) -> int:
         raise InvalidInput(f"no episodes with a plan in split {args.split!r} of {args.alfred_dir}")
     with open_trace(args.trace) as trace:
         outcomes = rollout(episodes, planner, args.seed, args.failure_rate, scene_objects, args.size,
-                           args.batch_episodes, appearance=Appearance(args.camera),
+                           args.batch_episodes, appearance=Appearance(args.camera, args.scene_style),
                            finished=None if trace is None else lambda episode: print(json.dumps(episode), file=trace),
                            workers=args.workers)
     summary = summarize(outcomes)
@@ -110,6 +111,7 @@ def run_rollout(args: argparse.Namespace) -> int:
     if args.json:
         print_json_last({**summary, **identity, "split": args.split, "failure_rate": args.failure_rate,
                          "seed": args.seed, "size": args.size, "camera": args.camera.name,
+                         "scene_style": args.scene_style,
                          **({"train_holdout": args.train_holdout} if args.train_holdout is not None else {})})
     return 0
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hapfi_ros.alfred.trajectories import load_episodes, spread_over_task_types
-from hapfi_ros.cameras import add_camera_arg
+from hapfi_ros.cameras import add_camera_arg, add_scene_style_arg
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
 
@@ -90,7 +90,7 @@ def run_synth(args: argparse.Namespace) -> int:
                                       args.limit)[::args.every]
     if not episodes:
         raise InvalidInput(f"no episodes in split {args.split!r} of {args.alfred_dir}")
-    appearance = Appearance(args.camera)
+    appearance = Appearance(args.camera, args.scene_style)
     rendered = [render_episode(e, args.seed, args.size, args.failure_rate, scene_objects, appearance)
                 for e in tqdm(episodes, desc="render", unit="episode")]
     bags = write_bags(rendered, out, "write")
@@ -140,6 +140,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     synth.add_argument("--size", type=int, default=300, help="image width and height in pixels (default 300)")
     synth.add_argument("--scene-objects", help="scene_objects.json (default: the one beside the ALFRED data)")
+    add_scene_style_arg(synth)
     add_camera_arg(synth)
     synth.add_argument("--grid", help="also write a PNG grid of a few rendered steps with their boxes")
     synth.add_argument("--json", action="store_true", help="print a JSON summary as the last line")

@@ -29,7 +29,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import String
 
-from hapfi_ros.cameras import add_camera_arg
+from hapfi_ros.cameras import add_camera_arg, add_scene_style_arg
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.nodes.alfred_player import (
     AlfredPlayer,
@@ -130,7 +130,7 @@ def episode_runs(options: argparse.Namespace) -> list[EpisodeRun]:
         raise InvalidInput(f"no episodes with a plan in split {options.split!r} of {options.alfred_dir}")
     if any(episode.floor_plan not in scene_objects for episode in episodes):
         scene_objects = {**load_scene_objects(options.scene_objects, options.alfred_dir), **scene_objects}
-    appearance = Appearance(options.camera)
+    appearance = Appearance(options.camera, options.scene_style)
     return [EpisodeRun(episode, options.seed, options.failure_rate, scene_objects, options.size, options.step_limit,
                        appearance) for episode in episodes]
 
@@ -157,6 +157,7 @@ def main(args: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
     parser.add_argument("--scene-objects", help="scene_objects.json for episodes whose bags do not carry their "
                                                 "floor plan's objects (default: the one beside the ALFRED data)")
+    add_scene_style_arg(parser)
     add_camera_arg(parser)
     add_driver_args(parser, "write plans, reports and outcomes to this new plan bag folder")
     options = parser.parse_args(argv)
