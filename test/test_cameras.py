@@ -102,6 +102,23 @@ def test_the_command_line_refuses_a_bad_camera_and_lists_the_built_ins(capsys):
     assert exit_code.value.code == 2 and all(name in error for name in CAMERAS)
 
 
+def test_hapfi_synth_writes_randomised_scenes_through_a_camera(tmp_path, capsys):
+    from test.conftest import FIXTURE_ALFRED, ROOM
+
+    scenes = tmp_path / "scene_objects.json"
+    scenes.write_text(json.dumps({f"FloorPlan{n}": ROOM for n in range(1, 500)}))
+    assert main(["synth", "--alfred-dir", str(FIXTURE_ALFRED), "--split", "train", "--out", str(tmp_path / "bags"),
+                 "--limit", "1", "--size", "48", "--scene-objects", str(scenes), "--scene-style", "randomised",
+                 "--camera", "monochrome"]) == 0
+    [bag] = find_episode_bags(tmp_path / "bags")
+    episode = read_episode_bag(bag)
+    assert (episode.metadata["scene_style"], episode.metadata["camera"]) == ("randomised", "monochrome")
+    assert all(np.array_equal(step.image[..., 0], step.image[..., 2]) for step in episode.steps)
+    with pytest.raises(SystemExit):
+        main(["synth", "--alfred-dir", "x", "--out", "y", "--scene-style", "cartoon"])
+    assert "plain" in capsys.readouterr().err
+
+
 def test_synth_camera_changes_the_frames_only_and_bags_see_it_the_same(fixture_episodes, scenes):
     episode = fixture_episodes[0]
     plain = render_episode(episode, 2, 48, 1.0, scenes)
@@ -150,3 +167,13 @@ def test_evaluate_bags_sees_the_frames_through_the_camera(monkeypatch, capsys):
     for a, b in zip(original.steps, seen.steps, strict=True):
         assert a.detections == b.detections
         assert not np.array_equal(a.image, b.image) and np.array_equal(b.image[..., 0], b.image[..., 1])
+
+
+def test_cameras_load_without_torch_or_the_renderer():
+    import subprocess
+    import sys
+
+    code = ("import sys, hapfi_ros.cameras; "
+            "print(sorted(m for m in ('torch', 'cv2', 'hapfi_ros.alfred.render') if m in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert loaded.stdout.strip() == "[]"
