@@ -38,7 +38,7 @@ from hapfi_ros.nodes.alfred_player import (
     drive,
     resolve_episode_bags,
 )
-from hapfi_ros.ros_io import ns_to_stamp
+from hapfi_ros.ros_io import instruction_message, ns_to_stamp
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.topics import EPISODE, EXECUTED, OUTCOME, SUBGOAL
 
@@ -69,7 +69,8 @@ class AlfredSim(AlfredPlayer):
         self.wait_for_planner(executor, timeout_s)
         self.answers.clear()
         self.episode_pub.publish(String(data=metadata_text))
-        self.instruction_pub.publish(String(data=run.episode.instruction))
+        self.instruction_pub.publish(String(data=instruction_message(run.episode.instruction,
+                                                                     run.episode.step_instructions)))
         logger = self.get_logger()
         logger.info(f"{episode_id}: closed loop, at most {run.step_limit} steps: {run.episode.instruction!r:.100}")
         while not run.done:

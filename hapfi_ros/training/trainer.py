@@ -486,6 +486,9 @@ def build_model(options: TrainOptions, train_episodes: Sequence[Episode], device
         if source.config.navigate_target != options.navigate_target:
             raise InvalidInput(f"{options.init_from} learned the {source.config.navigate_target!r} Navigate "
                                f"convention, this run trains {options.navigate_target!r}")
+        if source.config.instructions != options.instructions:
+            raise InvalidInput(f"{options.init_from} reads the instruction as {source.config.instructions!r}, this run "
+                               f"trains {options.instructions!r} (its tokenizer and text positions would not fit)")
         if "subgoal_words" not in overrides:
             config.subgoal_words = source.config.subgoal_words  # the history spelled as its text side learned it
     else:
