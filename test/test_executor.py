@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from hapfi_ros.alfred.executor import EpisodeRun, Executor, default_step_limit
-from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, TaskArguments
+from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, TaskArguments, is_pickupable
 from hapfi_ros.alfred.scene_table import load_scene_table
+from hapfi_ros.alfred.scene_world import REACH_M
 from hapfi_ros.alfred.synth import DROP, WRONG_NAVIGATION, render_episode
 from hapfi_ros.alfred.trajectories import load_episodes, with_location_targets
 from hapfi_ros.alfred.world import WorldState
@@ -306,8 +307,8 @@ def test_expert_plans_succeed_on_valid_seen(valid_seen_episodes, alfred_scenes, 
 def test_expert_plans_succeed_on_a_train_sample(train_tar, alfred_scenes) -> None:
     episodes = random.Random(0).sample(load_episodes(train_tar, "train"), 1000)
     success, clean, failed = expert_summary(episodes, alfred_scenes)
-    # measured 0.993 (all of train: 6517 of 6574 trajectories, 99.13 %); the goal is 0.995
-    assert success >= 0.99 and clean >= 0.98, (success, clean, failed)
+    # all of train: 6569 of 6574 trajectories (99.92 %; benchmarks/expert_replay.py, docs/closed_loop.md)
+    assert success >= 0.995 and clean >= 0.98, (success, clean, failed)
 
 
 def test_navigate_by_class_searches_the_instances(valid_seen_episodes, alfred_scenes) -> None:
@@ -326,3 +327,32 @@ def test_navigate_by_class_searches_the_instances(valid_seen_episodes, alfred_sc
         seen.append(executor.state.place)
     assert sorted(seen) == sorted(drawers), "each drawer once before any again"
     assert executor.execute(SubGoal("Navigate", "Drawer")).success and executor.state.place in drawers
+
+
+
+def test_what_the_agent_put_down_within_reach_can_be_taken_back(valid_seen_episodes, alfred_scenes) -> None:
+    """Standing at a counter, the agent puts what it holds into the basin beside it and picks it up again
+    without going there (ALFRED's clean plans do): a PickupObject takes what the agent put down itself within
+    reach, and still nothing else that lies there."""
+    for episode in valid_seen_episodes:
+        executor = EpisodeRun(episode, scene_objects=alfred_scenes, world="scene").executor
+        state, builder = executor.state, executor.builder
+        pairs = [(counter, basin) for counter in state.contents for basin in state.contents
+                 if counter.startswith("CounterTop|") and basin.startswith("SinkBasin|")
+                 and builder.room.distance(counter, basin) <= REACH_M
+                 and any(is_pickupable(name) for name in state.contents[counter])]
+        if pairs:
+            break
+    state.place = pairs[0][0]
+    name = next(name for name in state.contents[state.place] if is_pickupable(name))
+    assert executor.execute(SubGoal("PickupObject", name)).success
+    basin = builder.in_reach(executor.state, "SinkBasin")
+    assert executor.execute(SubGoal("PutObject", name, "SinkBasin")).success
+    assert executor.state.place == state.place and name in executor.state.contents[basin]
+    others = [other for other in executor.state.contents[basin] if is_pickupable(other)
+              and other not in (name, *executor.state.contents[state.place])]
+    if others:
+        assert executor.check(SubGoal("PickupObject", others[0]))[0] == "not_here"
+    in_basin = executor.state.contents[basin].count(name)
+    assert executor.execute(SubGoal("PickupObject", name)).success and executor.state.held == name
+    assert executor.state.contents[basin].count(name) == in_basin - 1

@@ -16,7 +16,8 @@ a word of ``refusals.REFUSALS`` (and the words for a reader, ``Result.detail``):
   instance ALFRED's plan names where the caller passes it, ``execute(subgoal, target)``); with X (or a piece
   of it) in hand it is refused (``already_holding``), where X lies only behind closed doors in the scene world
   ``inside_closed``;
-- PickupObject X: the hand is empty, X can be carried and lies at the current place, not behind a closed door;
+- PickupObject X: the hand is empty, X can be carried and lies at the current place (in the scene world
+  also where the agent put it down within reach: ``SceneWorldBuilder.pickup_from``), not behind a closed door;
 - PutObject X R: X is in hand, R is in front (the place, a receptacle next to it, or a movable receptacle
   lying at it) and open if it opens;
 - OpenObject / CloseObject X: X opens (ALFRED's openable classes and the laptop) and is in front (as for R);
@@ -172,6 +173,14 @@ class Executor:
         container = self.state.at_place(name)
         return container is not None and self._open(self.state.place) and self._open(container)
 
+    def _pickup_from(self, name: str, target: str = "") -> tuple[str, str] | None:
+        """(container, the receptacle where it lies) that a PickupObject of ``name`` takes from
+        (``SceneWorldBuilder.pickup_from``; in the plan's world: at the place)."""
+        if isinstance(self.builder, SceneWorldBuilder):
+            return self.builder.pickup_from(self.state, name, target)
+        container = self.state.at_place(name)
+        return None if container is None else (container, self.state.place)
+
     def _within_reach(self, name: str) -> bool:
         """One ``name`` lies at the place or a receptacle within reach (``near``), no closed door between."""
         container = self.builder.near(self.state, name)
@@ -221,11 +230,12 @@ class Executor:
                 return "hand_full", f"the hand holds {state.held}"
             if not is_pickupable(name):
                 return "not_pickupable", f"{name} cannot be picked up"
-            if self._at_hand(name):
-                return "", ""
-            if self.state.at_place(name) is not None:
+            taken = self._pickup_from(name, target)
+            if taken is None:
+                return "not_here", f"no {name} within reach at {state.place}"
+            if not (self._open(taken[0]) and self._open(taken[1])):
                 return "inside_closed", f"{name} is behind a closed door at {state.place}"
-            return "not_here", f"no {name} within reach at {state.place}"
+            return "", ""
         if action == "PutObject":
             if state.held is None:
                 return "hand_empty", f"{name} is not in hand: the hand is empty"
@@ -293,21 +303,23 @@ class Executor:
             self.state.contents.setdefault(place, [])
             self.builder.arrived(place)
         else:
-            self._move_marks(subgoal)
-            if target and isinstance(self.builder, SceneWorldBuilder):
-                self.builder.track(self.state, subgoal, target)
-            self.state = self.builder.apply(self.state, 0, subgoal)
+            self._move_marks(subgoal, target)
+            if isinstance(self.builder, SceneWorldBuilder):
+                self.state = self.builder.apply(self.state, 0, subgoal, target)
+            else:
+                self.state = self.builder.apply(self.state, 0, subgoal)
         self._mark(subgoal)
         return Result(True)
 
-    def _move_marks(self, subgoal: SubGoal) -> None:
+    def _move_marks(self, subgoal: SubGoal, target: str = "") -> None:
         """Keep ``changes`` aligned with what ``builder.apply`` is about to do to the contents."""
         state, changes, action, name = self.state, self.changes, subgoal.action, subgoal.object
         if action == "PutObject":
             changes.of(state, self.builder.key(state, subgoal.receptacle)).append(changes.held)
             changes.held = set()
         elif action in ("PickupObject", "SliceObject"):
-            container = state.at_place(name) if action == "PickupObject" else self.builder.near(state, name)
+            taken = self._pickup_from(name, target)
+            container = taken[0] if action == "PickupObject" and taken else self.builder.near(state, name)
             marks = changes.of(state, container)
             index = state.contents[container].index(name)
             if action == "PickupObject":

@@ -13,12 +13,19 @@ one ``contents`` key).
   within ``IN_MOVABLE_M`` (horizontally) of a movable receptacle, from 2 cm below to 30 cm above it, lies in it
   (the nearest such; never a movable receptacle, whose contents are per class).
   Nothing else is added: the room holds the classes and counts that ALFRED placed.
+- The objects the plan picks up where they lie from the start (``first_uses``: before the plan names them
+  otherwise) lie where it picks them up (``plan_pairs``: the fixed receptacle instance its Navigate before
+  goes to) before any other rule, and in a movable receptacle only where that Navigate names one (ALFRED's
+  ``coordinateReceptacleObjectId``); where the goal's object must lie in its movable receptacle and the plan
+  never puts it into one, the one nearest the movable receptacle the plan picks up lies in it
+  (``in_movable_from_start``, ``goals.Goal.start_places``).
 - Everything starts closed (AI2-THOR's scenes) but what the plan uses as open before it opens it
-  (``open_from_start``); the objects the plan picks up lie where it picks them up (``plan_pairs``: the
-  instance its Navigate before goes to) before any other rule; ``object_toggles`` entries that are on start
-  on (every one in the data is off). ``dirty_and_empty`` makes objects dirty and containers empty in
-  ALFRED, which changes no goal condition (cleaned is the faucet's mark, ``goals.Changes``, as ALFRED's
-  environment records it), so it changes nothing here.
+  (``open_from_start``) and what holds an object that the plan picks up, switches or slices where it lies
+  without opening it first (``open_for_uses``: a ball on the floor or a lamp on a dresser, read as in the
+  drawer nearest it); ``object_toggles`` entries that are on start on (every one in the data is off).
+  ``dirty_and_empty`` makes objects dirty and containers empty in ALFRED, which changes no goal condition
+  (cleaned is the faucet's mark, ``goals.Changes``, as ALFRED's environment records it), so it changes
+  nothing here.
 - What lies in a closed receptacle is not visible (``WorldState.visible_contents``) until it is opened.
 - The agent starts at the positioned receptacle nearest ``init_action``.
 
@@ -26,7 +33,10 @@ Where the agent is: ``place`` is an instance. A sub-goal names a class; it acts 
 the class, else on the nearest instance of the class within ``REACH_M`` (horizontally) of the place
 (``in_reach``). A PickupObject takes from the place only (search); an object sliced or switched and a
 movable receptacle put into (a pot on the burner beside the counter) may lie at the place or on a receptacle
-within reach (``within_reach``, ``near``). ``Navigate X`` (``destination``):
+within reach (``within_reach``, ``near``: one no closed door hides first, then one the agent put down
+itself). A PickupObject with ALFRED's id takes that object where it was put when that is within reach, and
+without one also what the agent put down itself within reach (``pickup_from``: the plan takes back what it
+cleaned in the basin beside the counter without going there). ``Navigate X`` (``destination``):
 - with an instance hint (``Step.target``, what ALFRED's next action acts on: the expert's replay and the
   oracle's path), the instance of the hint's class nearest the hint's position, or for an object's position
   the receptacle it lies on by the placement rule;
@@ -47,6 +57,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hapfi_ros.alfred.executable_world import ADDRESSING, addressed, starts_open
+from hapfi_ros.alfred.goals import Goal
 from hapfi_ros.alfred.scene_table import canonical, id_position, is_place
 from hapfi_ros.alfred.trajectories import Episode, object_type
 from hapfi_ros.alfred.world import (
@@ -74,6 +85,8 @@ IN_MOVABLE_M = 0.12
 REACH_M = 1.0
 #: An object this close to where the plan picks one up is that one.
 SAME_SPOT_M = 0.01
+#: Sub-goals that reach an object where it lies (``open_for_uses``).
+USES: tuple[str, ...] = ("PickupObject", "ToggleObjectOn", "ToggleObjectOff", "SliceObject")
 
 Position = tuple[float, float, float]
 
@@ -160,35 +173,105 @@ class SceneWorldBuilder(WorldBuilder):
         for name, position in [*posed, *room.objects]:
             if name is None or name not in OBJECT_INDEX or is_place(name) or name in FIXTURES.values():
                 continue
-            receptacle = next((key for at, key in own if math.dist(at, position) < SAME_SPOT_M), None)
+            receptacle = next((key for at, key in own if key is not None and math.dist(at, position) < SAME_SPOT_M),
+                              None)
             receptacle = receptacle or room.receptacle_at(position)
             if receptacle is not None:
                 placed.append((name, position, receptacle))
+        located: list[tuple[str, Position, str]] = []
         for name, position, receptacle in placed:
             holders = [(math.hypot(at[0] - position[0], at[2] - position[2]), other) for other, at, _ in placed
                        if other in MOVABLE_RECEPTACLES and name not in MOVABLE_RECEPTACLES
                        and 0 <= position[1] - at[1] + 0.02 < 0.3]
             near = min(holders, default=None)
-            contents.setdefault(near[1] if near is not None and near[0] < IN_MOVABLE_M else receptacle,
-                                []).append(name)
+            loose = any(math.dist(at, position) < SAME_SPOT_M for at, _ in own)
+            located.append((name, position, near[1] if near is not None and near[0] < IN_MOVABLE_M and not loose
+                            else receptacle))
+        located = self.in_movable_from_start(located)
+        for name, _, container in located:
+            contents.setdefault(container, []).append(name)
         on = {canonical(toggle["objectType"]) for toggle in self.episode.scene.get("object_toggles", [])
               if toggle.get("isOn")}
         toggled = {key for key in contents if class_of(key) in on} | {name for name in on if name is not None}
         start = self.start_place(contents)
         self.searched = {start}
-        return WorldState(start, start, contents=contents, opened=self.open_from_start(), toggled_on=toggled)
+        return WorldState(start, start, contents=contents, opened=self.open_from_start() | self.open_for_uses(
+            located), toggled_on=toggled)
 
-    def plan_pairs(self) -> list[tuple[Position, str]]:
-        """(position, receptacle) of each object the plan picks up, the first time: the instance its Navigate
-        before went to (``hinted``)."""
-        pairs, at, seen = [], None, set()
-        for step in self.episode.steps:
-            if step.subgoal.action == "Navigate":
-                at = self.hinted(step.target) if step.target else None
-            elif step.subgoal.action == "PickupObject" and step.target and step.target not in seen:
-                seen.add(step.target)
-                if at is not None and is_fixed_receptacle(at):
-                    pairs.append((id_position(step.target), at))
+    def first_uses(self, actions: Sequence[str] = ("PickupObject",)) -> list[tuple[int, str]]:
+        """(step index, ALFRED id) of each sub-goal of ``actions`` on an object that the plan has not named
+        before (an earlier use, a Navigate to it for anything but using it: to put something into it): the
+        object lies where it lies from the start."""
+        found, named = [], set()
+        steps = self.episode.steps
+        for index, step in enumerate(steps):
+            if not step.target:
+                continue
+            if step.subgoal.action == "Navigate" and not is_place(canonical(object_type(step.target)) or ""):
+                after = steps[index + 1] if index + 1 < len(steps) else None
+                if after is None or after.subgoal.action not in actions or identity(after.target) != identity(
+                        step.target):
+                    named.add(identity(step.target))
+            elif step.subgoal.action in actions and identity(step.target) not in named:
+                named.add(identity(step.target))
+                found.append((index, step.target))
+        return found
+
+    def in_movable_from_start(self, located: list[tuple[str, Position, str]]) -> list[tuple[str, Position, str]]:
+        """``located`` with the goal's object in its movable receptacle where the plan never puts it into one
+        (``goals.Goal.start_places``; scenes in which part of the goal already holds): the one nearest the
+        movable receptacle that the plan picks up, unless one lies in it already."""
+        goal = Goal.from_episode(self.episode)
+        whole, movable = goal.task.object_target, goal.task.mrecep_target
+        if goal.start_places(self.episode).get(goal.object_target) != movable or any(
+                name == whole and container == movable for name, _, container in located):
+            return located
+        picked = [id_position(target) for _, target in self.first_uses()
+                  if canonical(object_type(target)) == movable]
+        candidates = [(math.dist(position, picked[0]), index) for index, (name, position, _) in enumerate(located)
+                      if name == whole] if picked else []
+        if not candidates:
+            return located
+        index = min(candidates)[1]
+        return [(name, position, movable if at == index else container)
+                for at, (name, position, container) in enumerate(located)]
+
+    def open_for_uses(self, located: list[tuple[str, Position, str]]) -> set[str]:
+        """The openable receptacle in which an object lies that the plan picks up, switches or slices where it
+        lies from the start (``first_uses``) without opening one of that class between its Navigate and that
+        step: ALFRED reaches it there, so it is not shut in (mostly an object on the floor or on top of a
+        dresser, read as in the nearest drawer)."""
+        opened, opened_here = set(), set()
+        uses = dict(self.first_uses(USES))
+        for index, step in enumerate(self.episode.steps):
+            action = step.subgoal.action
+            if action == "Navigate":
+                opened_here = set()
+            elif action == "OpenObject":
+                opened_here.add(step.subgoal.object)
+            elif index in uses:
+                target = uses[index]
+                name, position = canonical(object_type(target)), id_position(target)
+                container = next((container for other, at, container in located
+                                  if other == name and math.dist(at, position) < SAME_SPOT_M), None)
+                if container is not None and class_of(container) in OPENABLE and class_of(
+                        container) not in opened_here:
+                    opened.add(container)
+        return opened
+
+    def plan_pairs(self) -> list[tuple[Position, str | None]]:
+        """(position, receptacle) of each object the plan picks up where it lies from the start (``first_uses``)
+        unless its Navigate before names a movable receptacle (ALFRED's ``coordinateReceptacleObjectId``: it
+        lies in that): the instance that Navigate went to (``hinted``) where it is a fixed receptacle, else
+        None (it went to the object itself)."""
+        pairs: list[tuple[Position, str | None]] = []
+        for index, target in self.first_uses():
+            navigate = next((step for step in reversed(self.episode.steps[:index])
+                             if step.subgoal.action == "Navigate"), None)
+            if navigate is not None and canonical(object_type(navigate.target or "")) in MOVABLE_RECEPTACLES:
+                continue
+            at = self.hinted(navigate.target) if navigate is not None and navigate.target else None
+            pairs.append((id_position(target), at if at is not None and is_fixed_receptacle(at) else None))
         return pairs
 
     def open_from_start(self) -> set[str]:
@@ -239,9 +322,35 @@ class SceneWorldBuilder(WorldBuilder):
         return [state.place, *(key for distance, key in near if distance <= REACH_M)]
 
     def near(self, state: WorldState, name: str) -> str | None:
-        """The container of one ``name`` lying at the place or on a receptacle within reach (``at_place``)."""
-        return next((found for place in self.within_reach(state)
-                     if (found := state.at_place(name, place)) is not None), None)
+        """The container of one ``name`` lying at the place or on a receptacle within reach, directly or in a
+        movable receptacle there: one that no closed door hides first, then one that the agent put down itself
+        (what a plan slices is what it has just set down), then the nearest."""
+        found = []
+        for place in self.within_reach(state):
+            stack = [place]
+            while stack:
+                container = stack.pop()
+                objects = state.contents.get(container, [])
+                if name in objects:
+                    found.append((self._hidden(state, container, place), (container, name) not in self.put_down,
+                                  len(found), container))
+                stack.extend(other for other in objects if other in state.contents)
+        return min(found)[-1] if found else None
+
+    def pickup_from(self, state: WorldState, name: str, target: str = "") -> tuple[str, str] | None:
+        """(container, the place or receptacle within reach where it lies) that a PickupObject of ``name`` takes
+        from: with ALFRED's id (``target``) where that object was put (``track``) when that is within reach;
+        else one lying at the place; else one that the agent put down itself on a receptacle within reach (a
+        plan takes back what it cleaned in the basin beside the counter without going there); None where none is."""
+        reach = self.within_reach(state)
+        where = self.moved.get(identity(target)) if target else None
+        if where in reach and (found := state.at_place(name, where)) is not None:
+            return found, where
+        found = state.at_place(name)
+        if found is not None:
+            return found, state.place
+        return next(((found, place) for place in reach[1:] if (found := state.at_place(name, place)) is not None
+                     and (found, name) in self.put_down), None)
 
     def faces(self, state: WorldState, receptacle: str) -> bool:
         return self.in_reach(state, receptacle) is not None
@@ -321,17 +430,20 @@ class SceneWorldBuilder(WorldBuilder):
         """The agent went to ``place``: it has been searched."""
         self.searched.add(place)
 
-    def apply(self, state: WorldState, step_index: int, subgoal: SubGoal) -> WorldState:
-        """The state once ``subgoal`` has been done (its preconditions are the executor's)."""
-        state = state.copy()
+    def apply(self, state: WorldState, step_index: int, subgoal: SubGoal, target: str = "") -> WorldState:
+        """The state once ``subgoal`` has been done (its preconditions are the executor's); ``target``: the ALFRED
+        id of its object, where the caller knows it (``track``)."""
         action, name, receptacle = subgoal.action, subgoal.object, subgoal.receptacle
+        taken = self.pickup_from(state, name, target) if action == "PickupObject" else None
+        if target:
+            self.track(state, subgoal, target)
+        state = state.copy()
         if action == "Navigate":
             self.arrive(state, step_index, name)
         elif action == "PickupObject":
-            container = state.at_place(name)
-            if container is not None:
-                state.contents[container].remove(name)
-                self.put_down.discard((container, name))
+            if taken is not None:
+                state.contents[taken[0]].remove(name)
+                self.put_down.discard((taken[0], name))
             state.held = name
         elif action == "PutObject":
             key = self.key(state, receptacle)
