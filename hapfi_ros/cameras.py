@@ -355,6 +355,10 @@ def camera_argument(spec: str) -> CameraSpec:
 SCENE_STYLES = ("plain", "randomised")
 #: Plain until the shipped rows are retrained on randomised scenes.
 DEFAULT_SCENE_STYLE = "plain"
+#: What training renders (``hapfi train`` / ``pretrain-vit --scene-style``): a style, or ``mixed``, a seeded half
+#: of the episodes randomised and the rest plain (``training.dataset.episode_scene_styles``).
+MIXED_SCENE_STYLE = "mixed"
+TRAINING_SCENE_STYLES = (*SCENE_STYLES, MIXED_SCENE_STYLE)
 
 
 def add_scene_style_arg(parser: argparse.ArgumentParser) -> None:

@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hapfi_ros.cameras import HELDOUT_CAMERAS
+from hapfi_ros.cameras import (
+    CAMERA_HELP,
+    DEFAULT_CAMERA,
+    DEFAULT_SCENE_STYLE,
+    HELDOUT_CAMERAS,
+    TRAINING_SCENE_STYLES,
+    camera_argument,
+)
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg
 from hapfi_ros.model.config import INSTRUCTIONS, ROWS, STEPS_INSTRUCTION_TOKENS
 from hapfi_ros.paths import find_shipped_model
@@ -85,12 +92,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "module:function, as --camera elsewhere; never the held-out family "
                              f"{', '.join(HELDOUT_CAMERAS)}) and selection takes the mean of both scores; none: "
                              "plain frames only (default randomised)")
+    add_training_style_arg(parser, "the training episodes, the hold-out and the closed-loop states")
+    parser.add_argument("--camera", type=camera_argument, default=DEFAULT_CAMERA, metavar="NAME|MODULE:FUNCTION",
+                        help="the camera of the training, hold-out and closed-loop frames (never the held-out "
+                             f"family {', '.join(HELDOUT_CAMERAS)}): {CAMERA_HELP}")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
     register_pretrain(subparsers)
     register_average(subparsers)
+
+
+def add_training_style_arg(parser: argparse.ArgumentParser, rendered: str) -> None:
+    """``--scene-style`` of the training commands: a renderer style or mixed."""
+    parser.add_argument("--scene-style", choices=TRAINING_SCENE_STYLES, default=DEFAULT_SCENE_STYLE,
+                        help=f"how {rendered} are drawn: plain (what the shipped checkpoints were trained on), "
+                             "randomised (domain randomisation per episode: class colours and textures, walls, floors, "
+                             "clutter, light and camera drawn anew; boxes, detections and labels as plain) or mixed "
+                             f"(half of the episodes, drawn with the seed, randomised); default {DEFAULT_SCENE_STYLE}")
 
 
 def register_pretrain(subparsers: argparse._SubParsersAction) -> None:
@@ -100,7 +120,8 @@ def register_pretrain(subparsers: argparse._SubParsersAction) -> None:
                     "grounding-style: the class at each patch, the classes in view, the receptacle in front, "
                     "the held object, open/on states. Writes a ViTModel folder for --overrides "
                     "'{\"pretrained_vit\": \"DIR\"}' of hapfi train, with each label's accuracy on held-out "
-                    "train frames (labels.json, pretrain_log.jsonl).")
+                    "train frames, rendered plain and randomised, after every epoch (labels.json, "
+                    "pretrain_log.jsonl).")
     add_alfred_args(parser, split=None)
     parser.add_argument("--out", required=True, help="folder to write, e.g. models/vit-synth")
     parser.add_argument("--episodes", type=int, default=5000, help="train annotations to render (default 5000)")
@@ -112,6 +133,16 @@ def register_pretrain(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--failure-rate", type=float, default=0.5,
                         help="share of rendered episodes with injected failures (default 0.5)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    add_training_style_arg(parser, "the training frames")
+    parser.add_argument("--augment", action="store_true",
+                        help="photometric augmentation per frame and epoch (80 %% of the frames): white balance, "
+                             "gamma, saturation or monochrome, contrast, brightness, blur, sensor noise")
+    parser.add_argument("--compare", nargs="+", default=[], metavar="VIT_DIR",
+                        help="after pretraining, score these ViT folders (e.g. models/vit-synth) and the new one "
+                             "alike: each frozen, fresh heads trained --probe-epochs on the same training frames "
+                             "(no augmentation), scored on the same plain and randomised hold-out (labels.json "
+                             "comparison)")
+    parser.add_argument("--probe-epochs", type=int, default=1, help="epochs of each --compare probe (default 1)")
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides (ViT sizes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_pretrain)
@@ -123,9 +154,11 @@ def run_pretrain(args: argparse.Namespace) -> int:
     summary = pretrain_vit(PretrainOptions(
         alfred_dir=args.alfred_dir, out=args.out, episodes=args.episodes, holdout_episodes=args.holdout_episodes,
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, failure_rate=args.failure_rate,
-        seed=args.seed, overrides=args.overrides, progress=not args.no_progress))
-    print(f"pretrained ViT in {args.out}: hold-out " + ", ".join(
-        f"{name} {value:.1f} %" for name, value in summary["holdout"].items()))
+        seed=args.seed, overrides=args.overrides, scene_style=args.scene_style, augment=args.augment,
+        compare=tuple(args.compare), probe_epochs=args.probe_epochs, progress=not args.no_progress))
+    for key in ("holdout", "holdout_randomised"):
+        print(f"pretrained ViT in {args.out}: {key.replace('_', ' ')} " + ", ".join(
+            f"{name} {value:.1f} %" for name, value in summary[key].items()))
     return 0
 
 
@@ -143,7 +176,8 @@ def run(args: argparse.Namespace) -> int:
         recovery_weight=args.recovery_weight, vision_lr=args.vision_lr, bf16=args.bf16,
         closed_loop_from=closed_loop_from, closed_loop_episodes=args.closed_loop_episodes,
         closed_loop_failure_rate=args.closed_loop_failure_rate, save_epochs=args.save_epochs,
-        frame_dropout=args.frame_dropout, selection_camera=args.selection_camera, progress=not args.no_progress))
+        frame_dropout=args.frame_dropout, selection_camera=args.selection_camera, scene_style=args.scene_style,
+        camera=args.camera.name, progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
     return 0
 

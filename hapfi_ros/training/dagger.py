@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from hapfi_ros.alfred.correction import ExpertPath, Oracle
 from hapfi_ros.alfred.executor import EpisodeRun
-from hapfi_ros.alfred.synth import load_scene_objects
+from hapfi_ros.alfred.synth import Appearance, load_scene_objects
 from hapfi_ros.alfred.trajectories import Episode
 from hapfi_ros.closed_loop import BATCH_EPISODES, CheckpointRollout, in_workers
 from hapfi_ros.subgoal import SubGoal
@@ -98,21 +98,28 @@ class Collection:
 
 def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int = 0, failure_rate: float = 0.5,
             scene_objects: dict[str, list[str]] | None = None, batch_episodes: int = BATCH_EPISODES,
-            size: int | None = None, progress: bool = False, workers: int | None = None) -> Collection:
+            size: int | None = None, progress: bool = False, workers: int | None = None,
+            appearances: Sequence[Appearance] | None = None) -> Collection:
     """Roll ``planner`` out closed loop on ``episodes`` (frames of ``size`` pixels, default the planner's image
-    size) and label every state it reaches; the batches are shared out to ``workers`` processes of one torch
-    thread (``closed_loop.in_workers``; default one per CPU core), the same sequences as in one."""
+    size, looking as ``appearances`` says, one per episode, default the frames as drawn) and label every state
+    it reaches; the batches are shared out to ``workers`` processes of one torch thread
+    (``closed_loop.in_workers``; default one per CPU core), the same sequences as in one."""
     started = time.time()
     scene_objects = load_scene_objects() if scene_objects is None else scene_objects
     size = planner.config.image_size if size is None else size
-    chunks = [episodes[start:start + batch_episodes] for start in range(0, len(episodes), batch_episodes)]
+    appearances = [Appearance()] * len(episodes) if appearances is None else list(appearances)
+    if len(appearances) != len(episodes):
+        raise ValueError(f"{len(appearances)} appearances for {len(episodes)} episodes")
+    starts = range(0, len(episodes), batch_episodes)
+    chunks = [list(zip(episodes[start:start + batch_episodes], appearances[start:start + batch_episodes],
+                       strict=True)) for start in starts]
     workers = (os.cpu_count() or 1) if workers is None else workers
 
     def collect_chunk(number: int) -> tuple[list[StepSequence], int]:
         chunk, cut = chunks[number], 0
-        traces = [Trace(EpisodeRun(episode, seed, failure_rate, scene_objects, size),
-                        Oracle(ExpertPath.of(episode, seed, scene_objects))) for episode in chunk]
-        planner.begin(chunk)
+        traces = [Trace(EpisodeRun(episode, seed, failure_rate, scene_objects, size, appearance=appearance),
+                        Oracle(ExpertPath.of(episode, seed, scene_objects))) for episode, appearance in chunk]
+        planner.begin([episode for episode, _ in chunk])
         active = list(range(len(traces)))
         while active:
             labels = {index: traces[index].oracle.label(traces[index].run.executor) for index in active}

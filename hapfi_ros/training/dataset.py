@@ -18,6 +18,7 @@ import torch
 
 from hapfi_ros.alfred.goals import Goal
 from hapfi_ros.alfred.trajectories import Episode, step_instructions_of
+from hapfi_ros.cameras import MIXED_SCENE_STYLE, TRAINING_SCENE_STYLES
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.inputs import box_mask, image_tensor
@@ -78,6 +79,21 @@ def from_synthetic(episode) -> StepSequence:
         pddl_params=episode.metadata.get("pddl_params", {}),
         step_instructions=step_instructions_of(episode.metadata.get("step_instructions", []),
                                                f"episode {episode.metadata['episode']}: step_instructions"))
+
+
+#: Random stream of the randomised half of the ``mixed`` scene style (beside ``FRAME_DROPOUT_STREAM`` = 2).
+MIXED_STYLE_STREAM = 3
+
+
+def episode_scene_styles(scene_style: str, count: int, seed: int) -> list[str]:
+    """The scene style each of ``count`` episodes is rendered in: ``scene_style`` for all, or for ``mixed``
+    (``cameras.TRAINING_SCENE_STYLES``) ``count // 2`` of them drawn with ``seed`` randomised, the rest plain."""
+    if scene_style not in TRAINING_SCENE_STYLES:
+        raise InvalidInput(f"unknown scene style {scene_style!r}; expected one of {', '.join(TRAINING_SCENE_STYLES)}")
+    if scene_style != MIXED_SCENE_STYLE:
+        return [scene_style] * count
+    randomised = set(np.random.default_rng([seed, MIXED_STYLE_STREAM]).permutation(count)[:count // 2].tolist())
+    return ["randomised" if index in randomised else "plain" for index in range(count)]
 
 
 def history_strings(subgoals: Sequence[SubGoal], words: bool = False) -> list[str]:

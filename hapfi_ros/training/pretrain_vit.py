@@ -8,13 +8,26 @@ open or on. The global labels are read from the *mean* of the patch tokens, as H
 Frames come from train trajectories outside the train hold-out; the hold-out's frames measure each
 label's accuracy. Frames are rendered at the model's size and at 300 px (resized as the planner
 resizes camera images), half each, so the encoder sees both.
+
+Against the renderer's exact colours (issue 27): ``scene_style`` renders the training frames plain,
+randomised (``render.RandomisedStyle``: per episode class colours and textures, walls, floors, clutter,
+light and a ``PhotometricCamera.randomised``) or mixed (a seeded half randomised); the labels are the
+same in every style. ``augment`` adds photometric augmentation per frame and per epoch on top
+(``photometric_jitter``: white balance, gamma, saturation or monochrome, contrast, brightness, blur,
+sensor noise), so a frame seen again in a later epoch looks different. The hold-out is rendered twice,
+plain and randomised (the same episodes, worlds and labels), and every epoch reports the accuracies on
+both. ``compare`` scores other encoders on the same frames with the same code: each encoder (this run's
+too) frozen, fresh heads trained for ``probe_epochs`` on the same training frames without augmentation
+(a linear probe), then ``label_accuracies`` on both hold-outs.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,19 +37,25 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from hapfi_ros.alfred.render import LABEL_GRID, RENDER_VERSION
-from hapfi_ros.alfred.synth import load_scene_objects, render_episode
+from hapfi_ros.alfred.synth import Appearance, load_scene_objects, render_episode
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
+from hapfi_ros.cameras import DEFAULT_SCENE_STYLE
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.encoders import RGBEncoder
 from hapfi_ros.model.inputs import image_tensor
+from hapfi_ros.training.dataset import episode_scene_styles
 from hapfi_ros.training.holdout import in_holdout
 from hapfi_ros.vocab import OBJECTS
 
 #: The labels, each with its accuracy measure on the hold-out.
 LABELS: tuple[str, ...] = ("patch_classes", "in_view", "place", "held", "place_open", "place_on")
 CAMERA_SIZE = 300
+#: The styles the hold-out is rendered in, each scored after every epoch (``holdout`` is the plain one's).
+HOLDOUT_STYLES = ("plain", "randomised")
+#: Share of the frames of a batch that ``photometric_jitter`` changes (the rest stay as rendered).
+JITTER_SHARE = 0.8
 
 
 @dataclass
@@ -54,6 +73,10 @@ class PretrainOptions:
     seed: int = 0
     holdout_fraction: float = 0.05  # the train hold-out of hapfi train (in_holdout)
     overrides: str = ""           # JSON object of HAPFIConfig overrides for the ViT's sizes
+    scene_style: str = DEFAULT_SCENE_STYLE  # training frames: plain, randomised or mixed (episode_scene_styles)
+    augment: bool = False         # photometric_jitter of every batch
+    compare: tuple[str, ...] = ()  # ViT folders scored as this run by a linear probe (module docstring)
+    probe_epochs: int = 1         # epochs of each probe's heads
     progress: bool = True
 
 
@@ -78,14 +101,16 @@ class Frames:
 
 
 def render_frames(episodes: list[Episode], image_size: int, failure_rate: float, seed: int,
-                  progress: bool, description: str) -> Frames:
-    """Every frame of every episode, rendered at ``image_size`` (even episodes) or 300 px (odd), with labels."""
+                  progress: bool, description: str, styles: list[str] | None = None) -> Frames:
+    """Every frame of every episode, rendered at ``image_size`` (even episodes) or 300 px (odd), in its scene style
+    (``styles``, one per episode; default plain), with labels."""
     scene_objects = load_scene_objects()
+    styles = styles or [DEFAULT_SCENE_STYLE] * len(episodes)
     images, labels = [], {name: [] for name in LABELS}
     for number, episode in enumerate(tqdm(episodes, desc=description, unit="episode", disable=not progress)):
         size = image_size if number % 2 == 0 else CAMERA_SIZE
         rendered = render_episode(episode, seed=seed * 1_000_003 + number, size=size, failure_rate=failure_rate,
-                                  scene_objects=scene_objects)
+                                  scene_objects=scene_objects, appearance=Appearance(scene_style=styles[number]))
         for step in rendered.steps:
             image = step.image
             if size != image_size:
@@ -98,6 +123,31 @@ def render_frames(episodes: list[Episode], image_size: int, failure_rate: float,
                 labels[name].append(step.labels[name])
     return Frames(np.stack(images), **{name: np.stack(values) if name in ("patch_classes", "in_view")
                                        else np.array(values) for name, values in labels.items()})
+
+
+def photometric_jitter(rgb: Tensor, generator: torch.Generator) -> Tensor:
+    """Photometric augmentation of a batch (N, 3, S, S) in [0, 1], drawn per frame from ``generator``; a share
+    ``JITTER_SHARE`` of the frames changed, in a camera's order: white balance (channel gains 0.8 to 1.25),
+    gamma (0.6 to 1.7), saturation (0.4 to 1.6; monochrome in 10 %), contrast about the frame's mean (0.6 to
+    1.4), brightness (-0.15 to 0.15), a 3 x 3 blur (25 %), sensor noise (sigma 0 to 0.05)."""
+    count = rgb.shape[0]
+
+    def uniform(low: float, high: float, channels: int = 1) -> Tensor:
+        return low + (high - low) * torch.rand(count, channels, 1, 1, generator=generator)
+
+    def chance(share: float) -> Tensor:
+        return (torch.rand(count, 1, 1, 1, generator=generator) < share).float()
+
+    out = (rgb * uniform(0.8, 1.25, 3)).clamp(0.0, 1.0) ** torch.exp(uniform(math.log(0.6), math.log(1.7)))
+    grey = (out * torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)).sum(1, keepdim=True)
+    out = grey + (out - grey) * uniform(0.4, 1.6) * (1.0 - chance(0.1))
+    mean = out.mean((1, 2, 3), keepdim=True)
+    out = (out - mean) * uniform(0.6, 1.4) + mean + uniform(-0.15, 0.15)
+    blurred = chance(0.25)
+    out = blurred * F.avg_pool2d(out, 3, 1, 1, count_include_pad=False) + (1.0 - blurred) * out
+    out = out + torch.randn(out.shape, generator=generator) * uniform(0.0, 0.05)
+    changed = chance(JITTER_SHARE)
+    return (changed * out + (1.0 - changed) * rgb).clamp(0.0, 1.0)
 
 
 class FramePretrainer(nn.Module):
@@ -163,12 +213,72 @@ def label_accuracies(model: FramePretrainer, frames: Frames, batch_size: int = 2
     return result
 
 
+def fit(model: FramePretrainer, frames: Frames, options: PretrainOptions, epochs: int, augment: bool,
+        description: str, after_epoch: Callable[[int, float], None] = lambda epoch, loss: None) -> None:
+    """Train ``model``'s trainable parameters on ``frames``: AdamW, one-cycle learning rate peaking at ``lr``,
+    batches shuffled per (seed, epoch), ``photometric_jitter`` with ``augment``; ``after_epoch(epoch, mean
+    loss)`` after each epoch."""
+    trainable = [parameter for parameter in model.parameters() if parameter.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=options.lr, weight_decay=0.01)
+    updates = epochs * -(-len(frames) // options.batch_size)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, options.lr, total_steps=updates, pct_start=0.05)
+    for epoch in range(epochs):
+        order = np.random.default_rng(options.seed * 7919 + epoch).permutation(len(frames))
+        jitter = torch.Generator().manual_seed(options.seed * 7919 + epoch)
+        loss_sum, batches = 0.0, 0
+        bar = tqdm(range(0, len(order), options.batch_size), desc=f"{description} {epoch + 1}/{epochs}",
+                   unit="batch", disable=not options.progress)
+        for start in bar:
+            batch = frames.batch(np.sort(order[start:start + options.batch_size]))
+            if augment:
+                batch["rgb"] = photometric_jitter(batch["rgb"], jitter)
+            loss = pretrain_loss(model(batch["rgb"]), batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+            optimizer.step()
+            schedule.step()
+            loss_sum, batches = loss_sum + loss.item(), batches + 1
+            bar.set_postfix(loss=f"{loss_sum / batches:.3f}")
+        after_epoch(epoch + 1, loss_sum / batches)
+
+
+def holdout_accuracies(model: FramePretrainer, holdouts: dict[str, Frames]) -> dict[str, dict[str, float]]:
+    """``label_accuracies`` on each hold-out (``HOLDOUT_STYLES``)."""
+    return {style: label_accuracies(model, frames) for style, frames in holdouts.items()}
+
+
+def describe(accuracies: dict[str, float]) -> str:
+    return ", ".join(f"{name} {value:.1f}" for name, value in accuracies.items())
+
+
+def probe(folder: str, config, train_frames: Frames, holdouts: dict[str, Frames],
+          options: PretrainOptions) -> dict[str, dict[str, float]]:
+    """A linear probe of the ViT in ``folder``: frozen, fresh heads trained ``probe_epochs`` on ``train_frames``
+    (no augmentation), scored on each hold-out, so that encoders pretrained apart compare on the same frames."""
+    torch.manual_seed(options.seed)
+    frozen = replace(config, pretrained_vit=str(folder), freeze_rgb=True)
+    model = FramePretrainer(RGBEncoder(frozen))
+    fit(model, train_frames, options, options.probe_epochs, False, f"probe {folder}")
+    accuracies = holdout_accuracies(model, holdouts)
+    for style, values in accuracies.items():
+        print(f"probe of {folder}, {style} hold-out: {describe(values)}")
+    return accuracies
+
+
 def pretrain_vit(options: PretrainOptions) -> dict:
     """Pretrain the RGB ViT; writes ``options.out`` as a ``ViTModel.save_pretrained`` folder with
-    pretrain_log.jsonl, labels.json (hold-out accuracies) and the options used."""
+    pretrain_log.jsonl, labels.json (hold-out accuracies, plain and randomised; the probes of ``compare``)
+    and the options used."""
     torch.manual_seed(options.seed)
     overrides = read_json_object(options.overrides, "--overrides") if options.overrides else {}
     config = preset_config("small", "full", **{**overrides, "dropout": 0.0})  # dropout only slows this CPU down
+    missing = [folder for folder in options.compare if not (Path(folder) / "config.json").is_file()]
+    if missing:
+        raise InvalidInput(f"--compare {missing[0]} is no ViT folder (no config.json)")
+    if options.probe_epochs < 1:
+        raise InvalidInput(f"--probe-epochs must be at least 1, got {options.probe_epochs}")
+    episode_scene_styles(options.scene_style, 0, options.seed)  # a bad style fails before the data loads
     episodes = load_episodes(options.alfred_dir, "train", "location")
     if not episodes:
         raise InvalidInput(f"no train episodes in {options.alfred_dir}")
@@ -185,49 +295,46 @@ def pretrain_vit(options: PretrainOptions) -> dict:
                                                            min(options.holdout_episodes, len(holdout_pool)),
                                                            replace=False))]
     started = time.time()
+    styles = episode_scene_styles(options.scene_style, len(chosen), options.seed)
     train_frames = render_frames(chosen, config.image_size, options.failure_rate, options.seed,
-                                 options.progress, "render train")
-    holdout_frames = render_frames(held_out, config.image_size, options.failure_rate, options.seed + 1,
-                                   options.progress, "render hold-out")
+                                 options.progress, "render train", styles)
+    holdouts = {style: render_frames(held_out, config.image_size, options.failure_rate, options.seed + 1,
+                                     options.progress, f"render {style} hold-out", [style] * len(held_out))
+                for style in HOLDOUT_STYLES}
     render_s = time.time() - started
     model = FramePretrainer(RGBEncoder(config))
     vit = model.encoder.vit
-    optimizer = torch.optim.AdamW(model.parameters(), lr=options.lr, weight_decay=0.01)
-    updates = options.epochs * -(-len(train_frames) // options.batch_size)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, options.lr, total_steps=updates, pct_start=0.05)
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "pretrain_log.jsonl"
     log_path.unlink(missing_ok=True)
     print(f"pretraining the RGB ViT ({sum(p.numel() for p in vit.parameters()) / 1e6:.2f} M parameters) on "
-          f"{len(train_frames)} frames of {len(chosen)} train episodes; hold-out {len(holdout_frames)} frames "
-          f"of {len(held_out)} episodes (rendered in {render_s:.0f} s)")
+          f"{len(train_frames)} frames of {len(chosen)} train episodes ({styles.count('randomised')} randomised"
+          f"{', augmented' if options.augment else ''}); hold-out {len(holdouts['plain'])} frames of "
+          f"{len(held_out)} episodes, plain and randomised (rendered in {render_s:.0f} s)")
     train_started = time.time()
-    for epoch in range(options.epochs):
-        order = np.random.default_rng(options.seed * 7919 + epoch).permutation(len(train_frames))
-        loss_sum, batches = 0.0, 0
-        bar = tqdm(range(0, len(order), options.batch_size), desc=f"epoch {epoch + 1}/{options.epochs}",
-                   unit="batch", disable=not options.progress)
-        for start in bar:
-            batch = train_frames.batch(np.sort(order[start:start + options.batch_size]))
-            loss = pretrain_loss(model(batch["rgb"]), batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            optimizer.step()
-            schedule.step()
-            loss_sum, batches = loss_sum + loss.item(), batches + 1
-            bar.set_postfix(loss=f"{loss_sum / batches:.3f}")
-        accuracies = label_accuracies(model, holdout_frames)
-        record = {"epoch": epoch + 1, "train_loss": loss_sum / batches, "elapsed_s": time.time() - train_started,
-                  "holdout": accuracies}
+    last: dict[str, dict[str, float]] = {}
+
+    def after_epoch(epoch: int, loss: float) -> None:
+        last.update(holdout_accuracies(model, holdouts))
+        record = {"epoch": epoch, "train_loss": loss, "elapsed_s": time.time() - train_started,
+                  "holdout": last["plain"], "holdout_randomised": last["randomised"]}
         with log_path.open("a") as log:
             log.write(json.dumps(record) + "\n")
-        print(f"epoch {epoch + 1}: loss {record['train_loss']:.4f}, hold-out "
-              + ", ".join(f"{name} {value:.1f}" for name, value in accuracies.items()))
+        print(f"epoch {epoch}: loss {loss:.4f}; plain hold-out {describe(last['plain'])}; "
+              f"randomised hold-out {describe(last['randomised'])}")
+
+    fit(model, train_frames, options, options.epochs, options.augment, "epoch", after_epoch)
+    train_s = time.time() - train_started
     vit.save_pretrained(out)
     summary = {"options": asdict(options), "render_version": RENDER_VERSION, "label_grid": LABEL_GRID,
-               "train_frames": len(train_frames), "holdout_frames": len(holdout_frames), "render_s": render_s,
-               "train_s": time.time() - train_started, "holdout": accuracies}
+               "train_frames": len(train_frames), "randomised_train_episodes": styles.count("randomised"),
+               "holdout_frames": len(holdouts["plain"]), "render_s": render_s, "train_s": train_s,
+               "holdout": last["plain"], "holdout_randomised": last["randomised"]}
+    if options.compare:
+        probe_started = time.time()
+        summary["comparison"] = {folder: probe(folder, config, train_frames, holdouts, options)
+                                 for folder in (str(out), *options.compare)}
+        summary["probe_s"] = time.time() - probe_started
     (out / "labels.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

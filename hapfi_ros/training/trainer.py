@@ -26,7 +26,14 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
-from hapfi_ros.cameras import CameraSpec, refuse_heldout, resolve_camera
+from hapfi_ros.cameras import (
+    DEFAULT_CAMERA,
+    DEFAULT_SCENE_STYLE,
+    IDENTITY_CAMERA,
+    CameraSpec,
+    refuse_heldout,
+    resolve_camera,
+)
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.evaluation.metrics import Scorer
 from hapfi_ros.jsonio import read_json_object
@@ -41,6 +48,7 @@ from hapfi_ros.training.dataset import (
     StepSequence,
     cache_frames,
     episode_batches,
+    episode_scene_styles,
     from_episode,
     make_batch,
 )
@@ -105,6 +113,8 @@ class TrainOptions:
     save_epochs: bool = False       # also keep every epoch's checkpoint (``epoch_folder``), kept or not
     frame_dropout: float = 0.0      # share of training sequences per epoch whose RGB frames say nothing (FrameDropout)
     selection_camera: str = SELECTION_CAMERA  # rows reading RGB: the hold-out also scored through it ("none": not)
+    scene_style: str = DEFAULT_SCENE_STYLE  # how training renders: plain, randomised or mixed (episode_scene_styles)
+    camera: str = DEFAULT_CAMERA    # the camera of the training, hold-out and closed-loop renders (never held-out)
     progress: bool = True
 
 
@@ -140,13 +150,15 @@ class SequenceSource:
 
     def __init__(self, episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
                  cache_model: HAPFI | None = None, cache_seed: int = 0, progress: bool = False,
-                 camera: CameraSpec | None = None):
-        """``camera``: the frames are rendered through it (never one of the held-out family)."""
+                 camera: CameraSpec | None = None, scene_style: str = DEFAULT_SCENE_STYLE):
+        """``camera``: the frames are rendered through it (never one of the held-out family); ``scene_style``:
+        in that style, or ``mixed``, a half of the episodes drawn with ``cache_seed`` randomised."""
         self.episodes = list(episodes)
         self.rendered = rendered
         self.image_size = image_size
         self.failure_rate = failure_rate
         self.camera = None if camera is None else refuse_heldout(camera, "training and selection")
+        self.scene_styles = episode_scene_styles(scene_style, len(self.episodes), cache_seed)
         self.cached: list[StepSequence] | None = None
         self.added: list[StepSequence] = []
         if cache_model is not None:
@@ -165,10 +177,10 @@ class SequenceSource:
     def _render(self, indices: Sequence[int], seed: int) -> list[StepSequence]:
         from hapfi_ros.alfred.synth import Appearance, render_episode
         from hapfi_ros.training.dataset import from_synthetic
-        appearance = None if self.camera is None else Appearance(self.camera)
+        camera = self.camera or IDENTITY_CAMERA
         return [from_synthetic(render_episode(self.episodes[index], seed=seed * 1_000_003 + index,
                                               size=self.image_size, failure_rate=self.failure_rate,
-                                              appearance=appearance))
+                                              appearance=Appearance(camera, self.scene_styles[index])))
                 for index in indices]
 
     def __len__(self) -> int:
@@ -262,6 +274,7 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
     """DAgger (``dagger``): the states ``closed_loop_from`` reaches on ``closed_loop_episodes`` of the train
     episodes drawn with the seed, frames rendered at ``image_size`` (the trained model's, as its other
     episodes), labelled by the oracle, their frames cached when ``cache_model`` is given."""
+    from hapfi_ros.alfred.synth import Appearance
     from hapfi_ros.closed_loop import CheckpointRollout
     from hapfi_ros.training.dagger import collect
 
@@ -271,8 +284,12 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
                            f"convention, this run trains {options.navigate_target!r}")
     count = min(options.closed_loop_episodes, len(episodes))
     chosen = np.random.default_rng([options.seed, CLOSED_LOOP_STREAM]).choice(len(episodes), count, replace=False)
+    camera = resolve_camera(options.camera)
+    appearances = [Appearance(camera, style) for style in episode_scene_styles(options.scene_style, count,
+                                                                               options.seed)]
     collection = collect(planner, [episodes[index] for index in sorted(chosen)], options.seed,
-                         options.closed_loop_failure_rate, size=image_size, progress=progress)
+                         options.closed_loop_failure_rate, size=image_size, progress=progress,
+                         appearances=appearances)
     if is_main():
         print(f"closed loop: {collection.states} states of {options.closed_loop_from} on {count} train episodes "
               f"({collection.cut} cut by the oracle) in {collection.seconds:.0f} s")
@@ -282,13 +299,16 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
 
 
 def holdout_sources(episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
-                    camera: CameraSpec | None, cache_model: HAPFI | None = None,
-                    progress: bool = False) -> tuple[SequenceSource, SequenceSource | None]:
-    """The hold-out as selection scores it (render seed ``HOLDOUT_SEED``): plain, and through ``camera`` where
-    there is one (the same worlds, failures and detections; only the frames differ)."""
-    plain = SequenceSource(episodes, rendered, image_size, failure_rate, cache_model, HOLDOUT_SEED, progress)
-    seen = (None if camera is None else
-            SequenceSource(episodes, rendered, image_size, failure_rate, cache_model, HOLDOUT_SEED, progress, camera))
+                    camera: CameraSpec | None, cache_model: HAPFI | None = None, progress: bool = False,
+                    scene_style: str = DEFAULT_SCENE_STYLE, training_camera: CameraSpec | None = None,
+                    ) -> tuple[SequenceSource, SequenceSource | None]:
+    """The hold-out as selection scores it (render seed ``HOLDOUT_SEED``), in the run's ``scene_style``: through
+    the run's ``training_camera`` (None: the frames as drawn), and through ``camera`` where there is one (the
+    same worlds, failures and detections; only the frames differ)."""
+    plain = SequenceSource(episodes, rendered, image_size, failure_rate, cache_model, HOLDOUT_SEED, progress,
+                           training_camera, scene_style)
+    seen = (None if camera is None else SequenceSource(episodes, rendered, image_size, failure_rate, cache_model,
+                                                       HOLDOUT_SEED, progress, camera, scene_style))
     return plain, seen
 
 
@@ -345,10 +365,11 @@ def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
 
 
 def score_replaced(out: Path, holdout_episodes: Sequence[Episode], rendered: bool, failure_rate: float,
-                   device: str, camera: str = SELECTION_CAMERA) -> dict | None:
+                   device: str, camera: str = SELECTION_CAMERA, scene_style: str = DEFAULT_SCENE_STYLE,
+                   training_camera: str = DEFAULT_CAMERA) -> dict | None:
     """The hold-out score of the checkpoint already in ``out`` (the one this run would replace), on the
-    same hold-out episodes and renders, through the run's selection ``camera`` where its row reads RGB;
-    None where there is none (or it does not load)."""
+    same hold-out episodes and renders (the run's ``scene_style`` and ``training_camera``), through the run's
+    selection ``camera`` where its row reads RGB; None where there is none (or it does not load)."""
     if not (out / "model.safetensors").is_file():
         return None
     try:
@@ -359,7 +380,8 @@ def score_replaced(out: Path, holdout_episodes: Sequence[Episode], rendered: boo
     if shipped.config.uses_vision and not rendered:
         return None
     sources = holdout_sources(holdout_episodes, rendered, shipped.config.image_size, failure_rate,
-                              selection_camera(camera, shipped.config.uses_rgb))
+                              selection_camera(camera, shipped.config.uses_rgb), scene_style=scene_style,
+                              training_camera=resolve_camera(training_camera))
     return score_holdout(shipped, tokenizer, *sources, device)
 
 
@@ -443,14 +465,16 @@ class Processes:
 
 
 def check_frame_inputs(options: TrainOptions) -> None:
-    """``--frame-dropout`` is a share and applies to rows that read RGB; ``--selection-camera`` is a camera
-    outside the held-out family (checked before any data loads)."""
+    """``--frame-dropout`` is a share and applies to rows that read RGB; ``--selection-camera`` and ``--camera``
+    are cameras outside the held-out family, ``--scene-style`` a training style (checked before any data loads)."""
     reads_rgb = HAPFIConfig(row=options.row).uses_rgb
     if not 0.0 <= options.frame_dropout <= 1.0:
         raise InvalidInput(f"--frame-dropout takes a share between 0 and 1, got {options.frame_dropout}")
     if options.frame_dropout and not reads_rgb:
         raise InvalidInput(f"--frame-dropout replaces RGB frames, which row {options.row!r} does not read")
     selection_camera(options.selection_camera, reads_rgb)
+    refuse_heldout(resolve_camera(options.camera), "--camera of hapfi train")
+    episode_scene_styles(options.scene_style, 0, options.seed)
 
 
 def start_processes(options: TrainOptions) -> Processes:
@@ -521,15 +545,17 @@ def data_sources(options: TrainOptions, model: HAPFI, train_episodes: Sequence[E
     config = model.config
     rendered = config.uses_vision or options.synthetic
     cache_model = model if config.uses_vision and (config.freeze_rgb or not config.uses_rgb) else None
+    camera = resolve_camera(options.camera)
     train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
-                                  cache_model, cache_seed=options.seed, progress=progress)
+                                  cache_model, cache_seed=options.seed, progress=progress, camera=camera,
+                                  scene_style=options.scene_style)
     if options.closed_loop_episodes:
         train_source.add(closed_loop_sequences(options, train_episodes, config.image_size, cache_model, device,
                                                progress))
     return (train_source, *holdout_sources(holdout_episodes, rendered, config.image_size,
                                            options.holdout_failure_rate,
                                            selection_camera(options.selection_camera, config.uses_rgb),
-                                           cache_model, progress))
+                                           cache_model, progress, options.scene_style, camera))
 
 
 def frame_dropout(options: TrainOptions, model: HAPFI, cached: bool) -> FrameDropout | None:
@@ -700,7 +726,8 @@ def train(options: TrainOptions) -> dict:
     keeper = CheckpointKeeper(out, best)
     if start_epoch == 0 and is_main():
         keeper.start_afresh(score_replaced(out, holdout_episodes, train_source.rendered,
-                                           options.holdout_failure_rate, device, options.selection_camera))
+                                           options.holdout_failure_rate, device, options.selection_camera,
+                                           options.scene_style, options.camera))
     for epoch in range(start_epoch, options.epochs):
         loader = epoch_loader(train_source, options, epoch, config, tokenizer, processes, dropout)
         losses = train_epoch(trainable, model, optimizer, schedule, loader, options, processes,
