@@ -105,9 +105,10 @@ def run_rollout(args: argparse.Namespace) -> int:
         identity["row"] = planner.config.row
     if args.planner == "expert":
         identity["navigate_target"] = args.navigate_target
-    print(f"{planner.name} on {args.split}: {summary['episodes']} episodes closed loop, failure rate "
+    name = args.checkpoint or planner.name  # a checkpoint as given (hapfi-full), not its resolved folder
+    print(f"{name} on {args.split}: {summary['episodes']} episodes closed loop, failure rate "
           f"{args.failure_rate}, seed {args.seed}")
-    print(format_summary(planner.name, summary))
+    print(format_summary(name, summary))
     if args.json:
         print_json_last({**summary, **identity, "split": args.split, "failure_rate": args.failure_rate,
                          "seed": args.seed, "size": args.size, "camera": args.camera.name,
