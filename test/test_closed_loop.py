@@ -233,3 +233,32 @@ def test_score_reports_the_task_outcomes_of_a_closed_loop_recording(fixture_epis
     assert result["closed_loop"] == summarize(outcomes) and result["bags"] == 1
     with pytest.raises(InvalidInput, match="without task_type"):
         PlanPairer().add(OUTCOME, json.dumps({key: value for key, value in outcomes[0].items() if key != "task_type"}))
+
+
+def test_world_is_chosen_by_rollout_and_alfred_sim(valid_seen_tar, tmp_path, capsys) -> None:
+    """``--world``: the scene world's places are the room's instances, the plan world's its classes; an
+    unknown world is refused; alfred_sim passes it to its runs."""
+    import argparse
+
+    from hapfi_ros.cameras import DEFAULT_SCENE_STYLE, IDENTITY_CAMERA
+    from hapfi_ros.nodes.alfred_sim import episode_runs
+
+    places = {}
+    for world in ("scene", "plan"):
+        trace = tmp_path / f"{world}.jsonl"
+        code = cli.main(["rollout", "--planner", "expert", "--alfred-dir", str(valid_seen_tar), "--limit", "2",
+                         "--size", "32", "--workers", "1", "--world", world, "--trace", str(trace), "--json"])
+        result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert code == 0 and result["world"] == world and result["success_rate"] == 100.0
+        places[world] = {step["place"] for line in trace.read_text().splitlines()
+                         for step in json.loads(line)["steps"]}
+    assert all("|" in place for place in places["scene"]) and not any("|" in place for place in places["plan"])
+    assert cli.main(["rollout", "--planner", "expert", "--alfred-dir", str(valid_seen_tar), "--limit", "1",
+                     "--world", "room"]) == 2
+    assert "unknown world 'room'" in capsys.readouterr().err
+    options = argparse.Namespace(alfred_dir=str(valid_seen_tar), episode=None, split="valid_seen", limit=2,
+                                 scene_objects=None, seed=0, failure_rate=0.0, size=32, step_limit=None,
+                                 camera=IDENTITY_CAMERA, scene_style=DEFAULT_SCENE_STYLE, world="plan")
+    assert [run.world for run in episode_runs(options)] == ["plan", "plan"]
+    options.world = None
+    assert [run.world for run in episode_runs(options)] == ["scene", "scene"]

@@ -45,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_scene_style_arg(command)
     add_camera_arg(command)
     add_navigate_arg(command, default_help="location; the Navigate convention of the expert plan replayed")
+    command.add_argument("--world", metavar="scene|plan",
+                         help="scene: each episode's own ALFRED room; plan: hapfi synth's world inferred from the plan "
+                              "(default: scene where the episode carries its scene)")
     command.add_argument("--classifier", help="instruction classifier for --planner film: a folder or a shipped "
                                               "name (default: the shipped film-classifier)")
     command.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
@@ -63,6 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_rollout(args: argparse.Namespace) -> int:
+    from hapfi_ros.alfred.executor import WORLDS
     from hapfi_ros.alfred.synth import Appearance, load_scene_objects
     from hapfi_ros.closed_loop import make_closed_loop_planner, rollout
     from hapfi_ros.evaluation.outcomes import format_summary, summarize
@@ -73,6 +77,8 @@ def run_rollout(args: argparse.Namespace) -> int:
         raise InvalidInput(f"--train-holdout selects train trajectories: give --split train (not {args.split!r})")
     if args.train_holdout is not None and not 0 < args.train_holdout < 1:
         raise InvalidInput(f"--train-holdout takes a fraction between 0 and 1, got {args.train_holdout}")
+    if args.world is not None and args.world not in WORLDS:
+        raise InvalidInput(f"unknown world {args.world!r}; expected one of {', '.join(WORLDS)}")
     if args.classifier and args.planner != "film":
         raise InvalidInput("--classifier applies to --planner film only")
     if args.navigate_target != "location" and args.planner != "expert":
@@ -98,7 +104,7 @@ def run_rollout(args: argparse.Namespace) -> int:
         outcomes = rollout(episodes, planner, args.seed, args.failure_rate, scene_objects, args.size,
                            args.batch_episodes, appearance=Appearance(args.camera, args.scene_style),
                            finished=None if trace is None else lambda episode: print(json.dumps(episode), file=trace),
-                           workers=args.workers)
+                           workers=args.workers, world=args.world)
     summary = summarize(outcomes)
     identity = {"checkpoint": args.checkpoint} if args.checkpoint else {"planner": args.planner}
     if args.checkpoint:
@@ -111,7 +117,7 @@ def run_rollout(args: argparse.Namespace) -> int:
     print(format_summary(name, summary))
     if args.json:
         print_json_last({**summary, **identity, "split": args.split, "failure_rate": args.failure_rate,
-                         "seed": args.seed, "size": args.size, "camera": args.camera.name,
+                         "seed": args.seed, "size": args.size, "camera": args.camera.name, "world": args.world,
                          "scene_style": args.scene_style,
                          **({"train_holdout": args.train_holdout} if args.train_holdout is not None else {})})
     return 0

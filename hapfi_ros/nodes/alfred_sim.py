@@ -133,7 +133,7 @@ def episode_runs(options: argparse.Namespace) -> list[EpisodeRun]:
         scene_objects = {**load_scene_objects(options.scene_objects, options.alfred_dir), **scene_objects}
     appearance = Appearance(options.camera, options.scene_style)
     return [EpisodeRun(episode, options.seed, options.failure_rate, scene_objects, options.size, options.step_limit,
-                       appearance) for episode in episodes]
+                       appearance, options.world) for episode in episodes]
 
 
 def main(args: list[str] | None = None) -> int:
@@ -158,6 +158,9 @@ def main(args: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=300, help="frame width and height in pixels (default 300)")
     parser.add_argument("--scene-objects", help="scene_objects.json for episodes whose bags do not carry their "
                                                 "floor plan's objects (default: the one beside the ALFRED data)")
+    parser.add_argument("--world", metavar="scene|plan",
+                        help="scene: each episode's own ALFRED room; plan: hapfi synth's world inferred from the plan "
+                             "(default: scene where the episode carries its scene)")
     add_scene_style_arg(parser)
     add_camera_arg(parser)
     add_driver_args(parser, "write plans, reports and outcomes to this new plan bag folder")
