@@ -18,7 +18,7 @@ PRESETS: tuple[str, ...] = ("small", "paper")
 #: What the instruction I is: the goal alone (the paper's setting), or the goal and ALFRED's step-by-step
 #: instructions (FILM's other setting; ``tokenizer.instruction_text``).
 INSTRUCTIONS: tuple[str, ...] = ("goal", "goal+steps")
-#: ``max_instruction_tokens`` of a goal+steps row: 99.8 % of ALFRED train annotations fit (median 87 tokens).
+#: ``max_instruction_tokens`` of a goal+steps row: 99.7 % of ALFRED train annotations fit (median 87 tokens).
 STEPS_INSTRUCTION_TOKENS = 256
 
 _ROW_INPUTS: dict[str, dict[str, bool]] = {
