@@ -118,8 +118,7 @@ def test_the_oracle_closed_loop_succeeds_through_injected_failures(episodes_by_t
             while not run.done:
                 run.execute(oracle.label(run.executor))
             outcome = run.outcome()
-            # a failure drawn on a Navigate of the expert's that is refused (already_there) never strikes
-            assert outcome["success"] and outcome["failures_planned"] > 0, (episode.episode_id, seed)
+            assert outcome["success"] and outcome["failures_injected"] > 0, (episode.episode_id, seed)
 
 
 def test_on_valid_seen_the_oracle_agrees_with_the_expert_and_completes_every_task_through_failures(

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hapfi_ros.alfred.executor import EpisodeRun, Executor, default_step_limit
+from hapfi_ros.alfred.executor import EpisodeRun, Executor, Failure, default_step_limit, planned_failures
 from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, TaskArguments, is_pickupable
 from hapfi_ros.alfred.scene_table import load_scene_table
 from hapfi_ros.alfred.scene_world import REACH_M
@@ -248,6 +248,22 @@ def test_failures_strike_the_kth_execution_whatever_the_planner(episodes_by_task
         assert injected["kind"] == WRONG_NAVIGATION and injected["step"] == navigations[failure.ordinal - 1]
         assert injected["shown"] != injected["intended"]
     assert not expert.outcome()["success"], "the open-loop expert does not see a silent wrong navigation"
+
+
+def test_a_failure_drawn_on_a_refused_step_strikes_the_next_executed_one(episodes_by_task) -> None:
+    episode = episodes_by_task["pick_and_place_simple"]
+    navigates = [index for index, step in enumerate(episode.steps) if step.subgoal.action == "Navigate"]
+    executed = [index != navigates[0] for index in range(len(episode.steps))]
+    first = {navigates[0]: WRONG_NAVIGATION}
+    assert planned_failures(episode, first) == [Failure(WRONG_NAVIGATION, "Navigate", 1)]
+    assert planned_failures(episode, first, executed) == [Failure(WRONG_NAVIGATION, "Navigate", 1)]
+    both = {navigates[0]: WRONG_NAVIGATION, navigates[1]: WRONG_NAVIGATION}
+    assert planned_failures(episode, both, executed) == [
+        Failure(WRONG_NAVIGATION, "Navigate", ordinal) for ordinal in range(1, min(2, len(navigates) - 1) + 1)], \
+        "one failure per executed step"
+    last = [index != navigates[-1] for index in range(len(episode.steps))]
+    assert planned_failures(episode, {navigates[-1]: WRONG_NAVIGATION}, last) == [
+        Failure(WRONG_NAVIGATION, "Navigate", len(navigates) - 1)], "else the one before"
 
 
 def test_failures_are_silent_and_retries_recover(episodes_by_task, scenes) -> None:

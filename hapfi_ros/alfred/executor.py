@@ -34,9 +34,11 @@ in the microwave when it is switched on is heated, in the basin when its faucet 
 the fridge when it is closed cooled.
 
 Injected failures: ``failure_rate`` is ``hapfi synth``'s (the share of episodes with failures, one or two
-each, drawn by ``synth.plan_failures`` on the expert plan). A failure drawn at the expert's k-th Navigate
-(or k-th PickupObject) strikes the k-th Navigate (PickupObject) that any planner executes with its
-preconditions met, retries included, so it depends on (seed, episode) only. Both are silent (reported as
+each, drawn by ``synth.plan_failures`` on the expert plan). A failure drawn at the k-th Navigate (or
+PickupObject) that the expert's replay executes strikes the k-th Navigate (PickupObject) that any planner
+executes with its preconditions met, retries included, so it depends on (seed, episode) only; one drawn on
+a step the world refuses (a Navigate to where the expert stands) strikes the next executed one
+(``planned_failures``). Both are silent (reported as
 success, as a robot that cannot tell would): a wrong navigation ends in front of another receptacle of the
 room (drawn from (seed, episode, failure)); a dropped object stays where it lay.
 """
@@ -44,6 +46,7 @@ room (drawn from (seed, episode, failure)); a dropped object stays where it lay.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,13 +112,33 @@ class Failure:
     ordinal: int
 
 
-def planned_failures(plan: Episode, failures: dict[int, str]) -> list[Failure]:
-    """``synth.plan_failures``' plan steps as the ordinal of their action among the plan's sub-goals."""
-    planned = []
+def planned_failures(plan: Episode, failures: dict[int, str], executed: Sequence[bool] | None = None) -> list[Failure]:
+    """``synth.plan_failures``' plan steps as the ordinal of their action among the plan's sub-goals that the
+    expert executes (``executed``, one per step: False where the world refuses it, such as a Navigate to where
+    the expert stands; default all). A failure drawn on a refused step strikes the next executed step of its
+    action (else the one before), one failure per step."""
+    executed = [True] * len(plan.steps) if executed is None else list(executed)
+    planned: list[Failure] = []
     for index, kind in sorted(failures.items()):
         action = plan.steps[index].subgoal.action
-        planned.append(Failure(kind, action, sum(step.subgoal.action == action for step in plan.steps[:index + 1])))
+        ordinals = list(range(1, sum(done and step.subgoal.action == action
+                                     for step, done in zip(plan.steps, executed, strict=True)) + 1))
+        free = [ordinal for ordinal in ordinals if not any(f.action == action and f.ordinal == ordinal
+                                                           for f in planned)]
+        before = sum(done and step.subgoal.action == action
+                     for step, done in zip(plan.steps[:index], executed[:index], strict=True))
+        later = [ordinal for ordinal in free if ordinal > before]
+        if free:
+            planned.append(Failure(kind, action, later[0] if later else free[-1]))
     return planned
+
+
+def expert_executes(plan: Episode, seed: int, scene: list[str], world: str | None) -> list[bool]:
+    """Per step of ``plan`` (the ``location`` convention), whether the expert's replay executes it without
+    failures (False: refused, such as a Navigate to where it stands); Stop counts as executed."""
+    executor = Executor(plan, seed, 0.0, {plan.floor_plan: scene}, size=16, world=world)
+    return [step.subgoal.action == "Stop" or executor.execute(step.subgoal, step.target).success
+            for step in plan.steps]
 
 
 def default_step_limit(episode: Episode) -> int:
@@ -156,7 +179,8 @@ class Executor:
             self.state, _ = initial_world(plan, self.scene, self.rng, self.builder)
         self.renderer = FrameRenderer.for_episode(plan, seed, size, self.state.class_view().receptacles, self.scene,
                                                   appearance)
-        self.failures = planned_failures(plan, plan_failures(plan, self.rng, failure_rate, self.state.receptacles))
+        drawn = plan_failures(plan, self.rng, failure_rate, self.state.receptacles)
+        self.failures = planned_failures(plan, drawn, expert_executes(plan, seed, self.scene, world)) if drawn else []
         self.changes = Changes()
         self.executed: Counter[str] = Counter()
 
