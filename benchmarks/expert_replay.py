@@ -19,7 +19,8 @@ from pathlib import Path
 
 from common import SHARED_ALFRED
 
-from hapfi_ros.alfred.executor import WORLDS, EpisodeRun
+from hapfi_ros.alfred.executor import EpisodeRun
+from hapfi_ros.alfred.scene_world import WORLDS
 from hapfi_ros.alfred.synth import load_scene_objects
 from hapfi_ros.alfred.trajectories import Episode, load_episodes
 

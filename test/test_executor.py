@@ -372,3 +372,15 @@ def test_what_the_agent_put_down_within_reach_can_be_taken_back(valid_seen_episo
     in_basin = executor.state.contents[basin].count(name)
     assert executor.execute(SubGoal("PickupObject", name)).success and executor.state.held == name
     assert executor.state.contents[basin].count(name) == in_basin - 1
+
+
+def test_synthetic_bags_show_the_episodes_own_room(valid_seen_episodes, alfred_scenes) -> None:
+    """``render_episode`` draws an episode that carries its scene in its own room, as the closed loop does."""
+    episode = valid_seen_episodes[7]
+    bag = render_episode(episode, 3, 64, 0.5, alfred_scenes)
+    run = EpisodeRun(episode, 3, 0.5, alfred_scenes, size=64)
+    assert bag.metadata["world"] == run.world == "scene"
+    assert np.array_equal(bag.steps[0].image, run.observation().image)
+    assert bag.steps[0].detections == run.observation().detections
+    plan = render_episode(episode, 3, 64, 0.5, alfred_scenes, world="plan")
+    assert plan.metadata["world"] == "plan" and not np.array_equal(plan.steps[0].image, bag.steps[0].image)

@@ -198,8 +198,8 @@ def test_plain_frames_of_real_episodes_stay_bit_for_bit(valid_seen_episodes, alf
     cases = [(100, 3, 64, 0.5, "1905fc0411965fbd"), (7, 0, 112, 0.0, "041dcdae804e37cd"),
              (250, 11, 300, 0.5, "b0dcd33ba2cb4d8d")]
     for index, seed, size, failure_rate, digest in cases:
-        assert frames_digest(render_episode(valid_seen_episodes[index], seed, size, failure_rate, alfred_scenes)) \
-            == digest
+        assert frames_digest(render_episode(valid_seen_episodes[index], seed, size, failure_rate, alfred_scenes,
+                                            world="plan")) == digest  # the world the shipped bags were drawn in
 
 
 def apple_colour(style, seed: int = 0) -> np.ndarray:

@@ -1,10 +1,10 @@
 """A symbolic ALFRED executor: any sub-goal applied to the simulated world, one step at a time, closed loop.
 
-Two worlds (``world``, WORLDS): ``scene``, the episode's own room as ALFRED set it (``scene_world``: every
-object of its ``scene.object_poses`` on or in its receptacle instance; the default where the episode carries
-its scene), and ``plan``, ``hapfi synth``'s world model (``world``) with starting places inferred so that
-ALFRED's own plan can be executed (``executable_world``; the default for episodes without their scene, such
-as the bundled bags), from the trajectory under the ``location`` convention and the
+Two worlds (``world``, ``scene_world.WORLDS``): ``scene``, the episode's own room as ALFRED set it
+(``scene_world``: every object of its ``scene.object_poses`` on or in its receptacle instance; the default
+where the episode carries its scene), and ``plan``, ``hapfi synth``'s world model (``world``) with starting
+places inferred so that ALFRED's own plan can be executed (``executable_world``; the default for episodes
+without their scene, such as older bags), from the trajectory under the ``location`` convention and the
 random stream of ``hapfi synth`` (``synth.episode_rng``): a seed gives every planner, under either Navigate
 convention, the same room and the same failures. Frames are drawn by synth's renderer with its detector
 noise. Effects are the world model's own (``WorldBuilder.apply``); the executor adds ALFRED's
@@ -55,7 +55,7 @@ from hapfi_ros.alfred.executable_world import ExecutableWorldBuilder
 from hapfi_ros.alfred.goals import CLEANED, COOLED, HEATED, Changes, Goal, is_pickupable
 from hapfi_ros.alfred.render import RENDER_VERSION, stable_hash
 from hapfi_ros.alfred.scene_table import load_scene_table
-from hapfi_ros.alfred.scene_world import SceneRoom, SceneWorldBuilder, has_scene
+from hapfi_ros.alfred.scene_world import SceneRoom, SceneWorldBuilder, world_of
 from hapfi_ros.alfred.synth import (
     DROP,
     WRONG_NAVIGATION,
@@ -85,24 +85,6 @@ from hapfi_ros.vocab import EMPTY, OPENABLE
 KNIVES: tuple[str, ...] = ("Knife", "ButterKnife")
 #: What switches on and off in ALFRED's plans.
 TOGGLEABLE: tuple[str, ...] = ("DeskLamp", "FloorLamp", "Faucet", "Microwave")
-#: The worlds an episode can be executed in (module docstring).
-WORLDS: tuple[str, ...] = ("scene", "plan")
-
-
-def world_of(episode: Episode, world: str | None, table: dict[str, dict] | None = None) -> str:
-    """The world an episode runs in: ``world``, or (None) ``scene`` where it carries its scene, else ``plan``."""
-    if world is not None and world not in WORLDS:
-        raise InvalidInput(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
-    if world == "plan" or (world is None and not episode.scene.get("object_poses")):
-        return "plan"
-    if not has_scene(episode, load_scene_table() if table is None else table):
-        if world is None:
-            return "plan"
-        raise InvalidInput(f"episode {episode.episode_id} has no ALFRED scene of {episode.floor_plan} (its "
-                           "object_poses, and the floor plan in the scene table): use the plan world")
-    return "scene"
-
-
 @dataclass(frozen=True)
 class Failure:
     """An injected failure: the ``ordinal``-th executed sub-goal of ``action`` (1-based) fails as ``kind``."""

@@ -58,7 +58,7 @@ import numpy as np
 
 from hapfi_ros.alfred.executable_world import ADDRESSING, addressed, starts_open
 from hapfi_ros.alfred.goals import Goal
-from hapfi_ros.alfred.scene_table import canonical, id_position, is_place
+from hapfi_ros.alfred.scene_table import canonical, id_position, is_place, load_scene_table
 from hapfi_ros.alfred.trajectories import Episode, object_type
 from hapfi_ros.alfred.world import (
     FIXTURES,
@@ -104,6 +104,24 @@ def identity(object_id: str, whole: bool = False) -> str:
 def has_scene(episode: Episode, table: dict[str, dict]) -> bool:
     """The episode carries its ALFRED scene and its floor plan is in the table (the scene world applies)."""
     return bool(episode.scene.get("object_poses")) and episode.floor_plan in table
+
+
+#: The worlds an episode can be executed in (``executor``): its own room, or the one inferred from its plan.
+WORLDS: tuple[str, ...] = ("scene", "plan")
+
+
+def world_of(episode: Episode, world: str | None, table: dict[str, dict] | None = None) -> str:
+    """The world an episode runs in: ``world``, or (None) ``scene`` where it carries its scene, else ``plan``."""
+    if world is not None and world not in WORLDS:
+        raise InvalidInput(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
+    if world == "plan" or (world is None and not episode.scene.get("object_poses")):
+        return "plan"
+    if not has_scene(episode, load_scene_table() if table is None else table):
+        if world is None:
+            return "plan"
+        raise InvalidInput(f"episode {episode.episode_id} has no ALFRED scene of {episode.floor_plan} (its "
+                           "object_poses, and the floor plan in the scene table): use the plan world")
+    return "scene"
 
 
 class SceneRoom:

@@ -36,8 +36,10 @@ from hapfi_ros.alfred.render import (
     stable_hash,
     style_metadata,
 )
+from hapfi_ros.alfred.scene_table import load_scene_table
+from hapfi_ros.alfred.scene_world import SceneRoom, SceneWorldBuilder, world_of
 from hapfi_ros.alfred.trajectories import Episode
-from hapfi_ros.alfred.world import WorldState, initial_world, is_fixed_receptacle
+from hapfi_ros.alfred.world import WorldBuilder, WorldState, initial_world, is_fixed_receptacle
 from hapfi_ros.cameras import DEFAULT_SCENE_STYLE, IDENTITY_CAMERA, SCENE_STYLES, CameraSpec, EpisodeCamera
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
@@ -229,15 +231,23 @@ class FrameRenderer:
 
 def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: float = 0.0,
                    scene_objects: dict[str, list[str]] | None = None,
-                   appearance: Appearance | None = None) -> SyntheticEpisode:
-    """Render one episode: deterministic for (episode, seed, size, failure_rate, appearance); the appearance
-    changes the frames only."""
+                   appearance: Appearance | None = None, world: str | None = None) -> SyntheticEpisode:
+    """Render one episode: deterministic for (episode, seed, size, failure_rate, appearance, world); the
+    appearance changes the frames only. ``world`` (``scene_world.WORLDS``): ``scene``, the episode's own ALFRED
+    room (``scene_world``, drawn class by class as the closed loop draws it), or ``plan``, the one inferred
+    from the plan; None: scene where the episode carries its scene."""
     scene_objects = load_scene_objects() if scene_objects is None else scene_objects
     scene = scene_objects.get(episode.floor_plan, [])
     rng = episode_rng(episode, seed)
-    state, builder = initial_world(episode, scene, rng)
+    builder: WorldBuilder
+    world = world_of(episode, world)
+    if world == "scene":
+        builder = SceneWorldBuilder(episode, SceneRoom(episode.floor_plan, load_scene_table(), scene), rng)
+        state = builder.initial_state()
+    else:
+        state, builder = initial_world(episode, scene, rng)
     appearance = appearance or Appearance()
-    renderer = FrameRenderer.for_episode(episode, seed, size, state.receptacles, scene, appearance)
+    renderer = FrameRenderer.for_episode(episode, seed, size, state.class_view().receptacles, scene, appearance)
     failures = plan_failures(episode, rng, failure_rate, state.receptacles)
     plan: list[tuple[int, SubGoal, bool, str | None]] = []
     for index, step in enumerate(episode.steps):
@@ -248,12 +258,12 @@ def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: f
     injected = []
     for number, (index, subgoal, recovery, failure) in enumerate(plan):
         stamp = step_stamp(number)
-        image, detections, drawn = renderer.render(state, stamp, rng)
+        image, detections, drawn = renderer.render(state.class_view(), stamp, rng)
         steps.append(EpisodeStep(number, stamp, image, detections, subgoal, recovery,
-                                 frame_labels(state, drawn, size)))
+                                 frame_labels(state.class_view(), drawn, size)))
         after = builder.apply(state, index, subgoal)
         if failure == WRONG_NAVIGATION:
-            shown = wrong_place(state, subgoal.object, rng)
+            shown = wrong_place(state, after.place if world == "scene" else subgoal.object, rng)
             after.location = after.place = shown
             injected.append({"step": number, "kind": failure, "intended": subgoal.object, "shown": shown})
         elif failure == DROP:
@@ -262,5 +272,6 @@ def render_episode(episode: Episode, seed: int, size: int = 300, failure_rate: f
         state = after
     metadata = {**episode.metadata("synthetic"), "steps": len(steps), "plan_steps": len(episode.steps),
                 "failures": injected, "seed": seed, "size": size, "failure_rate": failure_rate,
-                "render_version": RENDER_VERSION, **appearance.metadata(), "scene_objects": list(scene)}
+                "render_version": RENDER_VERSION, **appearance.metadata(), "scene_objects": list(scene),
+                "world": world}
     return SyntheticEpisode(metadata, episode.instruction, steps)

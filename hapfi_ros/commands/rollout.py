@@ -66,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_rollout(args: argparse.Namespace) -> int:
-    from hapfi_ros.alfred.executor import WORLDS
+    from hapfi_ros.alfred.scene_world import WORLDS
     from hapfi_ros.alfred.synth import Appearance, load_scene_objects
     from hapfi_ros.closed_loop import make_closed_loop_planner, rollout
     from hapfi_ros.evaluation.outcomes import format_summary, summarize
