@@ -17,6 +17,7 @@ Each episode ends with its ``EpisodeRun.outcome``; :mod:`hapfi_ros.evaluation.ou
 from __future__ import annotations
 
 import multiprocessing
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol, TypeVar
@@ -53,11 +54,13 @@ def in_workers(work: Callable[[int], Result], count: int, workers: int = 1) -> I
     """``work(0)``, ..., ``work(count - 1)``, yielded in that order; with ``workers`` > 1 in as many forked
     processes of one torch thread each (they inherit the loaded model and episodes; what ``work`` returns is
     pickled back). On 2 shared cores two one-thread processes beat one process of two threads several times
-    over (OpenMP threads wait for a busy core; docs/performance.md)."""
+    over (OpenMP threads wait for a busy core; docs/performance.md). Where this process has started CUDA,
+    which a forked child cannot use, everything runs here."""
     global _chunk_work
     if workers < 1:
         raise InvalidInput(f"workers must be at least 1, got {workers}")
-    if workers == 1 or count <= 1:
+    torch = sys.modules.get("torch")
+    if workers == 1 or count <= 1 or (torch is not None and torch.cuda.is_initialized()):
         yield from map(work, range(count))
         return
     _chunk_work = work
