@@ -184,10 +184,11 @@ def frames_digest(rendered) -> str:
     return digest.hexdigest()[:16]
 
 
-def test_plain_frames_stay_bit_for_bit_those_of_renderer_version_2(fixture_episodes, scenes):
-    """The shipped checkpoints and bags were made by these frames: the plain style must not move a bit
-    (digests taken before the randomised style was added)."""
-    assert RENDER_VERSION == 2
+def test_plain_frames_of_the_plan_world_stay_bit_for_bit_those_of_renderer_version_2(fixture_episodes, scenes):
+    """The shipped checkpoints and bags were made by these frames: the plain style in the plan world (the
+    fixture episodes carry no scene) must not move a bit (digests taken before the randomised style and
+    version 3's scene world were added)."""
+    assert RENDER_VERSION == 3
     digests = [frames_digest(render_episode(episode, 5, 96, 1.0, scenes)) for episode in fixture_episodes[:3]]
     assert digests == ["f1306c87ca7d8c51", "7f162f2e81952d99", "a14a7e7f10005dec"]
     explicit = render_episode(fixture_episodes[0], 5, 96, 1.0, scenes, Appearance(scene_style="plain"))

@@ -38,8 +38,10 @@ same in both styles at a seed, and the plain frames stay bit for bit what they w
 ``RENDER_VERSION`` counts changes to what both styles share (the world drawn, its layout, boxes and
 detections) and to the plain look; each bag records it beside its ``scene_style`` (``synth.Appearance``).
 The randomised style came with version 2 unchanged, because the plain frames, the detections and the
-shipped checkpoints and bags made of them are unchanged: bumping it would mark every version-2 bag
-stale for nothing. A later change to the randomised look bumps ``RANDOMISED_STYLE_VERSION``, recorded
+shipped checkpoints and bags made of them were unchanged. Version 3 is the episode's own room
+(``synth.render_episode`` draws the scene world where the episode carries its ALFRED scene): real
+trajectories render other rooms, so cached protocol renders of version 2 are stale; the plan world, which
+the fixture episodes and the bundled bags were drawn in, is unchanged. A later change to the randomised look bumps ``RANDOMISED_STYLE_VERSION``, recorded
 beside the style in randomised bags.
 """
 
@@ -60,7 +62,9 @@ from hapfi_ros.vocab import OBJECT_INDEX, OPENABLE
 #: Bumped whenever what a plain frame or a detection shows changes (module docstring); cached renders of another
 #: version are stale.
 #: 2: distractors include classes confusable with the episode's own (``world.CONFUSABLE``).
-RENDER_VERSION = 2
+#: 3: an episode that carries its ALFRED scene is drawn in its own room (``scene_world``); the plan world's
+#: frames are version 2's bit for bit.
+RENDER_VERSION = 3
 #: Bumped whenever the randomised style's look changes (recorded in randomised bags as ``style_version``).
 RANDOMISED_STYLE_VERSION = 1
 #: Side of the grid of ``frame_labels``' patch classes (the model's 14 x 14 patch grid).
