@@ -1,6 +1,6 @@
 """Issue 6 item 5: training samples (steps) per second and peak memory for each preset and Table 1 row.
 
-Each (preset, row) runs in its own process, forked from one that has loaded the episodes, so its peak
+Each (preset, row) runs in its own process, forked from one fresh process that has loaded the episodes, so its peak
 resident memory (VmHWM, counted from the fork) is its own. A process builds the model, tokenizer and
 optimizer as ``hapfi train`` does, draws batches of whole episodes (``episode_batches``; the language row
 from real ALFRED episodes, the visual rows rendered with failures as the trainer renders them) and times
@@ -18,6 +18,8 @@ from __future__ import annotations
 import copy
 import json
 import multiprocessing
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -174,6 +176,30 @@ def measure_full_recipes(quick: bool) -> dict:
     return result
 
 
+def measure_rows(quick: bool) -> dict:
+    """Every (preset, row) and the full row's recipes, each in a child forked from this process once it has
+    loaded the episodes; run in a fresh process, as no torch op may run before the forks (libgomp's threads do
+    not survive a fork: a child of a process that has run OpenMP waits for them forever). Progress on stderr."""
+    loaded()
+    rows = []
+    for preset in ("small", "paper"):
+        for row in ROWS:
+            measured = in_fork(measure_one, preset, row, quick)
+            rows.append(measured)
+            print(f"  {preset:5s} {row:11s} ({measured['parameters_m']:7.2f} M): {measured['samples_per_s']:9.2f} "
+                  f"samples/s ({measured['samples_per_s_with_batch_build']:9.2f} with batch build), peak "
+                  f"{measured['peak_rss_mib']:7.0f} MiB RSS ({measured['peak_training_mib']:7.0f} MiB for training)",
+                  file=sys.stderr, flush=True)
+    recipes = in_fork(measure_full_recipes, quick)
+    print(f"  small full row, float32: RGB ViT trained {recipes['rgb_trained']['samples_per_s']:.1f} samples/s; "
+          f"shipped recipe (frozen cached RGB, dropout 0.1) {recipes['shipped']['samples_per_s']:.1f}; "
+          f"without attention dropout {recipes['no_attention_dropout']['samples_per_s']:.1f} "
+          f"({recipes['no_attention_dropout_over_shipped']:.2f}x the shipped); caching "
+          f"{1000 * recipes['shipped']['cache_s_per_step']:.1f} ms per step once per render", file=sys.stderr,
+          flush=True)
+    return {"rows": rows, "full_recipes": recipes}
+
+
 def train_steps() -> int:
     if not TRAIN_TAR.exists():
         return TRAIN_STEPS
@@ -188,22 +214,12 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
     print(f"training (samples/s, peak memory per preset and row), {describe_machine(info)}", flush=True)
     if not VALID_SEEN_TAR.exists():
         raise FileNotFoundError(f"the training benchmark needs the ALFRED data at {VALID_SEEN_TAR}")
-    loaded()  # before any fork; no torch op runs in this process (OpenMP is not fork-safe once used)
-    rows = []
-    for preset in ("small", "paper"):
-        for row in ROWS:
-            measured = in_fork(measure_one, preset, row, quick)
-            rows.append(measured)
-            print(f"  {preset:5s} {row:11s} ({measured['parameters_m']:7.2f} M): {measured['samples_per_s']:9.2f} "
-                  f"samples/s ({measured['samples_per_s_with_batch_build']:9.2f} with batch build), peak "
-                  f"{measured['peak_rss_mib']:7.0f} MiB RSS ({measured['peak_training_mib']:7.0f} MiB for training)",
-                  flush=True)
-    recipes = in_fork(measure_full_recipes, quick)
-    print(f"  small full row, float32: RGB ViT trained {recipes['rgb_trained']['samples_per_s']:.1f} samples/s; "
-          f"shipped recipe (frozen cached RGB, dropout 0.1) {recipes['shipped']['samples_per_s']:.1f}; "
-          f"without attention dropout {recipes['no_attention_dropout']['samples_per_s']:.1f} "
-          f"({recipes['no_attention_dropout_over_shipped']:.2f}x the shipped); caching "
-          f"{1000 * recipes['shipped']['cache_s_per_step']:.1f} ms per step once per render", flush=True)
+    command = [sys.executable, __file__, "--rows"] + (["--quick"] if quick else [])
+    done = subprocess.run(command, stdout=subprocess.PIPE, text=True, timeout=1800)  # its progress on stderr
+    if done.returncode != 0:
+        raise RuntimeError(f"training benchmark failed ({done.returncode})")
+    measured = json.loads(done.stdout.strip().splitlines()[-1])
+    rows, recipes = measured["rows"], measured["full_recipes"]
     steps = TRAIN_STEPS if quick else train_steps()
     lang = next(r for r in rows if r["preset"] == "small" and r["row"] == "lang")
     epoch_s = steps / lang["samples_per_s_with_batch_build"]
@@ -218,11 +234,14 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
 if __name__ == "__main__":
     parser = standard_arguments(__doc__.split("\n\n")[0])
     parser.add_argument("--one", nargs=2, metavar=("PRESET", "ROW"), help="measure one (preset, row), print JSON")
+    parser.add_argument("--rows", action="store_true", help="measure every (preset, row) and the recipes, print JSON")
     parser.add_argument("--full-recipes", action="store_true",
                         help="measure the small full row's training recipes against each other, print JSON")
     arguments = parser.parse_args()
     if arguments.full_recipes:
         print(json.dumps(measure_full_recipes(arguments.quick)))
+    elif arguments.rows:
+        print(json.dumps(measure_rows(arguments.quick)))
     elif arguments.one:
         print(json.dumps(measure_one(*arguments.one, arguments.quick)))
     else:
