@@ -4,11 +4,13 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
+from hapfi_ros.alfred.bags import find_episode_bags
 from hapfi_ros.cli import main
 from hapfi_ros.model.heads import subgoal_loss
 from hapfi_ros.training.dataset import episode_batches, history_strings
@@ -144,7 +146,8 @@ def test_visual_rows_train_on_rendered_episodes_and_need_frames_to_evaluate(tmp_
     assert "needs camera frames" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(tmp_path / "full"), "--bags", "bags", "--json"]) == 0
     result = last_json(capsys)
-    assert result["episodes"] == 10 and result["recovery_steps"] > 0 and "recovery_total" in result
+    assert result["episodes"] == len(find_episode_bags(Path("bags")))
+    assert result["recovery_steps"] > 0 and "recovery_total" in result
     assert result["per_step_kind"]["recovery"]["steps"] == result["recovery_steps"]
     assert main(["evaluate", "--checkpoint", str(tmp_path / "full"), "--bags", "bags", "--json",
                  "--ablate", "frames"]) == 0
