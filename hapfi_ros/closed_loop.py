@@ -55,12 +55,15 @@ def in_workers(work: Callable[[int], Result], count: int, workers: int = 1) -> I
     processes of one torch thread each (they inherit the loaded model and episodes; what ``work`` returns is
     pickled back). On 2 shared cores two one-thread processes beat one process of two threads several times
     over (OpenMP threads wait for a busy core; docs/performance.md). Where this process has started CUDA,
-    which a forked child cannot use, everything runs here."""
+    which a forked child cannot use, or runs torch on more than one thread (a child forked after libgomp's
+    thread pool started can wait for ever: seen with ``benchmarks/run_all.py``), everything runs here: give
+    the process one thread (``hapfi rollout`` does; a training: ``OMP_NUM_THREADS=1``) to share the work out."""
     global _chunk_work
     if workers < 1:
         raise InvalidInput(f"workers must be at least 1, got {workers}")
     torch = sys.modules.get("torch")
-    if workers == 1 or count <= 1 or (torch is not None and torch.cuda.is_initialized()):
+    if workers == 1 or count <= 1 or (torch is not None and (torch.cuda.is_initialized()
+                                                              or torch.get_num_threads() > 1)):
         yield from map(work, range(count))
         return
     _chunk_work = work

@@ -197,8 +197,17 @@ class StuckOnSofa(RefusedFirstPlanner):
 
 
 def test_collection_in_workers_is_the_collection_in_one_process(planner, episodes, scenes) -> None:
-    alone = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes, batch_episodes=1)
-    shared = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes, batch_episodes=1, workers=2)
+    """On one torch thread (workers fork only then: ``closed_loop.in_workers``) two processes collect what one does."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        alone = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes, batch_episodes=1)
+        shared = collect(planner, episodes, seed=2, failure_rate=1.0, scene_objects=scenes, batch_episodes=1,
+                         workers=2)
+    finally:
+        torch.set_num_threads(threads)
     assert (shared.episodes, shared.cut, shared.states) == (alone.episodes, alone.cut, alone.states)
     for mine, theirs in zip(shared.sequences, alone.sequences, strict=True):
         assert (mine.episode_id, mine.subgoals, mine.history, mine.recovery, mine.detections) == (

@@ -152,6 +152,24 @@ def test_rollout_command_refuses_bad_arguments(extra, message, tmp_path, capsys)
     assert code == 2 and message in capsys.readouterr().err
 
 
+def test_workers_fork_only_from_a_one_thread_process() -> None:
+    """A child forked after libgomp's pool started can hang: with more than one torch thread the work stays here."""
+    import os
+
+    import torch
+
+    from hapfi_ros.closed_loop import in_workers
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert set(in_workers(lambda index: os.getpid(), 4, workers=2)) == {os.getpid()}
+        torch.set_num_threads(1)
+        assert set(in_workers(lambda index: os.getpid(), 4, workers=2)) - {os.getpid()}
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_workers_give_the_outcomes_and_traces_of_one_process(fixture_episodes, scenes) -> None:
     """Batches shared out to two forked processes (one torch thread each): the same outcomes and traces, in episode
     order, as the batches run in this process on one thread."""
