@@ -189,7 +189,7 @@ def rollout(episodes: Sequence[Episode], planner: ClosedLoopPlanner, seed: int =
     ``finished`` is given every run's ``trace`` in episode order (e.g. to write it); ``appearance``: what the
     frames look like (``synth.Appearance``: the camera); ``workers`` > 1: the batches of ``batch_episodes``
     are shared out to that many processes (``in_workers``), each batch run as in one process; ``world``:
-    ``executor.WORLDS`` (None: the scene world where the episode carries its scene); the expert's replay goes
+    ``scene_world.WORLDS`` (None: the scene world where the episode carries its scene); the expert's replay goes
     to ALFRED's instances (``Step.target``)."""
     from tqdm import tqdm
 
