@@ -57,9 +57,18 @@ def end_with(process: ExecuteProcess, what: str) -> RegisterEventHandler:
     return RegisterEventHandler(OnProcessExit(target_action=process, on_exit=on_exit))
 
 
-def driver(executable: str, arguments: list[str]) -> list:
-    """The node that drives the planner (``alfred_player``, ``alfred_sim``) with ``arguments``, in the
-    planner's namespace and with its remaps, and the end of the launch when it exits."""
-    node = Node(package="hapfi_ros", executable=executable, namespace=LaunchConfiguration("namespace"),
-                output="screen", arguments=arguments, remappings=remappings())
-    return [node, end_with(node, executable)]
+def driver(executable: str, options: tuple[str, ...]) -> OpaqueFunction:
+    """The node that drives the planner (``alfred_player``, ``alfred_sim``), in the planner's namespace and
+    with its remaps, given ``--<option> <value>`` for each launch argument of ``options`` (``--record`` only
+    when ``record`` is set), and the end of the launch when it exits."""
+    def actions(context: LaunchContext) -> list:
+        def value(name: str) -> str:
+            return LaunchConfiguration(name).perform(context)
+
+        arguments = [word for name in options for word in (f"--{name.replace('_', '-')}", value(name))]
+        if value("record"):
+            arguments += ["--record", value("record")]
+        node = Node(package="hapfi_ros", executable=executable, namespace=LaunchConfiguration("namespace"),
+                    output="screen", arguments=arguments, remappings=remappings())
+        return [node, end_with(node, executable)]
+    return OpaqueFunction(function=actions)

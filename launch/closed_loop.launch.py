@@ -10,26 +10,13 @@ a planner that fails to start shuts alfred_sim down and ends the launch with 1.
 
 from pathlib import Path
 
-from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription, OpaqueFunction
-from launch.launch_context import LaunchContext
+from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription
 from launch.launch_description import LaunchDescription
 from launch.launch_description_sources import PythonLaunchDescriptionSource
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import PathJoinSubstitution
 from launch_ros.substitutions import FindPackageShare
 
 from hapfi_ros.launching import driver
-
-
-def sim_actions(context: LaunchContext) -> list:
-    """``alfred_sim`` with the arguments given, and the end of the launch when it exits."""
-    def value(name: str) -> str:
-        return LaunchConfiguration(name).perform(context)
-
-    arguments = ["--episode", value("episode"), "--failure-rate", value("failure_rate"), "--seed", value("seed"),
-                 "--detections-format", value("detections_format"), "--timeout", value("timeout")]
-    if value("record"):
-        arguments += ["--record", value("record")]
-    return driver("alfred_sim", arguments)
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -45,5 +32,5 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("detections_format", default_value="json",
                               description="json or vision_msgs: the detections alfred_sim sends, the planner reads"),
         IncludeLaunchDescription(PythonLaunchDescriptionSource(str(Path(__file__).with_name("planner.launch.py")))),
-        OpaqueFunction(function=sim_actions),
+        driver("alfred_sim", ("episode", "failure_rate", "seed", "detections_format", "timeout")),
     ])

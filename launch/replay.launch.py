@@ -10,26 +10,13 @@ with 1. ``detections_format:=vision_msgs`` sends and reads the detections as ``v
 
 from pathlib import Path
 
-from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription, OpaqueFunction
-from launch.launch_context import LaunchContext
+from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription
 from launch.launch_description import LaunchDescription
 from launch.launch_description_sources import PythonLaunchDescriptionSource
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import PathJoinSubstitution
 from launch_ros.substitutions import FindPackageShare
 
 from hapfi_ros.launching import driver
-
-
-def player_actions(context: LaunchContext) -> list:
-    """``alfred_player`` with the arguments given, and the end of the launch when it exits."""
-    def value(name: str) -> str:
-        return LaunchConfiguration(name).perform(context)
-
-    arguments = ["--episode", value("episode"), "--detections-format", value("detections_format"),
-                 "--timeout", value("timeout")]
-    if value("record"):
-        arguments += ["--record", value("record")]
-    return driver("alfred_player", arguments)
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -42,5 +29,5 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("detections_format", default_value="json",
                               description="json or vision_msgs: the detections the player sends, the planner reads"),
         IncludeLaunchDescription(PythonLaunchDescriptionSource(str(Path(__file__).with_name("planner.launch.py")))),
-        OpaqueFunction(function=player_actions),
+        driver("alfred_player", ("episode", "detections_format", "timeout")),
     ])
