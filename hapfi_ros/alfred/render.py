@@ -41,8 +41,8 @@ The randomised style came with version 2 unchanged, because the plain frames, th
 shipped checkpoints and bags made of them were unchanged. Version 3 is the episode's own room
 (``synth.render_episode`` draws the scene world where the episode carries its ALFRED scene): real
 trajectories render other rooms, so cached protocol renders of version 2 are stale; the plan world, which
-the fixture episodes and the bundled bags were drawn in, is unchanged. A later change to the randomised look bumps ``RANDOMISED_STYLE_VERSION``, recorded
-beside the style in randomised bags.
+the fixture episodes and the bundled bags were drawn in, is unchanged. A later change to the randomised
+look bumps ``RANDOMISED_STYLE_VERSION``, recorded beside the style in randomised bags.
 """
 
 from __future__ import annotations
