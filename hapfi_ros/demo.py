@@ -86,9 +86,11 @@ def _run_beside(planner: subprocess.Popen, planner_log: Path, command: list[str]
 
 
 def load_protocol() -> dict:
-    """The full protocol's figures (``bags/protocol.json``), with the file's ``path``."""
+    """The full protocol's figures (``bags/protocol.json``), with the file's ``path`` and its shipped ``name``
+    (what the demo prints: it resolves from any directory, and the printed lines stay as long as they are
+    whatever the checkout's path)."""
     path = find_shipped_path("bags", PROTOCOL_FILE)
-    return {**json.loads(path.read_text()), "path": str(path)}
+    return {**json.loads(path.read_text()), "path": str(path), "name": f"bags/{PROTOCOL_FILE}"}
 
 
 def comparison_table(replay: dict, closed: dict, failure_rate: float, seed: int, protocol: dict,
@@ -114,9 +116,9 @@ def comparison_table(replay: dict, closed: dict, failure_rate: float, seed: int,
     widths = [max(len(row[column]) for row in rows) for column in range(2)]
     lines = [f"{label:<{widths[0]}}  {demo:<{widths[1]}}  {full}".rstrip() for label, demo, full in rows]
     if not (taught_row or looped_row):
-        lines.append(f"no protocol figures for {checkpoint} in {protocol['path']}")
+        lines.append(f"no protocol figures for {checkpoint} in {protocol['name']}")
     lines += [f"the protocol's figures: {taught['source'].split(',')[0]} (Table 1) and "
-              f"{looped['source'].split(',')[0]}, copied in {protocol['path']}",
+              f"{looped['source'].split(',')[0]}, copied in {protocol['name']}",
               f"rerun them: `{taught['rerun']}` (teacher forced), `{looped['rerun']}` (closed loop)",
               f"({replay['episodes']} episodes leave several points of sampling noise either way)"]
     return "\n".join(lines)
