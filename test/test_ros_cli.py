@@ -211,8 +211,8 @@ def test_planner_launch_starts_the_planner_in_its_namespace_with_its_remaps(ros_
                            lambda r: r.stdout.startswith("active") or launch.poll() is not None, ACTIVE_TIMEOUT_S,
                            "/robot1/hapfi_planner active")
         assert state.stdout.startswith("active"), state.stdout + log.read_text()
-        nodes = run_sourced(["ros2", "node", "list", "--no-daemon", "--spin-time", "2"], env)
-        assert "/robot1/hapfi_planner" in nodes.stdout.split(), nodes.stdout
+        ros2_until(["node", "list", "--no-daemon", "--spin-time", "2"], env,
+                   lambda r: "/robot1/hapfi_planner" in r.stdout.split(), what="/robot1/hapfi_planner in node list")
         info = ros2_until(["node", "info", "--no-daemon", "--spin-time", "2", "/robot1/hapfi_planner"], env,
                           lambda r: "Subscribers:" in r.stdout, what="node info")
         assert "/robot1/front/image_raw: sensor_msgs/msg/Image" in info.stdout, info.stdout

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -226,9 +227,12 @@ def read_episode_bag(folder: str | Path) -> SyntheticEpisode:
 def read_episode_metadata(folder: str | Path) -> dict:
     """An episode bag's ``alfred/episode`` metadata (its first message), without reading the frames."""
     folder = Path(folder)
-    for topic, _, message in iter_bag_messages(folder):
-        if topic == "alfred/episode":
-            return _json(folder, topic, message.data)
+    # Closed here, not when the generator is collected: an interrupt that arrives while the reader closes must
+    # stop the program, not be printed as "Exception ignored" and lost.
+    with closing(iter_bag_messages(folder)) as messages:
+        for topic, _, message in messages:
+            if topic == "alfred/episode":
+                return _json(folder, topic, message.data)
     raise BagError(f"bag {folder} has no alfred/episode message")
 
 
