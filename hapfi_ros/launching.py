@@ -1,4 +1,5 @@
-"""What the package's launch files (``launch/*.launch.py``) share: the topic remaps and how a launch ends.
+"""What the package's launch files (``launch/*.launch.py``) share: the topic remaps, the arguments and node of
+the process that drives the planner, and how a launch ends.
 
 ``ros2 launch`` (launch 3.4) returns 1 only when an exception reaches its event loop: a ``Shutdown`` event,
 whatever its reason, ends it with 0 (measured: a process exiting with 2, then ``Shutdown``, gives 0). So a
@@ -11,13 +12,14 @@ Imported by the launch files only (it needs the ``launch`` packages, which the n
 
 from __future__ import annotations
 
-from launch.actions import EmitEvent, ExecuteProcess, OpaqueFunction, RegisterEventHandler
+from launch.actions import DeclareLaunchArgument, EmitEvent, ExecuteProcess, OpaqueFunction, RegisterEventHandler
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.events.process import ProcessExited
 from launch.launch_context import LaunchContext
-from launch.substitutions import LaunchConfiguration
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
+from launch_ros.substitutions import FindPackageShare
 
 from hapfi_ros.topics import CAMERA, DETECTIONS, INSTRUCTION
 
@@ -55,6 +57,22 @@ def end_with(process: ExecuteProcess, what: str) -> RegisterEventHandler:
         return [EmitEvent(event=Shutdown(reason=f"{what} finished"))]
 
     return RegisterEventHandler(OnProcessExit(target_action=process, on_exit=on_exit))
+
+
+def driver_arguments(executable: str, runs: str) -> list[DeclareLaunchArgument]:
+    """The launch arguments of a launch file whose ``executable`` drives the planner: ``episode`` (what it
+    ``runs``; default: the bundled bags), ``record``, ``timeout`` and ``detections_format``."""
+    bundled = PathJoinSubstitution([FindPackageShare("hapfi_ros"), "bags"])
+    return [
+        DeclareLaunchArgument("episode", default_value=bundled,
+                              description=f"episode bag(s) to {runs} (default: the bundled bags)"),
+        DeclareLaunchArgument("record", default_value="", description="plan bag folder to write (empty: none)"),
+        DeclareLaunchArgument("timeout", default_value="60",
+                              description="seconds to wait for the planner (it loads its model) and each answer"),
+        DeclareLaunchArgument("detections_format", default_value="json",
+                              description=f"json or vision_msgs: the detections {executable} sends, the planner "
+                                          "reads"),
+    ]
 
 
 def driver(executable: str, options: tuple[str, ...]) -> OpaqueFunction:

@@ -13,24 +13,16 @@ from pathlib import Path
 from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription
 from launch.launch_description import LaunchDescription
 from launch.launch_description_sources import PythonLaunchDescriptionSource
-from launch.substitutions import PathJoinSubstitution
-from launch_ros.substitutions import FindPackageShare
 
-from hapfi_ros.launching import driver
+from hapfi_ros.launching import driver, driver_arguments
 
 
 def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
-        DeclareLaunchArgument("episode", default_value=PathJoinSubstitution([FindPackageShare("hapfi_ros"), "bags"]),
-                              description="episode bag(s) to run closed loop (default: the bundled bags)"),
+        *driver_arguments("alfred_sim", "run closed loop"),
         DeclareLaunchArgument("failure_rate", default_value="0.5",
                               description="share of the episodes with injected failures"),
         DeclareLaunchArgument("seed", default_value="0", description="world, frame and failure seed"),
-        DeclareLaunchArgument("record", default_value="", description="plan bag folder to write (empty: none)"),
-        DeclareLaunchArgument("timeout", default_value="60",
-                              description="seconds to wait for the planner (it loads its model) and each answer"),
-        DeclareLaunchArgument("detections_format", default_value="json",
-                              description="json or vision_msgs: the detections alfred_sim sends, the planner reads"),
         IncludeLaunchDescription(PythonLaunchDescriptionSource(str(Path(__file__).with_name("planner.launch.py")))),
         driver("alfred_sim", ("episode", "failure_rate", "seed", "detections_format", "timeout")),
     ])

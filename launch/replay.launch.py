@@ -10,24 +10,16 @@ with 1. ``detections_format:=vision_msgs`` sends and reads the detections as ``v
 
 from pathlib import Path
 
-from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription
+from launch.actions import IncludeLaunchDescription
 from launch.launch_description import LaunchDescription
 from launch.launch_description_sources import PythonLaunchDescriptionSource
-from launch.substitutions import PathJoinSubstitution
-from launch_ros.substitutions import FindPackageShare
 
-from hapfi_ros.launching import driver
+from hapfi_ros.launching import driver, driver_arguments
 
 
 def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
-        DeclareLaunchArgument("episode", default_value=PathJoinSubstitution([FindPackageShare("hapfi_ros"), "bags"]),
-                              description="episode bag(s) to replay (default: the bundled bags)"),
-        DeclareLaunchArgument("record", default_value="", description="plan bag folder to write (empty: none)"),
-        DeclareLaunchArgument("timeout", default_value="60",
-                              description="seconds to wait for the planner (it loads its model) and each answer"),
-        DeclareLaunchArgument("detections_format", default_value="json",
-                              description="json or vision_msgs: the detections the player sends, the planner reads"),
+        *driver_arguments("alfred_player", "replay"),
         IncludeLaunchDescription(PythonLaunchDescriptionSource(str(Path(__file__).with_name("planner.launch.py")))),
         driver("alfred_player", ("episode", "detections_format", "timeout")),
     ])
