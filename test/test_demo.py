@@ -5,7 +5,6 @@ and ``hapfi synth --every`` keeps every K-th episode, each rendered as in the wh
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import pytest
@@ -78,11 +77,15 @@ def test_the_comparison_puts_the_protocol_beside_the_demo(checkpoint):
     replay = {"episodes": 30, "steps": 367, "total": 90.19, "recovery_total": 100.0, "recovery_steps": 26}
     closed = {"episodes": 30, "episodes_succeeded": 20, "success_rate": 66.67, "episodes_with_failures": 15,
               "episodes_recovered": 9}
-    text = comparison_table(replay, closed, 0.5, 0, load_protocol(), checkpoint)
+    protocol = load_protocol()
+    text = comparison_table(replay, closed, 0.5, 0, protocol, checkpoint)
     assert "90.19" in text and "20 of 30" in text and "9 of 15" in text
     assert "make evaluate" in text and "docs/results.md" in text
     if checkpoint == "hapfi-full":
-        assert re.search(r"87\.69", text) and "67.3" in text and "257 of 389" in text
+        replayed = protocol["replay"]["checkpoints"][checkpoint]
+        looped = protocol["closed_loop"]["checkpoints"][checkpoint]
+        assert f"{replayed['total']:.2f}" in text and f"{looped['success']:.1f} %" in text
+        assert f"{looped['episodes_recovered']} of {looped['episodes_with_failures']}" in text
     else:
         assert "no protocol figures for my-own-model" in text
     assert all(len(line) <= 120 for line in text.splitlines()), text
