@@ -119,7 +119,8 @@ def comparison_table(replay: dict, closed: dict, failure_rate: float, seed: int,
         lines.append(f"no protocol figures for {checkpoint} in {protocol['name']}")
     lines += [f"the protocol's figures: {taught['source'].split(',')[0]} (Table 1) and "
               f"{looped['source'].split(',')[0]}, copied in {protocol['name']}",
-              f"rerun them: `{taught['rerun']}` (teacher forced), `{looped['rerun']}` (closed loop)",
+              f"rerun them: `{taught['rerun']}` (teacher forced),",
+              f"  `{looped['rerun']}` (closed loop)",
               f"({replay['episodes']} episodes leave several points of sampling noise either way)"]
     return "\n".join(lines)
 
