@@ -35,16 +35,18 @@ SAME_CLASS = {"ButterKnife": "Knife"}
 
 def read_traces(path: str | Path) -> list[dict]:
     """The episode traces of a ``--trace`` JSON-lines file."""
-    traces = []
     try:
         with open(path) as lines:
-            for number, line in enumerate(lines, 1):  # noqa: B007 (named in the error below)
-                if line.strip():
-                    traces.append(json.loads(line))
+            numbered = [(number, line) for number, line in enumerate(lines, 1) if line.strip()]
     except OSError as error:
         raise InvalidInput(f"cannot read the trace {path}: {error.strerror}") from None
-    except json.JSONDecodeError as error:
-        raise InvalidInput(f"{path} line {number}: not JSON ({error.msg}); pass a hapfi rollout --trace file") from None
+    traces = []
+    for number, line in numbered:
+        try:
+            traces.append(json.loads(line))
+        except json.JSONDecodeError as error:
+            raise InvalidInput(f"{path} line {number}: not JSON ({error.msg}); pass a hapfi rollout --trace "
+                               "file") from None
     if not traces or not all(isinstance(t, dict) and {"steps", "expert_plan", "outcome"} <= t.keys() for t in traces):
         raise InvalidInput(f"{path} holds no hapfi rollout --trace episodes (steps, expert_plan, outcome)")
     return traces
@@ -97,11 +99,13 @@ def cause_counts(traces: Iterable[dict]) -> Counter:
 
 def causes_table(named: Sequence[tuple[str, list[dict]]]) -> str:
     """One row per trace: its failed episodes by cause, all failed, all episodes."""
-    rows = [(name, {**cause_counts(traces), "failed": sum(cause_counts(traces).values()), "episodes": len(traces)})
-            for name, traces in named]
     columns = [(cause, cause) for cause in CAUSES] + [("failed", "failed"), ("episodes", "episodes")]
-    return format_table([(name, {key: counts.get(key, 0) for key, _ in columns}) for name, counts in rows],
-                        "Trace", columns)
+    rows = []
+    for name, traces in named:
+        counts = cause_counts(traces)  # each trace classified once
+        rows.append((name, {**{cause: counts[cause] for cause in CAUSES}, "failed": sum(counts.values()),
+                            "episodes": len(traces)}))
+    return format_table(rows, "Trace", columns)
 
 
 def main(argv: list[str] | None = None) -> int:
