@@ -59,6 +59,11 @@ def end_with(process: ExecuteProcess, what: str) -> RegisterEventHandler:
     return RegisterEventHandler(OnProcessExit(target_action=process, on_exit=on_exit))
 
 
+#: The launch arguments of ``driver_arguments`` that ``driver`` passes on as ``--<option> <value>`` (``record``
+#: is passed only when set).
+DRIVER_OPTIONS = ("episode", "detections_format", "timeout")
+
+
 def driver_arguments(executable: str, runs: str) -> list[DeclareLaunchArgument]:
     """The launch arguments of a launch file whose ``executable`` drives the planner: ``episode`` (what it
     ``runs``; default: the bundled bags), ``record``, ``timeout`` and ``detections_format``."""
@@ -75,15 +80,16 @@ def driver_arguments(executable: str, runs: str) -> list[DeclareLaunchArgument]:
     ]
 
 
-def driver(executable: str, options: tuple[str, ...]) -> OpaqueFunction:
+def driver(executable: str, options: tuple[str, ...] = ()) -> OpaqueFunction:
     """The node that drives the planner (``alfred_player``, ``alfred_sim``), in the planner's namespace and
-    with its remaps, given ``--<option> <value>`` for each launch argument of ``options`` (``--record`` only
-    when ``record`` is set), and the end of the launch when it exits."""
+    with its remaps, given ``--<option> <value>`` for each launch argument of ``DRIVER_OPTIONS`` and then of
+    ``options`` (``--record`` only when ``record`` is set), and the end of the launch when it exits."""
     def actions(context: LaunchContext) -> list:
         def value(name: str) -> str:
             return LaunchConfiguration(name).perform(context)
 
-        arguments = [word for name in options for word in (f"--{name.replace('_', '-')}", value(name))]
+        arguments = [word for name in (*DRIVER_OPTIONS, *options)
+                     for word in (f"--{name.replace('_', '-')}", value(name))]
         if value("record"):
             arguments += ["--record", value("record")]
         node = Node(package="hapfi_ros", executable=executable, namespace=LaunchConfiguration("namespace"),

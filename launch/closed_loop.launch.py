@@ -24,5 +24,5 @@ def generate_launch_description() -> LaunchDescription:
                               description="share of the episodes with injected failures"),
         DeclareLaunchArgument("seed", default_value="0", description="world, frame and failure seed"),
         IncludeLaunchDescription(PythonLaunchDescriptionSource(str(Path(__file__).with_name("planner.launch.py")))),
-        driver("alfred_sim", ("episode", "failure_rate", "seed", "detections_format", "timeout")),
+        driver("alfred_sim", ("failure_rate", "seed")),
     ])

@@ -21,5 +21,5 @@ def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
         *driver_arguments("alfred_player", "replay"),
         IncludeLaunchDescription(PythonLaunchDescriptionSource(str(Path(__file__).with_name("planner.launch.py")))),
-        driver("alfred_player", ("episode", "detections_format", "timeout")),
+        driver("alfred_player"),
     ])
