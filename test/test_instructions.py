@@ -30,7 +30,7 @@ from hapfi_ros.streaming import StreamingPlanner
 from hapfi_ros.training.dataset import from_episode, from_synthetic, make_batch
 
 from .conftest import FIXTURE_ALFRED
-from .test_model import TEXTS, tiny_model
+from .test_model import TEXTS, TINY, tiny_model
 
 GOAL = "Put a chilled plate on the counter left of the sink."
 STEPS = ("Turn left and walk to the counter.", "Pick up the plate.", "Cool the plate in the fridge.")
@@ -157,3 +157,22 @@ def test_a_goal_steps_checkpoint_gets_the_steps_through_the_planning_session(tmp
         with_steps = goal_only._instruction[0]
         goal_only.reset(GOAL)
     assert torch.equal(with_steps, goal_only._instruction[0])
+
+
+def test_a_goal_steps_row_started_from_a_goal_row_keeps_its_tokenizer_and_its_text_positions(tmp_path, capsys):
+    from hapfi_ros.training.trainer import TrainOptions, build_model
+
+    tokenizer = steps_tokenizer()
+    source = tiny_model("lang", tokenizer, max_instruction_tokens=16)
+    save_checkpoint(tmp_path / "goal", source, tokenizer, {})
+    episodes = episodes_from_trajectory(*reversed(fixture_trajectory()), "train")
+    options = TrainOptions(alfred_dir="", out=str(tmp_path / "steps"), instructions="goal+steps",
+                           init_from=str(tmp_path / "goal"),
+                           overrides=json.dumps({**TINY, "max_instruction_tokens": 64}))
+    model, kept, warm = build_model(options, episodes, "cpu")
+    assert "its tokenizer is kept" in capsys.readouterr().out
+    assert model.config.instructions == "goal+steps" and kept.to_str() == tokenizer.to_str()
+    [name] = [name for name in model.state_dict() if name.endswith("position_embeddings.weight")]
+    old, new = source.state_dict()[name], model.state_dict()[name]
+    assert name in warm and len(new) > len(old) and torch.equal(new[:len(old)], old)
+    assert not torch.equal(new[len(old):], torch.zeros_like(new[len(old):]))  # beyond: initialised, to learn

@@ -345,7 +345,9 @@ def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
     Tensors of the same name and shape are copied. A head's first layer that reads F = [vision, text]
     where the source read F = [text] gets the source's weights for the text columns and keeps its own
     random initialisation for the vision columns: zeros there would pass no gradient back to the
-    vision side, which then learns from the first update only through the fusion residuals.
+    vision side, which then learns from the first update only through the fusion residuals. A text
+    position table of another length (a goal+steps row from a goal row) gets the source's positions
+    where both have them; positions beyond the source's keep their initialisation.
     Returns the names copied.
     """
     target, copied = model.state_dict(), []
@@ -358,6 +360,9 @@ def warm_start(model: HAPFI, source: HAPFI) -> list[str]:
             elif name.startswith("heads.") and target[name].dim() == 2 and \
                     target[name].shape[1] == value.shape[1] + model.config.vision_width:
                 target[name][:, model.config.vision_width:].copy_(value)
+            elif name.endswith("position_embeddings.weight") and target[name].shape[1:] == value.shape[1:]:
+                shared = min(len(value), len(target[name]))
+                target[name][:shared].copy_(value[:shared])
             else:
                 continue
             copied.append(name)
@@ -510,9 +515,10 @@ def build_model(options: TrainOptions, train_episodes: Sequence[Episode], device
         if source.config.navigate_target != options.navigate_target:
             raise InvalidInput(f"{options.init_from} learned the {source.config.navigate_target!r} Navigate "
                                f"convention, this run trains {options.navigate_target!r}")
-        if source.config.instructions != options.instructions:
-            raise InvalidInput(f"{options.init_from} reads the instruction as {source.config.instructions!r}, this run "
-                               f"trains {options.instructions!r} (its tokenizer and text positions would not fit)")
+        if source.config.instructions != options.instructions and is_main():
+            print(f"{options.init_from} read the instruction as {source.config.instructions!r}, this run trains "
+                  f"{options.instructions!r}: its tokenizer is kept (words it never met fall back to pieces) and "
+                  f"its text positions are copied where both have them")
         if "subgoal_words" not in overrides:
             config.subgoal_words = source.config.subgoal_words  # the history spelled as its text side learned it
     else:
