@@ -151,8 +151,8 @@ class StreamingPlanner:
     def executed(self, subgoal: SubGoal, success: bool = True, reason: str = "") -> None:
         """The executor reports sub-goal n-1 done: it joins S_<n; refused (``success`` False), it is only
         remembered in ``refused`` with its ``reason`` (a word of ``refusals.REFUSALS``, kept in
-        ``refusal_reasons``; the model does not read it yet) and the frame it was planned from leaves the
-        history (class docstring)."""
+        ``refusal_reasons``, which a model with ``refusal_input`` reads after S_<n) and the frame it was
+        planned from leaves the history (class docstring)."""
         if success:
             self.buffer.add_subgoal(subgoal)
             self.refused.clear()
@@ -237,7 +237,8 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Planner
         if config.uses_subgoals:
             # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
             # token encode_texts keeps: a step costs the same however long the episode has run.
-            texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):], config.subgoal_words)
+            texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):], config.subgoal_words,
+                                    tuple(planner.refusal_reasons.items()) if config.refusal_input else ())
                      for planner in planners]
             subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
                 first.tokenizer, texts, config.max_subgoal_tokens, keep="end"))

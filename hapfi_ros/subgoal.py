@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,8 +68,12 @@ def as_words(name: str) -> str:
     return re.sub(r"(?<=[a-z])(?=[A-Z])", " ", name).lower()
 
 
-def history_string(history: Iterable[SubGoal], words: bool = False) -> str:
+def history_string(history: Iterable[SubGoal], words: bool = False,
+                   refusals: Sequence[tuple[SubGoal, str]] = ()) -> str:
     """The sub-goal history S_<n for the language encoder: ``"Navigate Fridge OpenObject Fridge"``, or
-    with ``words`` the class names as words (``"navigate fridge open object fridge"``)."""
-    text = " ".join(subgoal.words() for subgoal in history)
+    with ``words`` the class names as words (``"navigate fridge open object fridge"``). ``refusals``: the
+    sub-goals refused since the last success with the executor's reason (``refusals.REFUSALS``), read after
+    the history (``config.refusal_input``): ``"... refused PickupObject Knife hand full"``."""
+    refused = (f"refused {subgoal.words()} {reason.replace('_', ' ')}".rstrip() for subgoal, reason in refusals)
+    text = " ".join([*(subgoal.words() for subgoal in history), *refused])
     return as_words(text) if words else text

@@ -77,7 +77,7 @@ class StuckPlanner:
     def plan(self, indices, runs) -> list[SubGoal]:
         return [SubGoal("PickupObject", "Apple") for _ in indices]
 
-    def executed(self, index, subgoal, success) -> None:
+    def executed(self, index, subgoal, success, reason="") -> None:
         pass
 
 
@@ -172,7 +172,7 @@ class RefusedFirstPlanner:
             self.tried[index] = True
         return plans
 
-    def executed(self, index, subgoal, success) -> None:
+    def executed(self, index, subgoal, success, reason="") -> None:
         self.done[index] += success and subgoal.object != "Sofa"
 
 
@@ -213,3 +213,23 @@ def test_collection_in_workers_is_the_collection_in_one_process(planner, episode
         assert (mine.episode_id, mine.subgoals, mine.history, mine.recovery, mine.detections) == (
             theirs.episode_id, theirs.subgoals, theirs.history, theirs.recovery, theirs.detections)
         assert all(np.array_equal(a, b) for a, b in zip(mine.images, theirs.images, strict=True))
+
+
+def test_kept_refused_states_carry_their_reasons_and_add_only_the_states_a_refusal_overwrote(planner, episodes,
+                                                                                            scenes) -> None:
+    from hapfi_ros.refusals import REFUSALS
+
+    overwritten = collect(StuckPlanner(planner.config), episodes, seed=2, scene_objects=scenes)
+    kept = collect(StuckPlanner(planner.config), episodes, seed=2, scene_objects=scenes, keep_refused=True)
+    assert all(sequence.refusals is None for sequence in overwritten.sequences)
+    refused = 0
+    for short, full in zip(overwritten.sequences, kept.sequences, strict=True):
+        assert full.refusals is not None and len(full.refusals) == len(full.subgoals)
+        assert {reason for reason in full.refusals if reason is not None} <= set(REFUSALS)
+        carried = [index for index, reason in enumerate(full.refusals) if reason is None]
+        last = len(full.subgoals) - 1
+        steps = carried if last in carried else [*carried, last]  # a refused last step is never overwritten
+        assert [full.subgoals[index] for index in steps] == short.subgoals
+        assert [full.history[index] for index in steps] == short.history
+        refused += len(full.subgoals) - len(steps)
+    assert refused > 0  # the stuck planner's pickups are refused

@@ -263,3 +263,32 @@ def test_step_together_avoids_each_planners_refused_subgoals():
                                     planner.refused) for prediction, planner in zip(together, planners, strict=True)]
     assert together[0].subgoal != first[0].subgoal
     assert [p.subgoal for p in together] == [p.subgoal for p in alone]
+
+
+@pytest.mark.parametrize("refusal_input", [False, True])
+def test_a_sequence_with_refused_steps_trains_on_what_the_streaming_planner_sees(refusal_input):
+    """A closed-loop sequence whose refused steps are kept (``StepSequence.refusals``): ``make_batch`` and
+    ``batch_logits`` give every step the logits StreamingPlanner gives when the same sub-goals are reported
+    refused with the same reasons (the refused sub-goal out of S_<n, its frame out of O_<n, the reasons read
+    after the history where the config says)."""
+    from hapfi_ros.training.dataset import StepSequence, make_batch
+    from hapfi_ros.training.prediction import batch_logits
+
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer, refusal_input=refusal_input)
+    executed = [SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Apple"), SubGoal("PickupObject", "Mug"),
+                SubGoal("Navigate", "Fridge"), SubGoal("OpenObject", "Fridge"), SubGoal("Stop")]
+    refusals = [None, "not_here", "hand_full", None, None, None]
+    images, detections = episode_frames(len(executed))
+    sequence = StepSequence("e", "t", TEXTS[2], EPISODE, images=images, history=executed, refusals=refusals,
+                            detections=[{"detections": frame, "width": 80, "height": 60} for frame in detections])
+    with torch.no_grad():
+        expected = batch_logits(model, make_batch([sequence], model.config, tokenizer), history_length=2)
+    planner = StreamingPlanner(model, tokenizer, history_length=2)
+    planner.reset(TEXTS[2])
+    for step, (image, frame) in enumerate(zip(images, detections, strict=True)):
+        prediction = planner.step(image, frame)
+        for name in HEADS:
+            assert torch.allclose(prediction.logits[name], expected[name][step], atol=1e-5), (step, name)
+        planner.executed(executed[step], refusals[step] is None, refusals[step] or "")
+    assert len(planner.buffer) == 2 and planner.buffer.subgoals == (executed[0], *executed[3:])

@@ -13,6 +13,7 @@ from safetensors.torch import load_file
 from hapfi_ros.alfred.bags import find_episode_bags
 from hapfi_ros.cli import main
 from hapfi_ros.model.heads import subgoal_loss
+from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import episode_batches, history_strings
 from hapfi_ros.training.holdout import in_holdout
 from hapfi_ros.training.trainer import TrainOptions, train
@@ -40,8 +41,20 @@ def assert_same_weights(a, b, **tolerance) -> None:
         assert torch.allclose(first[name], second[name], **tolerance), name
 
 
+def test_refused_sub_goals_join_no_history_and_are_read_with_their_reasons_where_the_row_reads_them() -> None:
+    executed = [SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Knife"), SubGoal("SliceObject", "Apple"),
+                SubGoal("Navigate", "Fridge")]
+    refusals = [None, "not_here", "no_knife", None]
+    assert history_strings(executed, refusals=refusals) == ["", "Navigate CounterTop", "Navigate CounterTop",
+                                                            "Navigate CounterTop"]
+    assert history_strings(executed, refusals=refusals, read_refusals=True) == [
+        "", "Navigate CounterTop", "Navigate CounterTop refused PickupObject Knife not here",
+        "Navigate CounterTop refused PickupObject Knife not here refused SliceObject Apple no knife"]
+    words = history_strings(executed, True, refusals, True)
+    assert words[2] == "navigate counter top refused pickup object knife not here"
+
+
 def test_history_strings_hold_only_the_past() -> None:
-    from hapfi_ros.subgoal import SubGoal
     subgoals = [SubGoal("Navigate", "Fridge"), SubGoal("OpenObject", "Fridge"), SubGoal("Stop")]
     assert history_strings(subgoals) == ["", "Navigate Fridge", "Navigate Fridge OpenObject Fridge"]
 

@@ -75,6 +75,7 @@ class HAPFIConfig:
     pretrained_vit: str | None = None  # local folder for ViTModel.from_pretrained (RGB encoder); never a download
     freeze_rgb: bool = False         # the RGB ViT is not trained (no dropout, no gradient; its output can be cached)
     subgoal_words: bool = False      # the sub-goal history's class names as words ("salt shaker", not "SaltShaker")
+    refusal_input: bool = False      # the sub-goals refused since the last success, and why, read after S_<n
     # training only: loss weight of task heads that predict ALFRED's task_type and pddl_params from the
     # instruction's [CLS] (0 = no task heads); never used at inference, never saved in a checkpoint
     aux_task_weight: float = 0.0

@@ -163,15 +163,21 @@ class HAPFI(nn.Module):
         return {name: head(features) for name, head in self.heads.items()}
 
     @staticmethod
-    def history_means(frames: Tensor, history_length: int) -> tuple[Tensor, Tensor]:
+    def history_means(frames: Tensor, history_length: int, carried: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """History term of every step of ONE episode from windowed running sums.
 
         frames (T, P, D) in step order -> means (T, P, D), counts (T,) int64: step t averages frames
-        max(0, t - l) .. t - 1; step 0 has count 0 and a zero mean.
+        max(0, t - l) .. t - 1; step 0 has count 0 and a zero mean. ``carried`` (T,) bool: False where the
+        step's sub-goal was refused, whose frame then leaves the history (as ``StreamingPlanner`` withdraws it):
+        step t averages the last l frames of carried-out steps before it.
         """
         if history_length < 1:
             raise InvalidInput(f"history_length must be at least 1, got {history_length}")
-        steps = torch.arange(frames.shape[0], device=frames.device)
+        if carried is not None:
+            frames = frames[carried]
+            steps = torch.cumsum(carried.long(), 0) - carried.long()                # carried-out steps before t
+        else:
+            steps = torch.arange(frames.shape[0], device=frames.device)
         start = (steps - history_length).clamp(min=0)
         sums = torch.cat([frames.new_zeros((1, *frames.shape[1:]), dtype=torch.float64),
                           frames.to(torch.float64).cumsum(0)])                      # sums[k] = frames[:k] summed

@@ -13,8 +13,10 @@ label the world (the planner changed it off the expert's path). After ``MAX_DISA
 where the planner did not do what the oracle said, the oracle's label is executed in the planner's place
 (DAgger's mixture of expert and learner): the run goes on, so the states after a planner's own detour (a
 wrong first Navigate, a receptacle opened on the way) are collected, not only its first steps. A refused sub-goal
-(a precondition failed: the world is unchanged) leaves the history as ``StreamingPlanner`` leaves it: the state it
-was planned in is kept once, overwritten by the next step, so every history is one that the planner can have.
+(a precondition failed: the world is unchanged) leaves the history as ``StreamingPlanner`` leaves it, so every
+history is one that the planner can have. For a row that reads no refusals the state it was planned in is kept
+once, overwritten by the next step (the same input); with ``keep_refused`` (a row with ``refusal_input``, which
+reads the refused sub-goals and their reasons after the history) every state is kept, with the reason.
 """
 
 from __future__ import annotations
@@ -49,6 +51,10 @@ class Trace:
     recovery: list[bool] = field(default_factory=list)
     images: list = field(default_factory=list)
     detections: list[dict] = field(default_factory=list)
+    #: Per step, why the executed sub-goal was refused (None: carried out); ``StepSequence.refusals``.
+    refusals: list[str | None] = field(default_factory=list)
+    #: Keep the states in which a refused sub-goal was planned (for a row that reads the refusals).
+    keep_refused: bool = False
     #: Steps in a row, up to the last, where the planner did not do the label.
     disagreements: int = 0
 
@@ -57,12 +63,13 @@ class Trace:
         after ``MAX_DISAGREEMENTS`` steps in a row off it), then executed: the run's report.
         A recovery step is one off the expert's path (world or place) or right after an injected failure.
 
-        A refused sub-goal (a report with a reason) joins no history, as in ``StreamingPlanner``: the state it
-        was planned in is recorded once, overwritten by the next step (the same world, frame and history)."""
+        A refused sub-goal (a report with a reason) joins no history, as in ``StreamingPlanner``. Unless
+        ``keep_refused``, the state it was planned in is recorded once, overwritten by the next step (the same
+        world, frame and history)."""
         run = self.run
-        if run.steps_taken and "reason" in run.steps_taken[-1]:  # the last step was refused: this one replaces it
-            for kept in (self.recovery, self.labels, self.executed, self.images, self.detections):
-                kept.pop()
+        if run.steps_taken and "reason" in run.steps_taken[-1] and not self.keep_refused:
+            for kept in (self.recovery, self.labels, self.executed, self.images, self.detections, self.refusals):
+                kept.pop()  # the last step was refused: this one replaces it
         if self.disagreements >= MAX_DISAGREEMENTS:
             subgoal = label
         observation = run.observation()
@@ -73,13 +80,17 @@ class Trace:
         self.images.append(observation.image)
         self.detections.append(observation.detections)
         self.disagreements = self.disagreements + 1 if subgoal != label else 0
-        return run.execute(subgoal)
+        report = run.execute(subgoal)
+        self.refusals.append(report.get("reason", "") if not report["success"] else None)
+        return report
 
     def sequence(self) -> StepSequence:
         episode = self.run.episode
+        refusals = self.refusals if self.keep_refused and any(reason is not None for reason in self.refusals) else None
         return StepSequence(episode.episode_id, episode.task_type, episode.instruction, self.labels, self.recovery,
                             self.images, self.detections, history=self.executed,
-                            pddl_params=episode.pddl_params, step_instructions=episode.step_instructions)
+                            pddl_params=episode.pddl_params, step_instructions=episode.step_instructions,
+                            refusals=refusals)
 
 
 @dataclass
@@ -99,11 +110,12 @@ class Collection:
 def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int = 0, failure_rate: float = 0.5,
             scene_objects: dict[str, list[str]] | None = None, batch_episodes: int = BATCH_EPISODES,
             size: int | None = None, progress: bool = False, workers: int | None = None,
-            appearances: Sequence[Appearance] | None = None) -> Collection:
+            appearances: Sequence[Appearance] | None = None, keep_refused: bool = False) -> Collection:
     """Roll ``planner`` out closed loop on ``episodes`` (frames of ``size`` pixels, default the planner's image
     size, looking as ``appearances`` says, one per episode, default the frames as drawn) and label every state
-    it reaches; the batches are shared out to ``workers`` processes of one torch thread
-    (``closed_loop.in_workers``; default one per CPU core), the same sequences as in one."""
+    it reaches (``keep_refused``: also those a refused sub-goal was planned in, ``Trace``); the batches are
+    shared out to ``workers`` processes of one torch thread (``closed_loop.in_workers``; default one per CPU
+    core), the same sequences as in one."""
     started = time.time()
     scene_objects = load_scene_objects() if scene_objects is None else scene_objects
     size = planner.config.image_size if size is None else size
@@ -118,7 +130,8 @@ def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int =
     def collect_chunk(number: int) -> tuple[list[StepSequence], int]:
         chunk, cut = chunks[number], 0
         traces = [Trace(EpisodeRun(episode, seed, failure_rate, scene_objects, size, appearance=appearance),
-                        Oracle(ExpertPath.of(episode, seed, scene_objects))) for episode, appearance in chunk]
+                        Oracle(ExpertPath.of(episode, seed, scene_objects)), keep_refused=keep_refused)
+                  for episode, appearance in chunk]
         planner.begin([episode for episode, _ in chunk])
         active = list(range(len(traces)))
         while active:
@@ -130,8 +143,8 @@ def collect(planner: CheckpointRollout, episodes: Sequence[Episode], seed: int =
             subgoals = planner.plan(active, [traces[index].run for index in active])
             for index, subgoal in zip(active, subgoals, strict=True):
                 trace = traces[index]
-                success = trace.record(labels[index], subgoal)["success"]
-                planner.executed(index, trace.executed[-1], success)
+                report = trace.record(labels[index], subgoal)
+                planner.executed(index, trace.executed[-1], report["success"], report.get("reason", ""))
             active = [index for index in active if not traces[index].run.done]
         return [trace.sequence() for trace in traces if trace.labels], cut
 

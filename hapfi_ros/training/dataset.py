@@ -31,8 +31,11 @@ from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
 class StepSequence:
     """One episode as the model sees it: instruction, expert sub-goals and (for visual rows) frames.
 
-    ``history`` is what was executed before each step (step n has ``history[:n]``); None is teacher forcing
-    (the expert's sub-goals). ``pddl_params`` (ALFRED's) are for the training-only task heads.
+    ``history`` is what was executed at each step (step n has ``history[:n]``); None is teacher forcing
+    (the expert's sub-goals). ``refusals``, for a sequence collected closed loop with its refused steps kept:
+    per step, the executor's reason where the sub-goal executed there was refused (it then joins no S_<m and
+    its frame no O_<m, as in ``StreamingPlanner``), None where it was carried out; None: all were.
+    ``pddl_params`` (ALFRED's) are for the training-only task heads.
     ``step_instructions`` (ALFRED's ``high_descs``) join the instruction of a goal+steps row (``make_batch``).
     """
 
@@ -49,6 +52,7 @@ class StepSequence:
     history: list[SubGoal] | None = None
     pddl_params: dict[str, Any] = field(default_factory=dict)
     step_instructions: tuple[str, ...] = ()
+    refusals: list[str | None] | None = None
 
     def __post_init__(self) -> None:
         if not self.recovery:
@@ -56,6 +60,13 @@ class StepSequence:
         if self.history is not None and len(self.history) != len(self.subgoals):
             raise ValueError(f"episode {self.episode_id}: {len(self.history)} executed sub-goals for "
                              f"{len(self.subgoals)} steps")
+        if self.refusals is not None and (self.history is None or len(self.refusals) != len(self.subgoals)):
+            raise ValueError(f"episode {self.episode_id}: refusals need the executed history, one per step")
+
+    @property
+    def carried(self) -> list[bool]:
+        """Per step, whether the sub-goal executed there was carried out (not refused)."""
+        return [True] * len(self.subgoals) if self.refusals is None else [reason is None for reason in self.refusals]
 
     @property
     def executed(self) -> list[SubGoal]:
@@ -96,9 +107,22 @@ def episode_scene_styles(scene_style: str, count: int, seed: int) -> list[str]:
     return ["randomised" if index in randomised else "plain" for index in range(count)]
 
 
-def history_strings(subgoals: Sequence[SubGoal], words: bool = False) -> list[str]:
-    """S_<n for every step n of one episode (``words``: class names as words)."""
-    return [history_string(subgoals[:n], words) for n in range(len(subgoals))]
+def history_strings(subgoals: Sequence[SubGoal], words: bool = False, refusals: Sequence[str | None] | None = None,
+                    read_refusals: bool = False) -> list[str]:
+    """S_<n for every step n of one episode (``words``: class names as words). ``refusals`` (``StepSequence``'s):
+    a refused sub-goal joins no history; ``read_refusals`` (``config.refusal_input``): those refused since the
+    last success follow the history with their reasons, as ``StreamingPlanner`` gives them."""
+    if refusals is None:
+        return [history_string(subgoals[:n], words) for n in range(len(subgoals))]
+    texts, done, pending = [], [], []
+    for subgoal, reason in zip(subgoals, refusals, strict=True):
+        texts.append(history_string(done, words, pending if read_refusals else ()))
+        if reason is None:
+            done.append(subgoal)
+            pending = []
+        else:
+            pending = [*pending, (subgoal, reason)]
+    return texts
 
 
 def task_targets(task_type: str, pddl_params: Mapping[str, Any]) -> list[int]:
@@ -129,6 +153,7 @@ class Batch:
     recovery: torch.Tensor             # (N,) bool
     rgb_embedding: torch.Tensor | None = None  # (N, P, Dv) cached E^O in place of rgb
     task_targets: torch.Tensor | None = None   # (E, 6) heads.TASK_FIELDS, where the config has task heads
+    carried: torch.Tensor | None = None        # (N,) bool, False where a kept refused step's frame leaves O_<m
 
     @property
     def steps(self) -> int:
@@ -149,7 +174,8 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
     episode_of_step = torch.repeat_interleave(torch.arange(len(sequences)), torch.tensor(lengths))
     subgoal_ids = subgoal_mask = rgb = boxes = None
     if config.uses_subgoals:
-        texts = [text for sequence in sequences for text in history_strings(sequence.executed, config.subgoal_words)]
+        texts = [text for sequence in sequences for text in history_strings(
+            sequence.executed, config.subgoal_words, sequence.refusals, config.refusal_input)]
         subgoal_ids, subgoal_mask = trim_padding(*encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end"))
     rgb_embedding = None
     if config.uses_vision:
@@ -171,8 +197,10 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
     recovery = torch.tensor([flag for sequence in sequences for flag in sequence.recovery], dtype=torch.bool)
     task = (torch.tensor([task_targets(sequence.task_type, sequence.pddl_params) for sequence in sequences])
             if config.aux_task_weight > 0 else None)
+    carried = (torch.tensor([flag for sequence in sequences for flag in sequence.carried])
+               if any(sequence.refusals is not None for sequence in sequences) else None)
     return Batch(instruction_ids, instruction_mask, episode_of_step, lengths, subgoal_ids, subgoal_mask,
-                 rgb, boxes, targets, recovery, rgb_embedding, task)
+                 rgb, boxes, targets, recovery, rgb_embedding, task, carried)
 
 
 def frame_box_masks(sequence: StepSequence, size: int) -> torch.Tensor:

@@ -34,7 +34,10 @@ def batch_logits(model: HAPFI, batch: Batch, history_length: int | None = None,
     if config.uses_vision:
         current = model.encode_frames(batch.rgb, batch.boxes, batch.rgb_embedding)          # (N, P, Dv)
         if config.uses_visual_history:
-            pairs = [HAPFI.history_means(chunk, length) for chunk in current.split(batch.steps_per_episode)]
+            carried = ([None] * len(batch.steps_per_episode) if batch.carried is None
+                       else batch.carried.split(batch.steps_per_episode))
+            pairs = [HAPFI.history_means(chunk, length, flags)
+                     for chunk, flags in zip(current.split(batch.steps_per_episode), carried, strict=True)]
             history = torch.cat([means for means, _ in pairs])
             counts = torch.cat([count for _, count in pairs])
     text_lengths = batch.instruction_mask.sum(1)[steps]                                      # (N,)

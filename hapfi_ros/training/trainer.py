@@ -270,10 +270,12 @@ def check_closed_loop(options: TrainOptions) -> None:
 
 
 def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], image_size: int,
-                          cache_model: HAPFI | None, device: str, progress: bool) -> list[StepSequence]:
+                          cache_model: HAPFI | None, device: str, progress: bool,
+                          keep_refused: bool = False) -> list[StepSequence]:
     """DAgger (``dagger``): the states ``closed_loop_from`` reaches on ``closed_loop_episodes`` of the train
     episodes drawn with the seed, frames rendered at ``image_size`` (the trained model's, as its other
-    episodes), labelled by the oracle, their frames cached when ``cache_model`` is given."""
+    episodes), labelled by the oracle, their frames cached when ``cache_model`` is given; ``keep_refused`` for a
+    model that reads refusals (``dagger.Trace``)."""
     from hapfi_ros.alfred.synth import Appearance
     from hapfi_ros.closed_loop import CheckpointRollout
     from hapfi_ros.training.dagger import collect
@@ -289,7 +291,7 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
                                                                                options.seed)]
     collection = collect(planner, [episodes[index] for index in sorted(chosen)], options.seed,
                          options.closed_loop_failure_rate, size=image_size, progress=progress,
-                         appearances=appearances)
+                         appearances=appearances, keep_refused=keep_refused)
     if is_main():
         print(f"closed loop: {collection.states} states of {options.closed_loop_from} on {count} train episodes "
               f"({collection.cut} cut by the oracle) in {collection.seconds:.0f} s")
@@ -557,7 +559,7 @@ def data_sources(options: TrainOptions, model: HAPFI, train_episodes: Sequence[E
                                   scene_style=options.scene_style)
     if options.closed_loop_episodes:
         train_source.add(closed_loop_sequences(options, train_episodes, config.image_size, cache_model, device,
-                                               progress))
+                                               progress, keep_refused=config.refusal_input))
     return (train_source, *holdout_sources(holdout_episodes, rendered, config.image_size,
                                            options.holdout_failure_rate,
                                            selection_camera(options.selection_camera, config.uses_rgb),
