@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hapfi_ros.commands.baseline",
     "hapfi_ros.commands.synth",
     "hapfi_ros.commands.rollout",
+    "hapfi_ros.commands.export",
     "hapfi_ros.demo",
 )
 

@@ -3,6 +3,8 @@
 Each frame used for a step is encoded once, when it is the current frame O_n, and its embedding is
 kept: it is part of O_<n for the next l steps. A step therefore costs one frame's encoding whatever
 l is (E.T. re-encodes its whole history every step). The instruction is encoded once per episode.
+The step itself runs on an engine (``engines``: torch, or ONNX Runtime on the exported step); everything
+around it (tokenising, the history text, the history buffer, decoding) is ``step_together``'s, whichever.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -17,6 +20,7 @@ import torch.nn.functional as functional
 from tokenizers import Tokenizer
 from torch import Tensor
 
+from hapfi_ros.engines import StepEngine, load_engine
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode_avoiding
@@ -108,13 +112,19 @@ class StreamingPlanner:
     history, neither its sub-goal nor the frame it was planned from (the next step's frame shows that same state;
     as in training, every history entry is a sub-goal that was carried out, with the frame it started from). It
     joins ``refused``, which ``step`` avoids until a sub-goal succeeds.
+
+    ``engine`` computes the step: a name of ``engines.ENGINES`` ("onnxruntime" runs ``checkpoint``'s exported
+    ``model.onnx``: ``hapfi export``), or an engine already loaded (``engines.load_engine``), which planners
+    stepped together share.
     """
 
     def __init__(self, model: HAPFI, tokenizer: Tokenizer, history_length: int | None = None,
-                 device: str = "cpu", score_threshold: float = 0.0):
+                 device: str = "cpu", score_threshold: float = 0.0, engine: str | StepEngine = "torch",
+                 checkpoint: str | Path | None = None):
         self.model = model.to(device).eval()
         self.tokenizer = tokenizer
         self.device = torch.device(device)
+        self.engine = load_engine(engine, self.model, checkpoint, device) if isinstance(engine, str) else engine
         self.score_threshold = score_threshold
         self.buffer = HistoryBuffer(history_length if history_length is not None else model.config.history_length)
         self._instruction: tuple[Tensor, Tensor] | None = None  # E^I (1, T, Dt), mask (1, T)
@@ -214,26 +224,25 @@ def _stack_padded(tensors: Sequence[Tensor]) -> Tensor:
 def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[PlannerInput]) -> list[Prediction]:
     """One step of several episodes in one batched forward: ``planners[i].step(frames[i])`` for every i.
 
-    The planners must share one model; each keeps its own instruction and history. Padding changes no
-    output, so each prediction is what its planner alone would give (up to float rounding).
+    The planners must share one model and engine; each keeps its own instruction and history. Padding changes
+    no output, so each prediction is what its planner alone would give (up to float rounding).
     """
     if not planners or len(planners) != len(frames):
         raise InvalidInput(f"step_together needs one frame per planner, got {len(planners)} planners and "
                            f"{len(frames)} frames")
     first = planners[0]
     model, config, device = first.model, first.model.config, first.device
-    if any(planner.model is not model for planner in planners):
-        raise InvalidInput("planners stepped together must share one model")
+    if any(planner.model is not model or planner.engine != first.engine for planner in planners):
+        raise InvalidInput("planners stepped together must share one model and engine")
     if any(planner._instruction is None for planner in planners):
         raise InvalidInput("no instruction yet: call reset(instruction) before step()")
-    current = subgoal_ids = subgoal_mask = history = history_count = None
+    rgb = boxes = subgoal_ids = subgoal_mask = history = history_count = None
     with torch.inference_mode():
         if config.uses_vision:
             inputs = [planner._frame_inputs(frame.rgb, frame.detections, frame.width, frame.height)
                       for planner, frame in zip(planners, frames, strict=True)]
             rgb = torch.cat([rgb for rgb, _ in inputs]) if config.uses_rgb else None
             boxes = torch.cat([boxes for _, boxes in inputs]) if config.uses_boxes else None
-            current = model.encode_frames(rgb, boxes)
         if config.uses_subgoals:
             # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
             # token encode_texts keeps: a step costs the same however long the episode has run.
@@ -245,13 +254,15 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Planner
             subgoal_ids, subgoal_mask = subgoal_ids.to(device), subgoal_mask.to(device)
         if config.uses_visual_history:
             means = [planner.buffer.frame_mean() for planner in planners]
-            history = torch.stack([torch.zeros_like(current[row]) if mean is None else mean.to(current.dtype)
-                                   for row, (mean, _) in enumerate(means)])
+            empty = torch.zeros(config.num_patches, config.vision_width, device=device)
+            history = torch.stack([empty if mean is None else mean.to(empty.dtype) for mean, _ in means])
             history_count = torch.tensor([count for _, count in means], device=device)
         instruction = _stack_padded([planner._instruction[0] for planner in planners])
         instruction_mask = _stack_padded([planner._instruction[1] for planner in planners])
-        logits = model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
-                       history_count, instruction_embedding=instruction)
+        logits, current = first.engine({"rgb": rgb, "boxes": boxes, "instruction": instruction,
+                                        "instruction_mask": instruction_mask, "subgoal_ids": subgoal_ids,
+                                        "subgoal_mask": subgoal_mask, "history": history,
+                                        "history_count": history_count})
     predictions = [Prediction.from_logits(logits, row, planner.refused) for row, planner in enumerate(planners)]
     for row, planner in enumerate(planners):
         if config.uses_visual_history:
