@@ -20,8 +20,8 @@ import torch.nn.functional as functional
 from tokenizers import Tokenizer
 from torch import Tensor
 
-from hapfi_ros.engines import StepEngine, load_engine
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.model.engines import StepEngine, load_engine
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode_avoiding
 from hapfi_ros.model.inputs import box_mask, image_tensor

@@ -12,9 +12,10 @@ import torch
 
 from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
 from hapfi_ros.cli import main
-from hapfi_ros.engines import ONNX_FILE, TorchStep, export_onnx, load_engine
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from hapfi_ros.model.engines import ONNX_FILE, TorchStep, load_engine
+from hapfi_ros.model.export import export_onnx
 from hapfi_ros.model.heads import HEADS
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
 from hapfi_ros.streaming import PlannerInput, StreamingPlanner, step_together
@@ -131,7 +132,7 @@ def test_a_missing_or_stale_model_onnx_is_refused_naming_the_export_command(tiny
 
 
 def test_the_onnxruntime_engine_without_onnxruntime_says_what_to_install(monkeypatch):
-    import hapfi_ros.engines as engines
+    import hapfi_ros.model.engines as engines
 
     monkeypatch.setattr(engines, "onnxruntime_missing", lambda: True)
     with pytest.raises(InvalidInput, match="needs onnxruntime: pip install -r requirements.txt"):

@@ -25,9 +25,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from hapfi_ros.engines import ONNX_FILE, OnnxRuntimeStep, check_export, export_onnx, onnxruntime_missing
     from hapfi_ros.errors import InvalidInput
     from hapfi_ros.model.checkpoint import load_checkpoint
+    from hapfi_ros.model.engines import ONNX_FILE, OnnxRuntimeStep, onnxruntime_missing
+    from hapfi_ros.model.export import check_export, export_onnx
 
     if onnxruntime_missing():
         raise InvalidInput("checking the export needs onnxruntime: pip install -r requirements.txt")
