@@ -14,7 +14,7 @@ from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
 from hapfi_ros.cli import main
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
-from hapfi_ros.model.engines import ONNX_FILE, TorchStep, load_engine
+from hapfi_ros.model.engines import ONNX_FILE, OnnxRuntimeStep, TorchStep, load_engine
 from hapfi_ros.model.export import export_onnx
 from hapfi_ros.model.heads import HEADS
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
@@ -151,3 +151,18 @@ def test_planners_on_different_engines_are_not_stepped_together():
         planner.reset(TEXTS[0])
     with pytest.raises(InvalidInput, match="share one model and engine"):
         step_together(planners, [PlannerInput(), PlannerInput()])
+
+
+@needs_onnx
+def test_the_planner_node_configured_for_onnxruntime_says_how_to_export(tiny_export, tmp_path):
+    from hapfi_ros.nodes.planner_config import StartupError, load_planner
+
+    shutil.copytree(tiny_export, tmp_path / "tiny")
+    planner, _, _ = load_planner(str(tmp_path / "tiny"), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
+    assert isinstance(planner.engine, OnnxRuntimeStep)
+    (tmp_path / "tiny" / ONNX_FILE).write_bytes(b"not a graph")
+    with pytest.raises(StartupError, match="cannot start engine onnxruntime: ONNX Runtime cannot load"):
+        load_planner(str(tmp_path / "tiny"), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
+    (tmp_path / "tiny" / ONNX_FILE).unlink()
+    with pytest.raises(StartupError, match=f"hapfi export --checkpoint {tmp_path / 'tiny'}.*engine:=torch"):
+        load_planner(str(tmp_path / "tiny"), "cpu", 0, 0.0, threads=1, engine="onnxruntime")

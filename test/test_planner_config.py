@@ -42,7 +42,7 @@ def test_descriptors_state_ranges_choices_and_when_each_parameter_is_read():
 
 
 @pytest.mark.parametrize("name, value", [("checkpoint", "/models/other"), ("device", "cuda"), ("history_length", 3),
-                                         ("threads", 2)])
+                                         ("threads", 2), ("engine", "onnxruntime")])
 def test_what_configure_reads_is_settable_only_while_unconfigured(name, value):
     assert refused(name, value, UNCONFIGURED) == ""
     for state in (INACTIVE, ACTIVE):

@@ -105,7 +105,10 @@ class OnnxRuntimeStep:
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         options.log_severity_level = 3
-        self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        try:
+            self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as error:  # onnxruntime's errors (Fail, InvalidProtobuf, ...) derive from Exception alone
+            raise InvalidInput(f"ONNX Runtime cannot load {path}: {error}") from None
         self.input_names = step_inputs(config)
         self.output_names = step_outputs(config)
         inputs = tuple(value.name for value in self.session.get_inputs())

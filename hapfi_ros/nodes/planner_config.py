@@ -26,6 +26,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.model.engines import ENGINES
 from hapfi_ros.nodes.messages import DETECTIONS_FORMATS, import_vision_msgs
 from hapfi_ros.nodes.qos import camera_subscription, detections_subscription, instruction_subscription
 from hapfi_ros.planning_session import TRIGGERS, PlanningSession
@@ -72,6 +73,9 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
     PlannerParameter("threads", 1, "torch CPU threads for inference; 0 = torch's default, one per core (two "
                      "threads are about 20 % faster on an idle machine and 10x slower when another process "
                      "holds one of two cores: benchmarks/threads.py)", bounds=(0, 1024)),
+    PlannerParameter("engine", "torch", "what runs the model's step: torch, or onnxruntime (CPU only; the "
+                     "checkpoint's model.onnx written by `hapfi export --checkpoint DIR`; 1.5x faster on one thread: "
+                     "docs/performance.md)", choices=ENGINES),
     PlannerParameter("history_length", 0, "l, the number of past steps averaged; 0 = the checkpoint's own",
                      bounds=(0, 10_000)),
     PlannerParameter("trigger", "executed", "executed: plan after each hapfi/executed report; frame: on every "
@@ -135,9 +139,10 @@ class StartupError(Exception):
     """The planner cannot start or be configured (bad parameter, bad checkpoint); the message says what to do."""
 
 
-def load_planner(checkpoint: str, device: str, history_length: int, score_threshold: float, threads: int = 0):
+def load_planner(checkpoint: str, device: str, history_length: int, score_threshold: float, threads: int = 0,
+                 engine: str = "torch"):
     """(streaming planner, model config, folder) of a checkpoint folder ('' = the shipped default), inference
-    on ``threads`` CPU threads (0: torch's default).
+    on ``threads`` CPU threads (0: torch's default) by ``engine`` (``engines.ENGINES``).
 
     Finds the checkpoint first (a wrong name fails before torch loads, which takes seconds), then imports the
     model code (torch) on the first call: the unconfigured node has not loaded it.
@@ -158,11 +163,14 @@ def load_planner(checkpoint: str, device: str, history_length: int, score_thresh
         torch.set_num_threads(threads)
     try:
         model, tokenizer, _ = load_checkpoint(folder, device)
-        planner = StreamingPlanner(model, tokenizer, history_length=history_length or None, device=device,
-                                   score_threshold=score_threshold)
     except (CheckpointError, InvalidInput, FileNotFoundError, NotADirectoryError, RuntimeError) as error:
         raise StartupError(f"cannot load the checkpoint: {error}; pass one with "
                            "--ros-args -p checkpoint:=<folder or shipped name>") from None
+    try:
+        planner = StreamingPlanner(model, tokenizer, history_length=history_length or None, device=device,
+                                   score_threshold=score_threshold, engine=engine, checkpoint=folder)
+    except InvalidInput as error:
+        raise StartupError(f"cannot start engine {engine}: {error} (or -p engine:=torch)") from None
     return planner, model.config, folder
 
 
@@ -170,13 +178,13 @@ def build_session(value: Callable[[str], Any], logger: Any,
                   resolve: Callable[[str], str]) -> tuple[PlanningSession, str]:
     """What ``configure`` builds from the parameters (``value(name)``): the session, and a line for the log."""
     planner, config, folder = load_planner(value("checkpoint"), value("device"), value("history_length"),
-                                           value("score_threshold"), value("threads"))
+                                           value("score_threshold"), value("threads"), value("engine"))
     session = PlanningSession(planner, uses_vision=config.uses_vision, uses_boxes=config.uses_boxes,
                               trigger=value("trigger"), sync_slop_s=value("sync_slop_s"),
                               frame_timeout_s=value("frame_timeout_s"),
                               detections_required=value("detections_required"), logger=logger, resolve=resolve)
     return session, (f"{folder} ({config.row} row, l={planner.history_length}) on {value('device')} "
-                     f"({value('threads') or 'all'} CPU threads), trigger {value('trigger')}")
+                     f"({value('threads') or 'all'} CPU threads, engine {value('engine')}), trigger {value('trigger')}")
 
 
 def subscription_qos(value: Callable[[str], Any]) -> tuple[QoSProfile, QoSProfile, QoSProfile]:
