@@ -121,12 +121,16 @@ class PlanReplay:
 
 
 class CheckpointRollout:
-    """A HAPFI checkpoint closed loop: one ``StreamingPlanner`` per episode, one batched forward per step."""
+    """A HAPFI checkpoint closed loop: one ``StreamingPlanner`` per episode, one batched forward per step on
+    ``engine`` (``engines.ENGINES``, loaded once: forked workers inherit it)."""
 
-    def __init__(self, folder: str, device: str = "cpu", history_length: int | None = None) -> None:
+    def __init__(self, folder: str, device: str = "cpu", history_length: int | None = None,
+                 engine: str = "torch") -> None:
         from hapfi_ros.model.checkpoint import load_checkpoint
+        from hapfi_ros.model.engines import load_engine
 
         self.model, self.tokenizer, _ = load_checkpoint(folder, device)
+        self.engine = load_engine(engine, self.model, folder, device)
         self.name = str(folder)
         self.device = device
         self.history_length = history_length
@@ -140,8 +144,8 @@ class CheckpointRollout:
     def begin(self, episodes: Sequence[Episode]) -> None:
         from hapfi_ros.streaming import StreamingPlanner
 
-        self.planners = [StreamingPlanner(self.model, self.tokenizer, self.history_length, self.device)
-                         for _ in episodes]
+        self.planners = [StreamingPlanner(self.model, self.tokenizer, self.history_length, self.device,
+                                          engine=self.engine) for _ in episodes]
         for planner, episode in zip(self.planners, episodes, strict=True):
             planner.reset(episode.instruction, episode.step_instructions)
 
@@ -165,12 +169,12 @@ class CheckpointRollout:
 
 def make_closed_loop_planner(checkpoint: str | None = None, planner: str | None = None,
                              classifier: str | None = None, device: str = "cpu",
-                             history_length: int | None = None) -> ClosedLoopPlanner:
-    """The checkpoint's planner, or the named one of CLOSED_LOOP_PLANNERS."""
+                             history_length: int | None = None, engine: str = "torch") -> ClosedLoopPlanner:
+    """The checkpoint's planner (its step on ``engine``), or the named one of CLOSED_LOOP_PLANNERS."""
     if (checkpoint is None) == (planner is None):
         raise InvalidInput("give a HAPFI checkpoint or one of the planners " + ", ".join(CLOSED_LOOP_PLANNERS))
     if checkpoint is not None:
-        return CheckpointRollout(checkpoint, device, history_length)
+        return CheckpointRollout(checkpoint, device, history_length, engine)
     if planner == EXPERT:
         return PlanReplay(EXPERT, lambda episode: episode.subgoals,
                           targets_of=lambda episode: [step.target for step in episode.steps])

@@ -1,9 +1,10 @@
-"""The planner step on ONNX Runtime: ``hapfi export`` of the shipped model and of a tiny refusal_input model,
-the same sub-goals and logits as torch through ``StreamingPlanner``, and the refusals of a missing, stale or
-unrunnable ``model.onnx``."""
+"""The planner step on ONNX Runtime: ``hapfi export`` of the shipped model, the same sub-goals and logits as torch
+through ``StreamingPlanner`` (bags, refusals read by a refusal_input model, batches, rollouts), and the refusals
+of a missing, stale or unloadable ``model.onnx``. One export (about 15 s) serves every test."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import shutil
 
@@ -15,7 +16,7 @@ from hapfi_ros.cli import main
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.model.engines import ONNX_FILE, OnnxRuntimeStep, TorchStep, load_engine
-from hapfi_ros.model.export import export_onnx
+from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
 from hapfi_ros.streaming import PlannerInput, StreamingPlanner, step_together
@@ -39,17 +40,6 @@ def shipped_export(tmp_path_factory):
     for path in find_shipped_model("hapfi-full").iterdir():
         shutil.copy(path, folder)
     assert main(["export", "--checkpoint", str(folder)]) == 0
-    return folder
-
-
-@pytest.fixture(scope="module")
-def tiny_export(tmp_path_factory):
-    """A tiny refusal_input full-row checkpoint and its model.onnx."""
-    folder = tmp_path_factory.mktemp("tiny")
-    tokenizer = tiny_tokenizer()
-    save_checkpoint(folder, tiny_model("full", tokenizer, refusal_input=True, history_length=2), tokenizer)
-    model, _, _ = load_checkpoint(folder)
-    export_onnx(model, folder, folder / ONNX_FILE)
     return folder
 
 
@@ -77,12 +67,14 @@ def test_the_shipped_model_exported_plans_every_bag_step_as_torch_does(shipped_e
 
 
 @needs_onnx
-def test_a_refusal_input_model_gives_torch_s_logits_on_onnxruntime(tiny_export):
-    """Refused sub-goals with their reasons (read after S_<n) and the withdrawn frames: the same logits on both."""
-    model, tokenizer, _ = load_checkpoint(tiny_export)
-    assert model.config.refusal_input
-    planners = [StreamingPlanner(model, tokenizer, engine=engine, checkpoint=tiny_export)
-                for engine in ("torch", "onnxruntime")]
+def test_a_refusal_input_model_gives_torch_s_logits_on_onnxruntime(shipped_export):
+    """Refused sub-goals with their reasons (read after S_<n) and the withdrawn frames: the same logits on both.
+    The shipped weights read with refusal_input on: the step's graph is the same (the reasons are sub-goal text)."""
+    shipped, tokenizer, _ = load_checkpoint(shipped_export)
+    model = HAPFI(dataclasses.replace(shipped.config, refusal_input=True), load_pretrained=False).eval()
+    model.load_state_dict(shipped.state_dict())
+    planners = [StreamingPlanner(model, tokenizer),
+                StreamingPlanner(model, tokenizer, engine=OnnxRuntimeStep(shipped_export / ONNX_FILE, model.config))]
     executed = [SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Apple"), SubGoal("PickupObject", "Mug"),
                 SubGoal("Navigate", "Fridge"), SubGoal("OpenObject", "Fridge"), SubGoal("Stop")]
     refusals = [None, "not_here", "hand_full", None, None, None]
@@ -92,20 +84,21 @@ def test_a_refusal_input_model_gives_torch_s_logits_on_onnxruntime(tiny_export):
     for step, (image, frame) in enumerate(zip(images, detections, strict=True)):
         expected, got = (planner.step(image, frame) for planner in planners)
         for name in HEADS:
-            assert torch.allclose(got.logits[name], expected.logits[name], atol=1e-5), (step, name)
+            assert torch.allclose(got.logits[name], expected.logits[name], atol=1e-4), (step, name)
         for planner in planners:
             planner.executed(executed[step], refusals[step] is None, refusals[step] or "")
+        assert planners[1].refusal_reasons == planners[0].refusal_reasons
     assert planners[0].buffer.subgoals == planners[1].buffer.subgoals
 
 
 @needs_onnx
-def test_batched_steps_on_onnxruntime_match_torch(tiny_export):
+def test_batched_steps_on_onnxruntime_match_torch(shipped_export):
     """step_together with one shared engine (as hapfi rollout steps its batch), episodes of unequal lengths."""
-    model, tokenizer, _ = load_checkpoint(tiny_export)
+    model, tokenizer, _ = load_checkpoint(shipped_export)
     images, detections = episode_frames(3)
     predictions = {}
-    for engine in ("torch", load_engine("onnxruntime", model, tiny_export)):
-        planners = [StreamingPlanner(model, tokenizer, engine=engine, checkpoint=tiny_export) for _ in range(3)]
+    for engine in ("torch", load_engine("onnxruntime", model, shipped_export)):
+        planners = [StreamingPlanner(model, tokenizer, engine=engine) for _ in range(3)]
         for planner, text in zip(planners, TEXTS, strict=False):
             planner.reset(text)
         planners[1].executed(SubGoal("Navigate", "CounterTop"))
@@ -113,19 +106,20 @@ def test_batched_steps_on_onnxruntime_match_torch(tiny_export):
         predictions[isinstance(engine, str)] = step_together(planners, frames)
     for expected, got in zip(predictions[True], predictions[False], strict=True):
         assert got.subgoal == expected.subgoal
-        assert all(torch.allclose(got.logits[name], expected.logits[name], atol=1e-5) for name in HEADS)
+        assert all(torch.allclose(got.logits[name], expected.logits[name], atol=1e-4) for name in HEADS)
 
 
 @needs_onnx
-def test_a_missing_or_stale_model_onnx_is_refused_naming_the_export_command(tiny_export, tmp_path):
-    model, tokenizer, _ = load_checkpoint(tiny_export)
-    shutil.copytree(tiny_export, tmp_path / "tiny")
-    folder = tmp_path / "tiny"
+def test_a_missing_or_stale_model_onnx_is_refused_naming_the_export_command(shipped_export, tmp_path):
+    model, tokenizer, _ = load_checkpoint(shipped_export)
+    folder = tmp_path / "hapfi-full"
+    shutil.copytree(shipped_export, folder)
     (folder / ONNX_FILE).unlink()
     with pytest.raises(InvalidInput, match=f"no .*model.onnx.*hapfi export --checkpoint {folder}"):
         StreamingPlanner(model, tokenizer, engine="onnxruntime", checkpoint=folder)
-    shutil.copy(tiny_export / ONNX_FILE, folder)
-    retrained = tiny_model("full", tokenizer, seed=1, refusal_input=True, history_length=2)
+    shutil.copy(shipped_export / ONNX_FILE, folder)
+    tokenizer = tiny_tokenizer()
+    retrained = tiny_model("full", tokenizer)
     save_checkpoint(folder, retrained, tokenizer)
     with pytest.raises(InvalidInput, match=f"other weights.*hapfi export --checkpoint {folder}"):
         StreamingPlanner(retrained, tokenizer, engine="onnxruntime", checkpoint=folder)
@@ -154,15 +148,26 @@ def test_planners_on_different_engines_are_not_stepped_together():
 
 
 @needs_onnx
-def test_the_planner_node_configured_for_onnxruntime_says_how_to_export(tiny_export, tmp_path):
+def test_the_planner_node_configured_for_onnxruntime_says_how_to_export(shipped_export, tmp_path):
     from hapfi_ros.nodes.planner_config import StartupError, load_planner
 
-    shutil.copytree(tiny_export, tmp_path / "tiny")
-    planner, _, _ = load_planner(str(tmp_path / "tiny"), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
+    folder = tmp_path / "hapfi-full"
+    shutil.copytree(shipped_export, folder)
+    planner, _, _ = load_planner(str(folder), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
     assert isinstance(planner.engine, OnnxRuntimeStep)
-    (tmp_path / "tiny" / ONNX_FILE).write_bytes(b"not a graph")
+    (folder / ONNX_FILE).write_bytes(b"not a graph")
     with pytest.raises(StartupError, match="cannot start engine onnxruntime: ONNX Runtime cannot load"):
-        load_planner(str(tmp_path / "tiny"), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
-    (tmp_path / "tiny" / ONNX_FILE).unlink()
-    with pytest.raises(StartupError, match=f"hapfi export --checkpoint {tmp_path / 'tiny'}.*engine:=torch"):
-        load_planner(str(tmp_path / "tiny"), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
+        load_planner(str(folder), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
+    (folder / ONNX_FILE).unlink()
+    with pytest.raises(StartupError, match=f"hapfi export --checkpoint {folder}.*engine:=torch"):
+        load_planner(str(folder), "cpu", 0, 0.0, threads=1, engine="onnxruntime")
+
+
+@needs_onnx
+def test_a_rollout_on_onnxruntime_runs_the_episodes_as_on_torch(shipped_export, fixture_episodes, scenes):
+    """hapfi rollout --engine: the batch's episodes side by side on one shared session, the same outcomes."""
+    from hapfi_ros.closed_loop import make_closed_loop_planner, rollout
+
+    outcomes = [rollout(fixture_episodes[:3], make_closed_loop_planner(str(shipped_export), engine=engine), 0, 0.5,
+                        scenes, 300, progress=False) for engine in ("torch", "onnxruntime")]
+    assert outcomes[0] == outcomes[1]

@@ -14,6 +14,7 @@ from hapfi_ros.cameras import add_camera_arg, add_scene_style_arg
 from hapfi_ros.closed_loop import BATCH_EPISODES, CLOSED_LOOP_PLANNERS
 from hapfi_ros.commands.common import add_alfred_args, add_navigate_arg, print_json_last
 from hapfi_ros.errors import InvalidInput
+from hapfi_ros.model.engines import ENGINES
 from hapfi_ros.paths import DEFAULT_MODEL, find_shipped_model
 from hapfi_ros.training.holdout import HOLDOUT_FRACTION, in_holdout
 
@@ -52,6 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                               "name (default: the shipped film-classifier)")
     command.add_argument("--device", default="cpu", help="torch device for a checkpoint (default cpu)")
     command.add_argument("--history-length", type=int, help="l for a HAPFI checkpoint (default: its own)")
+    command.add_argument("--engine", choices=ENGINES, default="torch",
+                         help="what runs a checkpoint's step: torch, or onnxruntime (CPU; the checkpoint's model.onnx "
+                              "from hapfi export; logits within 1e-4 of torch's) (default torch)")
     command.add_argument("--batch-episodes", type=int, default=BATCH_EPISODES,
                          help=f"episodes run side by side, one forward per step (default {BATCH_EPISODES})")
     command.add_argument("--workers", type=int, default=os.cpu_count() or 1,
@@ -93,7 +97,10 @@ def run_rollout(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(1)  # one thread a process: two on 2 shared cores are several times slower
-    planner = make_closed_loop_planner(checkpoint, args.planner, classifier, args.device, args.history_length)
+    if args.engine != "torch" and not checkpoint:
+        raise InvalidInput("--engine applies to a HAPFI checkpoint only")
+    planner = make_closed_loop_planner(checkpoint, args.planner, classifier, args.device, args.history_length,
+                                       args.engine)
     episodes = load_episodes(args.alfred_dir, args.split, args.navigate_target)
     if args.train_holdout is not None:
         episodes = [episode for episode in episodes if in_holdout(episode.episode_id, args.train_holdout)]
@@ -109,6 +116,7 @@ def run_rollout(args: argparse.Namespace) -> int:
     identity = {"checkpoint": args.checkpoint} if args.checkpoint else {"planner": args.planner}
     if args.checkpoint:
         identity["row"] = planner.config.row
+        identity["engine"] = args.engine
     if args.planner == "expert":
         identity["navigate_target"] = args.navigate_target
     name = args.checkpoint or planner.name  # a checkpoint as given (hapfi-full), not its resolved folder
