@@ -26,7 +26,7 @@ from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode_avoiding
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
-from hapfi_ros.subgoal import SubGoal, history_string
+from hapfi_ros.subgoal import SubGoal, history_string, noted_refusals
 
 
 @dataclass
@@ -132,6 +132,8 @@ class StreamingPlanner:
         self.refused: set[SubGoal] = set()
         #: Why each refused sub-goal was refused ("" where the report said not).
         self.refusal_reasons: dict[SubGoal, str] = {}
+        #: The refusals a ``refusal_input`` row reads (``subgoal.noted_refusals``: a Navigate keeps them).
+        self.refusal_notes: tuple[tuple[SubGoal, str], ...] = ()
 
     @property
     def history_length(self) -> int:
@@ -157,12 +159,14 @@ class StreamingPlanner:
         self._steps = 0
         self.refused.clear()
         self.refusal_reasons.clear()
+        self.refusal_notes = ()
 
     def executed(self, subgoal: SubGoal, success: bool = True, reason: str = "") -> None:
         """The executor reports sub-goal n-1 done: it joins S_<n; refused (``success`` False), it is only
         remembered in ``refused`` with its ``reason`` (a word of ``refusals.REFUSALS``, kept in
-        ``refusal_reasons``, which a model with ``refusal_input`` reads after S_<n) and the frame it was
-        planned from leaves the history (class docstring)."""
+        ``refusal_reasons``; a model with ``refusal_input`` reads ``refusal_notes`` after S_<n) and the frame it
+        was planned from leaves the history (class docstring)."""
+        self.refusal_notes = noted_refusals(self.refusal_notes, subgoal, None if success else reason)
         if success:
             self.buffer.add_subgoal(subgoal)
             self.refused.clear()
@@ -247,7 +251,7 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Planner
             # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
             # token encode_texts keeps: a step costs the same however long the episode has run.
             texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):], config.subgoal_words,
-                                    tuple(planner.refusal_reasons.items()) if config.refusal_input else ())
+                                    planner.refusal_notes if config.refusal_input else ())
                      for planner in planners]
             subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
                 first.tokenizer, texts, config.max_subgoal_tokens, keep="end"))

@@ -63,6 +63,22 @@ class SubGoal:
         return cls.from_dict(read_json_object(text, "sub-goal"))
 
 
+#: How many refusals a ``refusal_input`` row reads: the most recent ones (``noted_refusals``).
+REFUSALS_READ = 4
+
+
+def noted_refusals(notes: tuple[tuple[SubGoal, str], ...], subgoal: SubGoal,
+                   refusal: str | None) -> tuple[tuple[SubGoal, str], ...]:
+    """The refusals a ``refusal_input`` row reads once ``subgoal`` was executed (``refusal``: the reason it was
+    refused, None where it was carried out): a refusal joins them (the last ``REFUSALS_READ`` kept), an
+    interaction carried out clears them, a Navigate carried out keeps them: it does not make what was refused
+    possible, and a row that forgot them on every Navigate walked between two receptacles of one class, each
+    time told afresh that the object was not there (docs/training.md)."""
+    if refusal is not None:
+        return (*notes, (subgoal, refusal))[-REFUSALS_READ:]
+    return notes if subgoal.action == "Navigate" else ()
+
+
 def as_words(name: str) -> str:
     """A class name as the words an instruction would use: ``"SaltShaker"`` -> ``"salt shaker"``."""
     return re.sub(r"(?<=[a-z])(?=[A-Z])", " ", name).lower()
@@ -71,8 +87,8 @@ def as_words(name: str) -> str:
 def history_string(history: Iterable[SubGoal], words: bool = False,
                    refusals: Sequence[tuple[SubGoal, str]] = ()) -> str:
     """The sub-goal history S_<n for the language encoder: ``"Navigate Fridge OpenObject Fridge"``, or
-    with ``words`` the class names as words (``"navigate fridge open object fridge"``). ``refusals``: the
-    sub-goals refused since the last success with the executor's reason (``refusals.REFUSALS``), read after
+    with ``words`` the class names as words (``"navigate fridge open object fridge"``). ``refusals``: refused
+    sub-goals with the executor's reason (``refusals.REFUSALS``; those ``noted_refusals`` keeps), read after
     the history (``config.refusal_input``): ``"... refused PickupObject Knife hand full"``."""
     refused = (f"refused {subgoal.words()} {reason.replace('_', ' ')}".rstrip() for subgoal, reason in refusals)
     text = " ".join([*(subgoal.words() for subgoal in history), *refused])

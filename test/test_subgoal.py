@@ -67,3 +67,14 @@ def test_class_names_as_words() -> None:
     assert as_words("Fridge") == "fridge"
     history = [SubGoal("PickupObject", "SaltShaker"), SubGoal("PutObject", "SaltShaker", "SinkBasin")]
     assert history_string(history, words=True) == "pickup object salt shaker put object salt shaker sink basin"
+
+
+def test_the_noted_refusals_outlive_a_navigate_and_end_with_an_interaction_carried_out():
+    from hapfi_ros.subgoal import REFUSALS_READ, noted_refusals
+
+    pickup, navigate = SubGoal("PickupObject", "Cloth"), SubGoal("Navigate", "BathtubBasin")
+    notes = ()
+    for _ in range(REFUSALS_READ + 2):  # walking between two basins, refused at each
+        notes = noted_refusals(noted_refusals(notes, pickup, "not_here"), navigate, None)
+    assert notes == ((pickup, "not_here"),) * REFUSALS_READ
+    assert noted_refusals(notes, SubGoal("OpenObject", "Cabinet"), None) == ()

@@ -43,13 +43,17 @@ def assert_same_weights(a, b, **tolerance) -> None:
 
 def test_refused_sub_goals_join_no_history_and_are_read_with_their_reasons_where_the_row_reads_them() -> None:
     executed = [SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Knife"), SubGoal("SliceObject", "Apple"),
-                SubGoal("Navigate", "Fridge")]
-    refusals = [None, "not_here", "no_knife", None]
-    assert history_strings(executed, refusals=refusals) == ["", "Navigate CounterTop", "Navigate CounterTop",
-                                                            "Navigate CounterTop"]
+                SubGoal("Navigate", "Fridge"), SubGoal("OpenObject", "Fridge"), SubGoal("Stop")]
+    refusals = [None, "not_here", "no_knife", None, None, None]
+    assert history_strings(executed, refusals=refusals) == [
+        "", "Navigate CounterTop", "Navigate CounterTop", "Navigate CounterTop", "Navigate CounterTop Navigate Fridge",
+        "Navigate CounterTop Navigate Fridge OpenObject Fridge"]
+    both = "refused PickupObject Knife not here refused SliceObject Apple no knife"
     assert history_strings(executed, refusals=refusals, read_refusals=True) == [
         "", "Navigate CounterTop", "Navigate CounterTop refused PickupObject Knife not here",
-        "Navigate CounterTop refused PickupObject Knife not here refused SliceObject Apple no knife"]
+        f"Navigate CounterTop {both}",
+        f"Navigate CounterTop Navigate Fridge {both}",  # a Navigate carried out keeps them
+        "Navigate CounterTop Navigate Fridge OpenObject Fridge"]  # an interaction carried out clears them
     words = history_strings(executed, True, refusals, True)
     assert words[2] == "navigate counter top refused pickup object knife not here"
 

@@ -23,7 +23,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.inputs import box_mask, image_tensor
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
-from hapfi_ros.subgoal import SubGoal, history_string
+from hapfi_ros.subgoal import SubGoal, history_string, noted_refusals
 from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
 
 
@@ -110,18 +110,16 @@ def episode_scene_styles(scene_style: str, count: int, seed: int) -> list[str]:
 def history_strings(subgoals: Sequence[SubGoal], words: bool = False, refusals: Sequence[str | None] | None = None,
                     read_refusals: bool = False) -> list[str]:
     """S_<n for every step n of one episode (``words``: class names as words). ``refusals`` (``StepSequence``'s):
-    a refused sub-goal joins no history; ``read_refusals`` (``config.refusal_input``): those refused since the
-    last success follow the history with their reasons, as ``StreamingPlanner`` gives them."""
+    a refused sub-goal joins no history; ``read_refusals`` (``config.refusal_input``): the refusals
+    ``noted_refusals`` keeps follow the history with their reasons, as ``StreamingPlanner`` gives them."""
     if refusals is None:
         return [history_string(subgoals[:n], words) for n in range(len(subgoals))]
-    texts, done, pending = [], [], []
+    texts, done, notes = [], [], ()
     for subgoal, reason in zip(subgoals, refusals, strict=True):
-        texts.append(history_string(done, words, pending if read_refusals else ()))
+        texts.append(history_string(done, words, notes if read_refusals else ()))
         if reason is None:
             done.append(subgoal)
-            pending = []
-        else:
-            pending = [*pending, (subgoal, reason)]
+        notes = noted_refusals(notes, subgoal, reason)
     return texts
 
 
