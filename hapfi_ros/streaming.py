@@ -130,8 +130,6 @@ class StreamingPlanner:
         self._instruction: tuple[Tensor, Tensor] | None = None  # E^I (1, T, Dt), mask (1, T)
         self._steps = 0
         self.refused: set[SubGoal] = set()
-        #: Why each refused sub-goal was refused ("" where the report said not).
-        self.refusal_reasons: dict[SubGoal, str] = {}
         #: The refusals a ``refusal_input`` row reads (``subgoal.noted_refusals``: a Navigate keeps them).
         self.refusal_notes: tuple[tuple[SubGoal, str], ...] = ()
 
@@ -158,22 +156,19 @@ class StreamingPlanner:
         self.buffer.clear()
         self._steps = 0
         self.refused.clear()
-        self.refusal_reasons.clear()
         self.refusal_notes = ()
 
     def executed(self, subgoal: SubGoal, success: bool = True, reason: str = "") -> None:
         """The executor reports sub-goal n-1 done: it joins S_<n; refused (``success`` False), it is only
-        remembered in ``refused`` with its ``reason`` (a word of ``refusals.REFUSALS``, kept in
-        ``refusal_reasons``; a model with ``refusal_input`` reads ``refusal_notes`` after S_<n) and the frame it
-        was planned from leaves the history (class docstring)."""
+        remembered in ``refused``, with its ``reason`` (a word of ``refusals.REFUSALS``) in ``refusal_notes``,
+        which a model with ``refusal_input`` reads after S_<n, and the frame it was planned from leaves the
+        history (class docstring)."""
         self.refusal_notes = noted_refusals(self.refusal_notes, subgoal, None if success else reason)
         if success:
             self.buffer.add_subgoal(subgoal)
             self.refused.clear()
-            self.refusal_reasons.clear()
         else:
             self.refused.add(subgoal)
-            self.refusal_reasons[subgoal] = reason
             self.buffer.withdraw_frame()
 
     def _frame_inputs(self, rgb: np.ndarray | None, detections: Sequence[Mapping] | None,

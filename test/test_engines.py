@@ -87,7 +87,7 @@ def test_a_refusal_input_model_gives_torch_s_logits_on_onnxruntime(shipped_expor
             assert torch.allclose(got.logits[name], expected.logits[name], atol=1e-4), (step, name)
         for planner in planners:
             planner.executed(executed[step], refusals[step] is None, refusals[step] or "")
-        assert planners[1].refusal_reasons == planners[0].refusal_reasons
+        assert planners[1].refusal_notes == planners[0].refusal_notes
     assert planners[0].buffer.subgoals == planners[1].buffer.subgoals
 
 
