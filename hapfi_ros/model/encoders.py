@@ -177,16 +177,19 @@ class BoxEncoder(nn.Module):
     def embed_patches(self, boxes: Tensor) -> Tensor:
         """The ViT's patch embeddings of the class-embedded pixels, in float32: (N, S, S) -> (N, P, Dv)."""
         projection = self.vit.embeddings.patch_embeddings.projection                  # Conv2d(K, Dv, p, stride p)
+        classes = self.patch_classes(boxes)
+        with torch.autocast(boxes.device.type, enabled=False):
+            patches = PatchTableSum.apply(self.patch_table(), classes) + projection.bias  # (N * P, Dv)
+        return patches.view(boxes.shape[0], -1, patches.shape[-1])
+
+    def patch_classes(self, boxes: Tensor) -> Tensor:
+        """(N, S, S) -> (N * P, p * p): the classes of each patch's pixels, q = row * p + column within the patch."""
         size, patch = self.vit.config.image_size, self.vit.config.patch_size
         if boxes.shape[1:] != (size, size):
             raise InvalidInput(f"box images must be {size}x{size}, got {tuple(boxes.shape[1:])}")
         count, cells = boxes.shape[0], size // patch
-        # (N * P, p * p): the classes of each patch's pixels, q = row * p + column within the patch
-        classes = (boxes.view(count, cells, patch, cells, patch).transpose(2, 3)
-                   .reshape(count * cells * cells, patch * patch))
-        with torch.autocast(boxes.device.type, enabled=False):
-            patches = PatchTableSum.apply(self.patch_table(), classes) + projection.bias  # (N * P, Dv)
-        return patches.view(count, cells * cells, patches.shape[-1])
+        return (boxes.view(count, cells, patch, cells, patch).transpose(2, 3)
+                .reshape(count * cells * cells, patch * patch))
 
     def patch_table(self) -> Tensor:
         """The patch projection's weight contracted with the class embedding, (p * p, classes, Dv) float32.

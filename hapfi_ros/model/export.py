@@ -49,14 +49,11 @@ class StepGraph(nn.Module):
 
     def embed_boxes(self, boxes: Tensor) -> Tensor:
         # boxes (N, S, S) int64 -> (N, P, Dv), as BoxEncoder.forward
-        vit = self.model.boxes.vit
-        size, patch = vit.config.image_size, vit.config.patch_size
-        count, cells = boxes.shape[0], size // patch
-        classes = (boxes.view(count, cells, patch, cells, patch).transpose(2, 3)
-                   .reshape(count * cells * cells, patch * patch))
+        encoder = self.model.boxes
+        classes = encoder.patch_classes(boxes)                                        # (N * P, p * p)
         patches = functional.embedding(classes + self.box_offsets, self.box_table).sum(1)
-        patches = patches + vit.embeddings.patch_embeddings.projection.bias
-        return embedded_patch_tokens(vit, patches.view(count, cells * cells, -1))
+        patches = patches + encoder.vit.embeddings.patch_embeddings.projection.bias
+        return embedded_patch_tokens(encoder.vit, patches.view(boxes.shape[0], -1, patches.shape[-1]))
 
     def forward(self, *values: Tensor) -> tuple[Tensor, ...]:
         inputs = dict.fromkeys(STEP_INPUTS) | dict(zip(self.input_names, values, strict=True))
