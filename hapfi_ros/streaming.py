@@ -3,8 +3,9 @@
 Each frame used for a step is encoded once, when it is the current frame O_n, and its embedding is
 kept: it is part of O_<n for the next l steps. A step therefore costs one frame's encoding whatever
 l is (E.T. re-encodes its whole history every step). The instruction is encoded once per episode.
-The step itself runs on an engine (``engines``: torch, or ONNX Runtime on the exported step); everything
-around it (tokenising, the history text, the history buffer, decoding) is ``step_together``'s, whichever.
+The step itself runs on an engine (``engines``: torch, or ONNX Runtime on the exported graphs); everything
+around it (tokenising, the history text, the history buffer, decoding) is ``step_together``'s, whichever, on
+numpy: with the onnxruntime engine (``StreamingPlanner.from_checkpoint``) the planner runs without torch.
 """
 
 from __future__ import annotations
@@ -13,20 +14,21 @@ from collections import deque
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as functional
 from tokenizers import Tokenizer
-from torch import Tensor
 
 from hapfi_ros.errors import InvalidInput
-from hapfi_ros.model.engines import StepEngine, load_engine
-from hapfi_ros.model.hapfi import HAPFI
-from hapfi_ros.model.heads import HEADS, decode_avoiding
-from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.config import HAPFIConfig
+from hapfi_ros.model.engines import StepEngine, load_engine, onnxruntime_engine
+from hapfi_ros.model.heads import HEADS, decode_avoiding, log_softmax
+from hapfi_ros.model.inputs import box_mask, image_array
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string, noted_refusals
+
+if TYPE_CHECKING:
+    from hapfi_ros.model.hapfi import HAPFI
 
 
 @dataclass
@@ -36,17 +38,17 @@ class Prediction:
 
     subgoal: SubGoal
     scores: dict[str, float]
-    logits: dict[str, Tensor] = field(default_factory=dict, repr=False)  # (n_classes,) per head
+    logits: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # (n_classes,) float32 per head
 
     @classmethod
-    def from_logits(cls, logits: Mapping[str, Tensor], row: int = 0,
+    def from_logits(cls, logits: Mapping[str, np.ndarray], row: int = 0,
                     refused: Collection[SubGoal] = frozenset()) -> Prediction:
         """The prediction for batch row ``row`` of the model's logits, none of the ``refused`` sub-goals."""
-        row_logits = {name: logits[name][row] for name in HEADS}
+        row_logits = {name: np.array(logits[name][row]) for name in HEADS}
         subgoal = decode_avoiding(row_logits, refused)
-        scores = {name: float(torch.softmax(row_logits[name].float(), dim=-1)[index])
+        scores = {name: float(np.exp(log_softmax(row_logits[name])[index]))
                   for name, index in zip(HEADS, subgoal.indices, strict=True)}
-        return cls(subgoal, scores, {name: value.detach().cpu() for name, value in row_logits.items()})
+        return cls(subgoal, scores, row_logits)
 
 
 class HistoryBuffer:
@@ -56,10 +58,11 @@ class HistoryBuffer:
         if history_length < 1:
             raise InvalidInput(f"history_length must be at least 1, got {history_length}")
         self.history_length = history_length
-        self._frames: deque[Tensor] = deque()
-        self._sum: Tensor | None = None  # float64, as HAPFI.history_means sums
+        self._frames: deque[np.ndarray] = deque()
+        self._sum: np.ndarray | None = None  # float64, as HAPFI.history_means sums
         self._subgoals: list[SubGoal] = []
-        self._before_add: tuple[Tensor | None, Tensor | None] | None = None  # (sum, evicted frame) for withdraw_frame
+        #: (sum, evicted frame) for withdraw_frame
+        self._before_add: tuple[np.ndarray | None, np.ndarray | None] | None = None
 
     def clear(self) -> None:
         self._frames.clear()
@@ -67,11 +70,11 @@ class HistoryBuffer:
         self._subgoals.clear()
         self._before_add = None
 
-    def add_frame(self, embedding: Tensor) -> None:
+    def add_frame(self, embedding: np.ndarray) -> None:
         """Keep one frame's embedding (P, D); the oldest leaves once l are kept."""
-        embedding = embedding.to(torch.float64)
+        embedding = np.asarray(embedding, dtype=np.float64)
         previous = self._sum
-        self._sum = embedding.clone() if previous is None else previous + embedding  # a new tensor: previous kept
+        self._sum = embedding.copy() if previous is None else previous + embedding  # a new array: previous kept
         self._frames.append(embedding)
         evicted = self._frames.popleft() if len(self._frames) > self.history_length else None
         if evicted is not None:
@@ -88,7 +91,7 @@ class HistoryBuffer:
             self._frames.appendleft(evicted)
         self._before_add = None
 
-    def frame_mean(self) -> tuple[Tensor | None, int]:
+    def frame_mean(self) -> tuple[np.ndarray | None, int]:
         """(mean of the kept embeddings (P, D) float64 or None when empty, how many are kept)."""
         if not self._frames:
             return None, 0
@@ -113,25 +116,45 @@ class StreamingPlanner:
     as in training, every history entry is a sub-goal that was carried out, with the frame it started from). It
     joins ``refused``, which ``step`` avoids until a sub-goal succeeds.
 
-    ``engine`` computes the step: a name of ``engines.ENGINES`` ("onnxruntime" runs ``checkpoint``'s exported
-    ``model.onnx``: ``hapfi export``), or an engine already loaded (``engines.load_engine``), which planners
-    stepped together share.
+    ``engine`` computes the step and encodes the instruction: a name of ``engines.ENGINES`` ("onnxruntime" runs
+    ``checkpoint``'s exported graphs: ``hapfi export``), or an engine already loaded (``engines.load_engine``),
+    which planners stepped together share and which carries the row's config. ``model`` may be None where the
+    engine is loaded (``from_checkpoint`` with onnxruntime: no torch).
     """
 
-    def __init__(self, model: HAPFI, tokenizer: Tokenizer, history_length: int | None = None,
+    def __init__(self, model: HAPFI | None, tokenizer: Tokenizer, history_length: int | None = None,
                  device: str = "cpu", score_threshold: float = 0.0, engine: str | StepEngine = "torch",
                  checkpoint: str | Path | None = None):
-        self.model = model.to(device).eval()
+        self.model = None if model is None else model.to(device).eval()
         self.tokenizer = tokenizer
-        self.device = torch.device(device)
         self.engine = load_engine(engine, self.model, checkpoint, device) if isinstance(engine, str) else engine
+        self.config: HAPFIConfig = self.engine.config
         self.score_threshold = score_threshold
-        self.buffer = HistoryBuffer(history_length if history_length is not None else model.config.history_length)
-        self._instruction: tuple[Tensor, Tensor] | None = None  # E^I (1, T, Dt), mask (1, T)
+        self.buffer = HistoryBuffer(history_length if history_length is not None else self.config.history_length)
+        self._instruction: tuple[np.ndarray, np.ndarray] | None = None  # E^I (1, T, Dt), mask (1, T)
         self._steps = 0
         self.refused: set[SubGoal] = set()
         #: The refusals a ``refusal_input`` row reads (``subgoal.noted_refusals``: a Navigate keeps them).
         self.refusal_notes: tuple[tuple[SubGoal, str], ...] = ()
+
+    @classmethod
+    def from_checkpoint(cls, folder: str | Path, engine: str = "torch", device: str = "cpu", threads: int = 0,
+                        history_length: int | None = None, score_threshold: float = 0.0) -> StreamingPlanner:
+        """The planner of checkpoint ``folder`` on ``engine`` with ``threads`` CPU threads (0: one per core).
+        onnxruntime reads the config, the tokenizer and the exported graphs only, and imports no torch; torch
+        loads the weights (``checkpoint.load_checkpoint``)."""
+        from hapfi_ros.model.checkpoint import load_checkpoint, read_checkpoint
+
+        if engine == "onnxruntime":
+            config, tokenizer, _ = read_checkpoint(folder)
+            return cls(None, tokenizer, history_length, device, score_threshold,
+                       onnxruntime_engine(config, folder, device, threads))
+        import torch
+
+        if threads:
+            torch.set_num_threads(threads)
+        model, tokenizer, _ = load_checkpoint(folder, device)
+        return cls(model, tokenizer, history_length, device, score_threshold, engine, folder)
 
     @property
     def history_length(self) -> int:
@@ -147,12 +170,10 @@ class StreamingPlanner:
         instructions, which a goal+steps model reads after the goal (``instruction_text``) and others ignore."""
         if not isinstance(instruction, str) or not instruction.strip():
             raise InvalidInput("the instruction is empty; publish the task's high-level instruction text")
-        config = self.model.config
+        config = self.config
         text = instruction_text(instruction, steps, config.instructions)
         ids, mask = trim_padding(*encode_texts(self.tokenizer, [text], config.max_instruction_tokens))
-        ids, mask = ids.to(self.device), mask.to(self.device)
-        with torch.inference_mode():
-            self._instruction = (self.model.encode_instruction(ids, mask), mask)
+        self._instruction = (self.engine.encode_instruction(ids, mask), mask)
         self.buffer.clear()
         self._steps = 0
         self.refused.clear()
@@ -172,24 +193,23 @@ class StreamingPlanner:
             self.buffer.withdraw_frame()
 
     def _frame_inputs(self, rgb: np.ndarray | None, detections: Sequence[Mapping] | None,
-                      width: int | None, height: int | None) -> tuple[Tensor | None, Tensor | None]:
+                      width: int | None, height: int | None) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The row's inputs for one frame: rgb (1, 3, S, S), boxes (1, S, S).
 
         Detections are in pixels of a width x height image, the camera image's size unless given.
         """
-        config = self.model.config
+        config = self.config
         rgb_input = boxes = None
         if config.uses_rgb:
             if rgb is None:
                 raise InvalidInput(f"row {config.row!r} needs the camera image at every step")
-            rgb_input = image_tensor(rgb, config.image_size)[None].to(self.device)
+            rgb_input = image_array(rgb, config.image_size)[None]
         if config.uses_boxes:
             if detections is None:
                 raise InvalidInput(f"row {config.row!r} needs the detections at every step")
             if width is None or height is None:  # every row with boxes also has the image
                 height, width = rgb.shape[:2]
-            boxes = box_mask(detections, width, height, config.image_size, self.score_threshold)
-            boxes = boxes[None].to(self.device)
+            boxes = box_mask(detections, width, height, config.image_size, self.score_threshold)[None]
         return rgb_input, boxes
 
     def step(self, rgb: np.ndarray | None = None, detections: Sequence[Mapping] | None = None,
@@ -213,11 +233,11 @@ class PlannerInput:
     height: int | None = None
 
 
-def _stack_padded(tensors: Sequence[Tensor]) -> Tensor:
-    """(1, T_i, ...) tensors -> (B, max T_i, ...), zero (False) padded at the end of dim 1."""
-    length = max(tensor.shape[1] for tensor in tensors)
-    return torch.cat([functional.pad(tensor, [0, 0] * (tensor.dim() - 2) + [0, length - tensor.shape[1]])
-                      for tensor in tensors])
+def _stack_padded(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """(1, T_i, ...) arrays -> (B, max T_i, ...), zero (False) padded at the end of axis 1."""
+    length = max(array.shape[1] for array in arrays)
+    return np.concatenate([np.pad(array, [(0, 0), (0, length - array.shape[1])] + [(0, 0)] * (array.ndim - 2))
+                           for array in arrays])
 
 
 def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[PlannerInput]) -> list[Prediction]:
@@ -230,38 +250,36 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Planner
         raise InvalidInput(f"step_together needs one frame per planner, got {len(planners)} planners and "
                            f"{len(frames)} frames")
     first = planners[0]
-    model, config, device = first.model, first.model.config, first.device
+    model, config = first.model, first.config
     if any(planner.model is not model or planner.engine != first.engine for planner in planners):
         raise InvalidInput("planners stepped together must share one model and engine")
     if any(planner._instruction is None for planner in planners):
         raise InvalidInput("no instruction yet: call reset(instruction) before step()")
     rgb = boxes = subgoal_ids = subgoal_mask = history = history_count = None
-    with torch.inference_mode():
-        if config.uses_vision:
-            inputs = [planner._frame_inputs(frame.rgb, frame.detections, frame.width, frame.height)
-                      for planner, frame in zip(planners, frames, strict=True)]
-            rgb = torch.cat([rgb for rgb, _ in inputs]) if config.uses_rgb else None
-            boxes = torch.cat([boxes for _, boxes in inputs]) if config.uses_boxes else None
-        if config.uses_subgoals:
-            # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
-            # token encode_texts keeps: a step costs the same however long the episode has run.
-            texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):], config.subgoal_words,
-                                    planner.refusal_notes if config.refusal_input else ())
-                     for planner in planners]
-            subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
-                first.tokenizer, texts, config.max_subgoal_tokens, keep="end"))
-            subgoal_ids, subgoal_mask = subgoal_ids.to(device), subgoal_mask.to(device)
-        if config.uses_visual_history:
-            means = [planner.buffer.frame_mean() for planner in planners]
-            empty = torch.zeros(config.num_patches, config.vision_width, device=device)
-            history = torch.stack([empty if mean is None else mean.to(empty.dtype) for mean, _ in means])
-            history_count = torch.tensor([count for _, count in means], device=device)
-        instruction = _stack_padded([planner._instruction[0] for planner in planners])
-        instruction_mask = _stack_padded([planner._instruction[1] for planner in planners])
-        logits, current = first.engine({"rgb": rgb, "boxes": boxes, "instruction": instruction,
-                                        "instruction_mask": instruction_mask, "subgoal_ids": subgoal_ids,
-                                        "subgoal_mask": subgoal_mask, "history": history,
-                                        "history_count": history_count})
+    if config.uses_vision:
+        inputs = [planner._frame_inputs(frame.rgb, frame.detections, frame.width, frame.height)
+                  for planner, frame in zip(planners, frames, strict=True)]
+        rgb = np.concatenate([rgb for rgb, _ in inputs]) if config.uses_rgb else None
+        boxes = np.concatenate([boxes for _, boxes in inputs]) if config.uses_boxes else None
+    if config.uses_subgoals:
+        # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
+        # token encode_texts keeps: a step costs the same however long the episode has run.
+        texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):], config.subgoal_words,
+                                planner.refusal_notes if config.refusal_input else ())
+                 for planner in planners]
+        subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
+            first.tokenizer, texts, config.max_subgoal_tokens, keep="end"))
+    if config.uses_visual_history:
+        means = [planner.buffer.frame_mean() for planner in planners]
+        empty = np.zeros((config.num_patches, config.vision_width), dtype=np.float32)
+        history = np.stack([empty if mean is None else mean.astype(np.float32) for mean, _ in means])
+        history_count = np.array([count for _, count in means], dtype=np.int64)
+    instruction = _stack_padded([planner._instruction[0] for planner in planners])
+    instruction_mask = _stack_padded([planner._instruction[1] for planner in planners])
+    logits, current = first.engine({"rgb": rgb, "boxes": boxes, "instruction": instruction,
+                                    "instruction_mask": instruction_mask, "subgoal_ids": subgoal_ids,
+                                    "subgoal_mask": subgoal_mask, "history": history,
+                                    "history_count": history_count})
     predictions = [Prediction.from_logits(logits, row, planner.refused) for row, planner in enumerate(planners)]
     for row, planner in enumerate(planners):
         if config.uses_visual_history:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -55,7 +56,7 @@ def test_round_trip_gives_identical_predictions(saved):
     for image, frame in zip(images, detections, strict=True):
         before, after = (planner.step(image, frame) for planner in planners)
         assert before.subgoal == after.subgoal
-        assert all(torch.equal(before.logits[name], after.logits[name]) for name in HEADS)
+        assert all(np.array_equal(before.logits[name], after.logits[name]) for name in HEADS)
 
 
 def test_missing_file(saved, tmp_path):

@@ -6,16 +6,23 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import json
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+import hapfi_ros
 from hapfi_ros.alfred.bags import find_episode_bags, read_episode_bag
 from hapfi_ros.cli import main
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
-from hapfi_ros.model.engines import ONNX_FILE, OnnxRuntimeStep, TorchStep, load_engine
+from hapfi_ros.model.engines import INSTRUCTION_FILE, ONNX_FILE, OnnxRuntimeStep, TorchStep, load_engine
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
@@ -59,11 +66,31 @@ def test_the_shipped_model_exported_plans_every_bag_step_as_torch_does(shipped_e
                      step.detections["height"])
             expected, got = (planner.step(*frame) for planner in planners.values())
             assert got.subgoal == expected.subgoal, (bag.name, steps)
-            largest = max(largest, *(float((expected.logits[name] - got.logits[name]).abs().max()) for name in HEADS))
+            largest = max(largest, *(float(np.abs(expected.logits[name] - got.logits[name]).max()) for name in HEADS))
             for planner in planners.values():
                 planner.executed(step.expert)
             steps += 1
     assert steps > 300 and largest < TOLERANCE
+
+
+@needs_onnx
+def test_the_planner_on_onnxruntime_runs_without_torch_as_torch_plans(shipped_export):
+    """A process in which torch and transformers cannot be imported builds the planner from the exported
+    checkpoint (``StreamingPlanner.from_checkpoint``: config, tokenizer, graphs) and walks every bag step, with
+    refusals: the sub-goals torch gives here."""
+    from . import torch_free_planner
+
+    root = Path(hapfi_ros.__file__).parents[1]
+    child = subprocess.run([sys.executable, torch_free_planner.__file__, str(shipped_export)], capture_output=True,
+                           text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(root)}, cwd=root)
+    assert child.returncode == 0, child.stderr[-3000:]
+    result = json.loads(child.stdout.splitlines()[-1])
+    assert result["engine"] == "OnnxRuntimeStep"
+    assert not [name for name in result["modules"] if name.split(".")[0] in torch_free_planner.BLOCKED]
+    assert "hapfi_ros.model.hapfi" not in result["modules"]
+    model, tokenizer, _ = load_checkpoint(shipped_export)
+    expected = torch_free_planner.walk_bags(StreamingPlanner(model, tokenizer))
+    assert len(expected) > 300 and result["subgoals"] == expected
 
 
 @needs_onnx
@@ -74,7 +101,7 @@ def test_a_refusal_input_model_gives_torch_s_logits_on_onnxruntime(shipped_expor
     model = HAPFI(dataclasses.replace(shipped.config, refusal_input=True), load_pretrained=False).eval()
     model.load_state_dict(shipped.state_dict())
     planners = [StreamingPlanner(model, tokenizer),
-                StreamingPlanner(model, tokenizer, engine=OnnxRuntimeStep(shipped_export / ONNX_FILE, model.config))]
+                StreamingPlanner(model, tokenizer, engine=OnnxRuntimeStep(shipped_export, model.config))]
     executed = [SubGoal("Navigate", "CounterTop"), SubGoal("PickupObject", "Apple"), SubGoal("PickupObject", "Mug"),
                 SubGoal("Navigate", "Fridge"), SubGoal("OpenObject", "Fridge"), SubGoal("Stop")]
     refusals = [None, "not_here", "hand_full", None, None, None]
@@ -84,7 +111,7 @@ def test_a_refusal_input_model_gives_torch_s_logits_on_onnxruntime(shipped_expor
     for step, (image, frame) in enumerate(zip(images, detections, strict=True)):
         expected, got = (planner.step(image, frame) for planner in planners)
         for name in HEADS:
-            assert torch.allclose(got.logits[name], expected.logits[name], atol=1e-4), (step, name)
+            assert np.allclose(got.logits[name], expected.logits[name], atol=1e-4), (step, name)
         for planner in planners:
             planner.executed(executed[step], refusals[step] is None, refusals[step] or "")
         assert planners[1].refusal_notes == planners[0].refusal_notes
@@ -106,7 +133,7 @@ def test_batched_steps_on_onnxruntime_match_torch(shipped_export):
         predictions[isinstance(engine, str)] = step_together(planners, frames)
     for expected, got in zip(predictions[True], predictions[False], strict=True):
         assert got.subgoal == expected.subgoal
-        assert all(torch.allclose(got.logits[name], expected.logits[name], atol=1e-4) for name in HEADS)
+        assert all(np.allclose(got.logits[name], expected.logits[name], atol=1e-4) for name in HEADS)
 
 
 @needs_onnx
@@ -118,6 +145,10 @@ def test_a_missing_or_stale_model_onnx_is_refused_naming_the_export_command(ship
     with pytest.raises(InvalidInput, match=f"no .*model.onnx.*hapfi export --checkpoint {folder}"):
         StreamingPlanner(model, tokenizer, engine="onnxruntime", checkpoint=folder)
     shutil.copy(shipped_export / ONNX_FILE, folder)
+    (folder / INSTRUCTION_FILE).unlink()
+    with pytest.raises(InvalidInput, match=f"no .*instruction.onnx.*hapfi export --checkpoint {folder}"):
+        StreamingPlanner(model, tokenizer, engine="onnxruntime", checkpoint=folder)
+    shutil.copy(shipped_export / INSTRUCTION_FILE, folder)
     tokenizer = tiny_tokenizer()
     retrained = tiny_model("full", tokenizer)
     save_checkpoint(folder, retrained, tokenizer)
@@ -140,9 +171,9 @@ def test_planners_on_different_engines_are_not_stepped_together():
     model = tiny_model("lang", tokenizer)
     planners = [StreamingPlanner(model, tokenizer), StreamingPlanner(model, tokenizer, engine=TorchStep(model))]
     assert planners[0].engine == planners[1].engine    # one model: one torch engine
-    planners[1].engine = lambda inputs: TorchStep(model)(inputs)
     for planner in planners:
         planner.reset(TEXTS[0])
+    planners[1].engine = lambda inputs: TorchStep(model)(inputs)
     with pytest.raises(InvalidInput, match="share one model and engine"):
         step_together(planners, [PlannerInput(), PlannerInput()])
 

@@ -8,6 +8,7 @@ import json
 import warnings
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -96,7 +97,7 @@ def test_the_text_the_model_reads():
         config = tiny_model("lang", tokenizer, instructions=instructions, max_instruction_tokens=64).config
         ids, _ = encode_texts(tokenizer, [text], 64)
         batch = make_batch([sequence], config, tokenizer)
-        assert torch.equal(batch.instruction_ids, ids[:, :batch.instruction_ids.shape[1]])
+        assert np.array_equal(batch.instruction_ids.numpy(), ids[:, :batch.instruction_ids.shape[1]])
         assert int(batch.instruction_mask.sum()) == int((ids != 0).sum())
 
 
@@ -143,10 +144,10 @@ def test_a_goal_steps_checkpoint_gets_the_steps_through_the_planning_session(tmp
     session = PlanningSession(planner, uses_vision=False, uses_boxes=False)
     [reply] = session.on_instruction(parse_instruction(instruction_message(GOAL, STEPS)), 0)
     assert reply["step"] == 0
-    through_session = planner._instruction[0].clone()
+    through_session = planner._instruction[0].copy()
     reference = StreamingPlanner(model, loaded_tokenizer)
     reference.reset(GOAL, STEPS)
-    assert torch.equal(through_session, reference._instruction[0])
+    assert np.array_equal(through_session, reference._instruction[0])
     with pytest.warns(GoalOnlyWarning):
         reference.reset(GOAL)  # plain text: the goal alone, said so
     assert reference._instruction[0].shape[1] < through_session.shape[1]
@@ -156,7 +157,7 @@ def test_a_goal_steps_checkpoint_gets_the_steps_through_the_planning_session(tmp
         goal_only.reset(GOAL, STEPS)
         with_steps = goal_only._instruction[0]
         goal_only.reset(GOAL)
-    assert torch.equal(with_steps, goal_only._instruction[0])
+    assert np.array_equal(with_steps, goal_only._instruction[0])
 
 
 def test_a_goal_steps_row_started_from_a_goal_row_keeps_its_tokenizer_and_its_text_positions(tmp_path, capsys):

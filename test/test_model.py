@@ -13,7 +13,7 @@ from hapfi_ros.model.config import ROWS, HAPFIConfig, preset_config
 from hapfi_ros.model.fusion import FusionBlock
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode, subgoal_loss
-from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.inputs import box_mask, image_array
 from hapfi_ros.model.tokenizer import encode_texts, train_tokenizer
 from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECT_INDEX, OBJECTS, RECEPTACLES
@@ -58,9 +58,10 @@ def random_frames(config: HAPFIConfig, count: int, seed: int = 1) -> tuple[torch
 
 def text_inputs(tokenizer, config: HAPFIConfig, instructions, histories, instruction_tokens=None,
                 subgoal_tokens=None):
-    ids, mask = encode_texts(tokenizer, instructions, instruction_tokens or config.max_instruction_tokens)
-    subgoal_ids, subgoal_mask = encode_texts(tokenizer, histories, subgoal_tokens or config.max_subgoal_tokens,
-                                             keep="end")
+    ids, mask = map(torch.from_numpy, encode_texts(tokenizer, instructions,
+                                                   instruction_tokens or config.max_instruction_tokens))
+    subgoal_ids, subgoal_mask = map(torch.from_numpy, encode_texts(
+        tokenizer, histories, subgoal_tokens or config.max_subgoal_tokens, keep="end"))
     return {"instruction_ids": ids, "instruction_mask": mask, "subgoal_ids": subgoal_ids,
             "subgoal_mask": subgoal_mask}
 
@@ -130,18 +131,26 @@ def test_model_needs_text_vocab_size():
 
 # --- inputs -------------------------------------------------------------------------------------------
 
-def test_image_tensor_resizes_to_unit_range():
+def test_image_array_resizes_to_unit_range():
     rgb = np.zeros((300, 200, 3), dtype=np.uint8)
     rgb[:, :, 0] = 255
     rgb[:150, :, 2] = 51
-    tensor = image_tensor(rgb, 28)
-    assert tensor.shape == (3, 28, 28) and tensor.dtype == torch.float32
-    assert torch.allclose(tensor[0], torch.ones(28, 28))
-    assert torch.allclose(tensor[2, :14], torch.full((14, 28), 0.2)) and float(tensor[2, 14:].max()) == 0.0
+    array = image_array(rgb, 28)
+    assert array.shape == (3, 28, 28) and array.dtype == np.float32
+    assert np.allclose(array[0], np.ones((28, 28)))
+    assert np.allclose(array[2, :14], np.full((14, 28), 0.2)) and float(array[2, 14:].max()) == 0.0
     with pytest.raises(InvalidInput, match="uint8"):
-        image_tensor(rgb.astype(np.float32), 28)
+        image_array(rgb.astype(np.float32), 28)
     with pytest.raises(InvalidInput, match="height, width, 3"):
-        image_tensor(rgb[:, :, 0], 28)
+        image_array(rgb[:, :, 0], 28)
+
+
+def test_image_array_is_torch_s_division_bit_for_bit():
+    rgb = np.random.default_rng(0).integers(0, 256, (28, 28, 3), dtype=np.uint8)  # every uint8 value likely
+    divided = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+    assert np.array_equal(image_array(rgb, 28), divided.numpy())
+    every = np.arange(256, dtype=np.uint8).repeat(3).reshape(16, 16, 3)
+    assert np.array_equal(image_array(every, 16), torch.from_numpy(every).permute(2, 0, 1).float().div_(255.0))
 
 
 def test_box_mask_draws_smaller_box_on_top_and_clips():
@@ -153,16 +162,16 @@ def test_box_mask_draws_smaller_box_on_top_and_clips():
         {"label": "knife", "score": 0.7, "bbox": [90, -20, 140, 10]},         # clipped; lower-case label
     ]
     mask = box_mask(detections, width=100, height=100, size=10, score_threshold=0.5)
-    assert mask.shape == (10, 10) and mask.dtype == torch.int64
+    assert mask.shape == (10, 10) and mask.dtype == np.int64
     assert int(mask[1, 1]) == OBJECT_INDEX["Apple"]
     assert int(mask[0, 0]) == int(mask[4, 4]) == OBJECT_INDEX["DiningTable"]
     assert int(mask[8, 8]) == 0 and int(mask[6, 6]) == 0
     assert int(mask[0, 9]) == OBJECT_INDEX["Knife"] and int(mask[1, 9]) == 0
     # the same boxes in the other order give the same mask: order never decides what is on top
-    assert torch.equal(box_mask(detections[::-1], 100, 100, 10, 0.5), mask)
+    assert np.array_equal(box_mask(detections[::-1], 100, 100, 10, 0.5), mask)
     # scaling of a non-square image: x by 10/200, y by 10/100
     wide = box_mask([{"label": "Apple", "score": 1.0, "bbox": [100, 0, 200, 50]}], 200, 100, 10)
-    assert wide[:5, 5:].eq(OBJECT_INDEX["Apple"]).all() and int(wide.sum()) == 25 * OBJECT_INDEX["Apple"]
+    assert (wide[:5, 5:] == OBJECT_INDEX["Apple"]).all() and int(wide.sum()) == 25 * OBJECT_INDEX["Apple"]
 
 
 def test_box_mask_rejects_malformed_detections():

@@ -251,7 +251,7 @@ def test_boxes_outside_the_image_and_unknown_labels_are_accepted_then_clipped_or
              {"label": "Fridge", "score": 1.0, "bbox": [400, 400, 900, 900]}]
     detections = parse_detections(valid_detections(detections=boxes))
     assert [class_id_of_label(box["label"]) is None for box in detections.boxes] == [True, False, False]
-    mask = box_mask(detections.as_list(), 300, 300, 14).numpy()
+    mask = box_mask(detections.as_list(), 300, 300, 14)
     apple = class_id_of_label("Apple")
     assert set(np.unique(mask)) == {0, apple} and (mask[:7, :7] == apple).all() and (mask[7:, 7:] == 0).all()
     many = parse_detections(valid_detections(detections=boxes[:1] * 1000))  # thousands of boxes: at the limit

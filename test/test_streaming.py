@@ -10,7 +10,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import ROWS, preset_config
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode, decode_avoiding, ranked_candidates, subgoal_of
-from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.inputs import box_mask, image_array
 from hapfi_ros.model.tokenizer import encode_texts
 from hapfi_ros.streaming import HistoryBuffer, PlannerInput, Prediction, StreamingPlanner, step_together
 from hapfi_ros.subgoal import SubGoal, history_string
@@ -40,23 +40,24 @@ def episode_frames(count: int, seed: int = 0):
 
 
 def batched_logits(model: HAPFI, tokenizer, instruction: str, images, detections, history_length: int,
-                   score_threshold: float = 0.0) -> dict[str, torch.Tensor]:
+                   score_threshold: float = 0.0) -> dict[str, np.ndarray]:
     """Teacher-forced logits for every step of one episode with one forward (as training does)."""
     config = model.config
     steps = len(images)
-    ids, mask = encode_texts(tokenizer, [instruction] * steps, config.max_instruction_tokens)
+    ids, mask = map(torch.from_numpy, encode_texts(tokenizer, [instruction] * steps, config.max_instruction_tokens))
     histories = [history_string(EPISODE[:step], config.subgoal_words) for step in range(steps)]
-    subgoal_ids, subgoal_mask = encode_texts(tokenizer, histories, config.max_subgoal_tokens, keep="end")
+    subgoal_ids, subgoal_mask = map(torch.from_numpy, encode_texts(tokenizer, histories, config.max_subgoal_tokens,
+                                                                   keep="end"))
     current = history = counts = None
     with torch.no_grad():
         if config.uses_vision:
-            rgb = torch.stack([image_tensor(image, config.image_size) for image in images])
-            boxes = torch.stack([box_mask(frame, 80, 60, config.image_size, score_threshold)
-                                 for frame in detections])
+            rgb = torch.from_numpy(np.stack([image_array(image, config.image_size) for image in images]))
+            boxes = torch.from_numpy(np.stack([box_mask(frame, 80, 60, config.image_size, score_threshold)
+                                               for frame in detections]))
             current = model.encode_frames(rgb, boxes)
             history, counts = HAPFI.history_means(current, history_length)
         logits = model(ids, mask, subgoal_ids, subgoal_mask, current, history, counts)
-    return logits
+    return {name: value.numpy() for name, value in logits.items()}
 
 
 @pytest.mark.parametrize(("row", "subgoal_words"), [(row, False) for row in ROWS] + [("lang", True)])
@@ -71,7 +72,7 @@ def test_streaming_steps_match_the_batched_forward(row, subgoal_words):
     for step, (image, frame) in enumerate(zip(images, detections, strict=True)):
         prediction = planner.step(image, frame)
         for name in HEADS:
-            assert torch.allclose(prediction.logits[name], expected[name][step], atol=1e-5), (step, name)
+            assert np.allclose(prediction.logits[name], expected[name][step], atol=1e-5), (step, name)
         assert prediction.subgoal == Prediction.from_logits(expected, step).subgoal
         planner.executed(EPISODE[step])
     assert planner.steps == len(EPISODE)
@@ -99,32 +100,34 @@ def test_reset_starts_a_fresh_episode():
     first = planner.step(images[0], detections[0])
     planner.executed(EPISODE[0])
     second = planner.step(images[1], detections[1])
-    assert not torch.allclose(first.logits["object"], second.logits["object"])
+    assert not np.allclose(first.logits["object"], second.logits["object"])
     planner.reset(TEXTS[1])
     assert planner.steps == 0 and len(planner.buffer) == 0 and planner.buffer.subgoals == ()
     again = planner.step(images[0], detections[0])
-    assert all(torch.allclose(first.logits[name], again.logits[name], atol=1e-6) for name in HEADS)
+    assert all(np.allclose(first.logits[name], again.logits[name], atol=1e-6) for name in HEADS)
 
 
 def test_prediction_is_the_argmax_with_its_probability():
-    logits = {"action": torch.tensor([[0.0, 3.0] + [0.0] * 7]),
-              "object": torch.zeros(1, len(OBJECTS)).index_fill_(1, torch.tensor([2]), 5.0),
-              "receptacle": torch.zeros(1, len(RECEPTACLES)).index_fill_(1, torch.tensor([16]), 1.0)}
+    logits = {"action": np.array([[0.0, 3.0] + [0.0] * 7], np.float32),
+              "object": np.zeros((1, len(OBJECTS)), np.float32),
+              "receptacle": np.zeros((1, len(RECEPTACLES)), np.float32)}
+    logits["object"][0, 2], logits["receptacle"][0, 16] = 5.0, 1.0
     prediction = Prediction.from_logits(logits)
     assert prediction.subgoal == SubGoal(ACTIONS[1], OBJECTS[2], RECEPTACLES[16])
-    assert prediction.scores["action"] == pytest.approx(float(torch.softmax(logits["action"][0], 0)[1]))
+    expected = float(torch.softmax(torch.from_numpy(logits["action"][0]), 0)[1])
+    assert prediction.scores["action"] == pytest.approx(expected)
     assert set(prediction.scores) == set(HEADS) and all(0 < p <= 1 for p in prediction.scores.values())
 
 
 def test_history_buffer_keeps_the_last_l_frames():
     buffer = HistoryBuffer(history_length=3)
     assert buffer.frame_mean() == (None, 0)
-    frames = [torch.full((2, 2), float(value)) for value in (1, 2, 3, 10, 20)]
+    frames = [np.full((2, 2), float(value), dtype=np.float32) for value in (1, 2, 3, 10, 20)]
     for count, frame in enumerate(frames, start=1):
         buffer.add_frame(frame)
         mean, kept = buffer.frame_mean()
-        assert kept == min(count, 3) and len(buffer) == kept
-        assert torch.allclose(mean, torch.stack(frames[max(0, count - 3):count]).mean(0).double())
+        assert kept == min(count, 3) and len(buffer) == kept and mean.dtype == np.float64
+        assert np.allclose(mean, np.stack(frames[max(0, count - 3):count]).mean(0))
     buffer.add_subgoal(EPISODE[0])
     assert buffer.subgoals == (EPISODE[0],)
     buffer.clear()
@@ -147,8 +150,8 @@ def test_history_length_is_a_runtime_choice():
             planner.executed(EPISODE[step])
         results[length] = prediction.logits["object"]
         expected = batched_logits(model, tokenizer, TEXTS[3], images, detections, history_length=length)
-        assert torch.allclose(results[length], expected["object"][-1], atol=1e-5)
-    assert not torch.allclose(results[1], results[4])
+        assert np.allclose(results[length], expected["object"][-1], atol=1e-5)
+    assert not np.allclose(results[1], results[4])
 
 
 def test_planner_errors_are_clear():
@@ -192,24 +195,25 @@ def test_paper_preset_builds_and_runs_a_step():
 def test_history_buffer_withdraws_its_last_frame_exactly():
     buffer = HistoryBuffer(history_length=3)
     buffer.withdraw_frame()  # nothing added: nothing to undo
-    frames = [torch.full((2, 2), float(value)) for value in (1, 2, 3, 10)]
+    frames = [np.full((2, 2), float(value), dtype=np.float32) for value in (1, 2, 3, 10)]
     for frame in frames[:3]:
         buffer.add_frame(frame)
     before = buffer.frame_mean()
     buffer.add_frame(frames[3])  # evicts the first
     buffer.withdraw_frame()
     after = buffer.frame_mean()
-    assert torch.equal(before[0], after[0]) and before[1] == after[1] == len(buffer) == 3
+    assert np.array_equal(before[0], after[0]) and before[1] == after[1] == len(buffer) == 3
     buffer.withdraw_frame()  # only the last add is undone
-    assert torch.equal(buffer.frame_mean()[0], before[0])
+    assert np.array_equal(buffer.frame_mean()[0], before[0])
 
 
 def test_candidates_are_the_top_three_per_head_ranked_by_summed_log_probability():
-    torch.manual_seed(0)
-    logits = {"action": torch.randn(len(ACTIONS)), "object": torch.randn(len(OBJECTS)),
-              "receptacle": torch.randn(len(RECEPTACLES))}
+    rng = np.random.default_rng(0)
+    logits = {"action": rng.standard_normal(len(ACTIONS), dtype=np.float32),
+              "object": rng.standard_normal(len(OBJECTS), dtype=np.float32),
+              "receptacle": rng.standard_normal(len(RECEPTACLES), dtype=np.float32)}
     candidates = ranked_candidates(logits)
-    log_probs = [torch.log_softmax(logits[name], -1) for name in HEADS]
+    log_probs = [torch.log_softmax(torch.from_numpy(logits[name]).double(), -1) for name in HEADS]
     totals = [sum(float(log_probs[head][index]) for head, index in enumerate(triple)) for triple in candidates]
     assert len(set(candidates)) == 27 and totals == sorted(totals, reverse=True)
     best = decode({name: value[None] for name, value in logits.items()})[0]
@@ -230,10 +234,10 @@ def test_a_refused_subgoal_is_avoided_and_leaves_no_history():
     assert planner.refused == {first.subgoal} and planner.buffer.subgoals == () and len(planner.buffer) == 0
     again = planner.step(images[0], detections[0])  # the world did not change: the same frame
     assert again.subgoal != first.subgoal
-    assert all(torch.equal(again.logits[name], first.logits[name]) for name in HEADS)
+    assert all(np.array_equal(again.logits[name], first.logits[name]) for name in HEADS)
     assert again.subgoal == decode_avoiding(again.logits, {first.subgoal})
-    assert again.scores == {name: float(torch.softmax(again.logits[name], -1)[index])
-                            for name, index in zip(HEADS, again.subgoal.indices, strict=True)}
+    assert again.scores == pytest.approx({name: float(torch.softmax(torch.from_numpy(again.logits[name]), -1)[index])
+                                          for name, index in zip(HEADS, again.subgoal.indices, strict=True)})
     planner.executed(again.subgoal)
     assert planner.refused == set() and planner.buffer.subgoals == (again.subgoal,) and len(planner.buffer) == 1
     # the refusal left nothing behind: the same as a planner that was never refused, bit for bit
@@ -241,7 +245,7 @@ def test_a_refused_subgoal_is_avoided_and_leaves_no_history():
     control.executed(again.subgoal)
     after, expected = planner.step(images[1], detections[1]), control.step(images[1], detections[1])
     assert after.subgoal == expected.subgoal and after.scores == expected.scores
-    assert all(torch.equal(after.logits[name], expected.logits[name]) for name in HEADS)
+    assert all(np.array_equal(after.logits[name], expected.logits[name]) for name in HEADS)
     planner.executed(after.subgoal, success=False)
     planner.reset(TEXTS[1])
     assert planner.refused == set()
@@ -289,6 +293,6 @@ def test_a_sequence_with_refused_steps_trains_on_what_the_streaming_planner_sees
     for step, (image, frame) in enumerate(zip(images, detections, strict=True)):
         prediction = planner.step(image, frame)
         for name in HEADS:
-            assert torch.allclose(prediction.logits[name], expected[name][step], atol=1e-5), (step, name)
+            assert np.allclose(prediction.logits[name], expected[name][step], atol=1e-5), (step, name)
         planner.executed(executed[step], refusals[step] is None, refusals[step] or "")
     assert len(planner.buffer) == 2 and planner.buffer.subgoals == (executed[0], *executed[3:])

@@ -1,20 +1,23 @@
-"""Checkpoint folders: model.safetensors, config.json, tokenizer.json, vocab.json (never pickle)."""
+"""Checkpoint folders: model.safetensors, config.json, tokenizer.json, vocab.json (never pickle).
+
+``read_checkpoint`` reads all but the weights without torch (the onnxruntime planner's loader); the functions
+that touch the weights import torch where they run."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from tokenizers import Tokenizer
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.config import HAPFIConfig
-from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.vocab import vocabulary
+
+if TYPE_CHECKING:
+    from hapfi_ros.model.hapfi import HAPFI
 
 WEIGHTS, CONFIG, TOKENIZER, VOCAB = "model.safetensors", "config.json", "tokenizer.json", "vocab.json"
 CHECKPOINT_FILES: tuple[str, ...] = (WEIGHTS, CONFIG, TOKENIZER, VOCAB)
@@ -29,6 +32,8 @@ def save_checkpoint(folder: str | Path, model: HAPFI, tokenizer: Tokenizer,
     """Write the four checkpoint files into ``folder`` (created if needed); the folder loads on its own
     (a pretrained ViT it started from is named in the metadata only). The training-only task heads are left
     out: the checkpoint is the planner without them (their loss weight is named in the metadata only)."""
+    from safetensors.torch import save_file
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()
@@ -64,8 +69,9 @@ def _shape_problems(loaded: dict[str, Any], expected: dict[str, Any]) -> list[st
     return problems
 
 
-def load_checkpoint(folder: str | Path, device: str = "cpu") -> tuple[HAPFI, Tokenizer, dict[str, Any]]:
-    """(model in eval mode on ``device``, tokenizer, metadata) from a folder written by save_checkpoint."""
+def read_checkpoint(folder: str | Path) -> tuple[HAPFIConfig, Tokenizer, dict[str, Any]]:
+    """(config, tokenizer, metadata) of a folder written by save_checkpoint, checked as ``load_checkpoint``
+    checks them, without reading the weights (no torch)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise CheckpointError(f"checkpoint {folder} is not a folder; give the folder that holds "
@@ -92,6 +98,18 @@ def load_checkpoint(folder: str | Path, device: str = "cpu") -> tuple[HAPFI, Tok
     if tokenizer.get_vocab_size() != config.text_vocab_size:
         raise CheckpointError(f"checkpoint {folder}: tokenizer.json has {tokenizer.get_vocab_size()} tokens but "
                               f"config.json says text_vocab_size {config.text_vocab_size}")
+    return config, tokenizer, metadata
+
+
+def load_checkpoint(folder: str | Path, device: str = "cpu") -> tuple[HAPFI, Tokenizer, dict[str, Any]]:
+    """(model in eval mode on ``device``, tokenizer, metadata) from a folder written by save_checkpoint."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from hapfi_ros.model.hapfi import HAPFI
+
+    config, tokenizer, metadata = read_checkpoint(folder)
+    folder = Path(folder)
     try:
         tensors = load_file(folder / WEIGHTS)
     except (SafetensorError, OSError) as error:

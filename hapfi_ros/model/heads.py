@@ -1,17 +1,22 @@
 """The three heads' outputs: the one loss and the one logits-to-sub-goal decoder, shared by training,
-evaluation and the planner; and the training-only task heads' fields and loss (``aux_task_weight``)."""
+evaluation and the planner; and the training-only task heads' fields and loss (``aux_task_weight``).
+
+The decoders take numpy arrays (the planner's logits; torch CPU tensors too) and import no torch: the
+onnxruntime planner runs without it. The losses import torch where they run."""
 
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping
 from itertools import product
+from typing import TYPE_CHECKING
 
-import torch
-import torch.nn.functional as functional
-from torch import Tensor
+import numpy as np
 
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES, TASK_TYPES
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 HEADS: tuple[str, ...] = ("action", "object", "receptacle")
 #: The task heads' fields (ALFRED's ``task_type`` and ``pddl_params``) and their classes: the task types, the
@@ -30,6 +35,8 @@ def subgoal_loss(logits: Mapping[str, Tensor], targets: Tensor, normaliser: floa
     logits (N, n_classes) per head; targets (N, 3) class indices (action, object, receptacle); weights (N,).
     ``normaliser`` defaults to N (the mean over the steps); the trainer passes the global batch's steps per process.
     """
+    import torch.nn.functional as functional
+
     if normaliser is None:
         normaliser = targets.shape[0]
     losses = [functional.cross_entropy(logits[name], targets[:, column], reduction="none")
@@ -47,6 +54,8 @@ def task_loss(logits: Mapping[str, Tensor], targets: Tensor, episode_of_step: Te
 
     logits (E, n_classes) per field; targets (E, len(TASK_FIELDS)) class indices; episode_of_step (N,).
     """
+    import torch.nn.functional as functional
+
     if normaliser is None:
         normaliser = episode_of_step.shape[0]
     per_episode = sum(functional.cross_entropy(logits[name], targets[:, column], reduction="none")
@@ -54,7 +63,7 @@ def task_loss(logits: Mapping[str, Tensor], targets: Tensor, episode_of_step: Te
     return per_episode[episode_of_step].sum() / (float(len(TASK_FIELDS)) * normaliser)
 
 
-def decode(logits: Mapping[str, Tensor]) -> list[SubGoal]:
+def decode(logits: Mapping[str, np.ndarray | Tensor]) -> list[SubGoal]:
     """The sub-goal of each row of the logits (N, n_classes) per head: every head's argmax."""
     actions, objects, receptacles = (logits[name].argmax(-1).tolist() for name in HEADS)
     return [SubGoal(ACTIONS[a], OBJECTS[o], RECEPTACLES[r])
@@ -67,18 +76,27 @@ def subgoal_of(indices: tuple[int, int, int]) -> SubGoal:
     return SubGoal(ACTIONS[action], OBJECTS[object_], RECEPTACLES[receptacle])
 
 
-def ranked_candidates(logits: Mapping[str, Tensor], top: int = CANDIDATES_PER_HEAD) -> list[tuple[int, int, int]]:
+def log_softmax(logits: np.ndarray) -> np.ndarray:
+    """log softmax over the last axis, in float32 as the model's logits."""
+    logits = np.asarray(logits, dtype=np.float32)
+    shifted = logits - logits.max(-1, keepdims=True)
+    return shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
+
+
+def ranked_candidates(logits: Mapping[str, np.ndarray], top: int = CANDIDATES_PER_HEAD) -> list[tuple[int, int, int]]:
     """One row's logits (n_classes,) per head: the top-``top`` classes of every head combined, as class indices,
-    the most probable first (summed log-softmax; ties keep the heads' own order)."""
+    the most probable first (summed log-softmax; ties keep the heads' own order, and a head's tied classes the
+    lower index first)."""
     heads = []
     for name in HEADS:
-        best = torch.topk(functional.log_softmax(logits[name].float(), dim=-1), min(top, logits[name].numel()))
-        heads.append(list(zip(best.values.tolist(), best.indices.tolist(), strict=True)))
+        values = log_softmax(logits[name])
+        best = np.argsort(-values, kind="stable")[:top]
+        heads.append(list(zip(values[best].tolist(), best.tolist(), strict=True)))
     ranked = sorted(product(*heads), key=lambda triple: -sum(value for value, _ in triple))
     return [tuple(index for _, index in triple) for triple in ranked]
 
 
-def decode_avoiding(logits: Mapping[str, Tensor], refused: Collection[SubGoal]) -> SubGoal:
+def decode_avoiding(logits: Mapping[str, np.ndarray], refused: Collection[SubGoal]) -> SubGoal:
     """One row's sub-goal that is not in ``refused``: ``decode`` when nothing is refused, else the most probable
     of ``ranked_candidates`` not refused (the most probable of them if all are)."""
     if not refused:

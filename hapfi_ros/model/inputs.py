@@ -1,4 +1,5 @@
-"""Camera images and detections (the ``detections`` JSON) to the model's input tensors O_k and B_k."""
+"""Camera images and detections (the ``detections`` JSON) to the model's inputs O_k and B_k, as numpy arrays
+(no torch here: the onnxruntime planner runs without it; training converts with ``torch.from_numpy``)."""
 
 from __future__ import annotations
 
@@ -7,24 +8,23 @@ from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
-import torch
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import class_id_of_label
 
 
-def image_tensor(rgb: np.ndarray, size: int) -> torch.Tensor:
+def image_array(rgb: np.ndarray, size: int) -> np.ndarray:
     """(H, W, 3) uint8 RGB image -> (3, size, size) float32 in [0, 1], resized with INTER_AREA."""
     if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         described = f"{rgb.dtype} array of shape {rgb.shape}" if isinstance(rgb, np.ndarray) else type(rgb).__name__
         raise InvalidInput(f"an RGB image must be a (height, width, 3) uint8 array, got a {described}")
     if rgb.shape[:2] != (size, size):
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / np.float32(255.0)
 
 
 def box_mask(detections: Sequence[Mapping], width: int, height: int, size: int,
-             score_threshold: float = 0.0) -> torch.Tensor:
+             score_threshold: float = 0.0) -> np.ndarray:
     """Detections in pixels of a width x height image -> (size, size) int64 class-id mask B_k.
 
     0 = nothing, OBJECT_INDEX[label] inside a box. Unknown labels and scores below the threshold are
@@ -51,4 +51,4 @@ def box_mask(detections: Sequence[Mapping], width: int, height: int, size: int,
     mask = np.zeros((size, size), dtype=np.int64)
     for class_id, left, top, right, bottom in sorted(boxes, key=lambda b: -(b[3] - b[1]) * (b[4] - b[2])):
         mask[top:bottom, left:right] = class_id
-    return torch.from_numpy(mask)
+    return mask

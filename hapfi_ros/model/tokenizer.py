@@ -5,12 +5,18 @@ from __future__ import annotations
 import warnings
 from collections import Counter
 from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING, TypeVar
 
-import torch
+import numpy as np
 from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import ACTIONS, EMPTY, OBJECTS, RECEPTACLES
+
+if TYPE_CHECKING:
+    import torch
+
+Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 
 PAD, UNK, CLS, SEP = "[PAD]", "[UNK]", "[CLS]", "[SEP]"
 SPECIAL_TOKENS: tuple[str, ...] = (PAD, UNK, CLS, SEP)  # ids 0, 1, 2, 3
@@ -73,8 +79,9 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = 4000, min_count: int
 
 
 def encode_texts(tokenizer: Tokenizer, texts: Sequence[str], max_tokens: int,
-                 keep: str = "start") -> tuple[torch.Tensor, torch.Tensor]:
-    """Texts -> ids (B, max_tokens) int64 and mask (B, max_tokens) bool, as ``[CLS] tokens [SEP] [PAD]...``.
+                 keep: str = "start") -> tuple[np.ndarray, np.ndarray]:
+    """Texts -> ids (B, max_tokens) int64 and mask (B, max_tokens) bool (numpy; training takes them with
+    ``torch.from_numpy``), as ``[CLS] tokens [SEP] [PAD]...``.
 
     Longer texts are cut to fit: ``keep="start"`` keeps the first tokens (instructions), ``keep="end"``
     the most recent ones (the sub-goal history).
@@ -86,16 +93,17 @@ def encode_texts(tokenizer: Tokenizer, texts: Sequence[str], max_tokens: int,
     cls_id, sep_id = tokenizer.token_to_id(CLS), tokenizer.token_to_id(SEP)
     if cls_id is None or sep_id is None or tokenizer.token_to_id(PAD) != 0:
         raise InvalidInput("the tokenizer lacks [CLS]/[SEP] or has [PAD] != 0; make it with train_tokenizer")
-    ids = torch.zeros((len(texts), max_tokens), dtype=torch.int64)
+    ids = np.zeros((len(texts), max_tokens), dtype=np.int64)
     room = max_tokens - 2
     for row, encoding in enumerate(tokenizer.encode_batch(list(texts), add_special_tokens=False)):
         body = encoding.ids[:room] if keep == "start" else encoding.ids[-room:] if room else []
         tokens = [cls_id, *body, sep_id]
-        ids[row, :len(tokens)] = torch.tensor(tokens, dtype=torch.int64)
+        ids[row, :len(tokens)] = tokens
     return ids, ids != 0
 
 
-def trim_padding(ids: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Drop the padding columns no row of the batch needs (padding does not change the model's output)."""
-    length = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
+def trim_padding(ids: Array, mask: Array) -> tuple[Array, Array]:
+    """Drop the padding columns no row of the batch needs (padding does not change the model's output); numpy
+    arrays or torch tensors (training trims cached embeddings)."""
+    length = max(int(mask.sum(1).max()), 1) if 0 not in mask.shape else 1
     return ids[:, :length], mask[:, :length]

@@ -142,10 +142,11 @@ class StartupError(Exception):
 def load_planner(checkpoint: str, device: str, history_length: int, score_threshold: float, threads: int = 0,
                  engine: str = "torch"):
     """(streaming planner, model config, folder) of a checkpoint folder ('' = the shipped default), inference
-    on ``threads`` CPU threads (0: torch's default) by ``engine`` (``engines.ENGINES``).
+    on ``threads`` CPU threads (0: one per core) by ``engine`` (``engines.ENGINES``;
+    ``StreamingPlanner.from_checkpoint``: onnxruntime imports no torch).
 
     Finds the checkpoint first (a wrong name fails before torch loads, which takes seconds), then imports the
-    model code (torch) on the first call: the unconfigured node has not loaded it.
+    planner on the first call: the unconfigured node has not loaded it.
     """
     from hapfi_ros.paths import find_shipped_model
 
@@ -154,24 +155,18 @@ def load_planner(checkpoint: str, device: str, history_length: int, score_thresh
     except FileNotFoundError as error:
         raise StartupError(f"cannot load the checkpoint: {error}; pass a folder or one of those names with "
                            "--ros-args -p checkpoint:=NAME") from None
-    import torch
-
-    from hapfi_ros.model.checkpoint import CheckpointError, load_checkpoint
+    from hapfi_ros.model.checkpoint import CheckpointError
     from hapfi_ros.streaming import StreamingPlanner
 
-    if threads:
-        torch.set_num_threads(threads)
     try:
-        model, tokenizer, _ = load_checkpoint(folder, device)
-    except (CheckpointError, InvalidInput, FileNotFoundError, NotADirectoryError, RuntimeError) as error:
+        planner = StreamingPlanner.from_checkpoint(folder, engine, device, threads, history_length or None,
+                                                   score_threshold)
+    except (CheckpointError, FileNotFoundError, NotADirectoryError, RuntimeError) as error:
         raise StartupError(f"cannot load the checkpoint: {error}; pass one with "
                            "--ros-args -p checkpoint:=<folder or shipped name>") from None
-    try:
-        planner = StreamingPlanner(model, tokenizer, history_length=history_length or None, device=device,
-                                   score_threshold=score_threshold, engine=engine, checkpoint=folder)
     except InvalidInput as error:
         raise StartupError(f"cannot start engine {engine}: {error} (or -p engine:=torch)") from None
-    return planner, model.config, folder
+    return planner, planner.config, folder
 
 
 def build_session(value: Callable[[str], Any], logger: Any,

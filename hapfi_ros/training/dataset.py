@@ -21,7 +21,7 @@ from hapfi_ros.alfred.trajectories import Episode, step_instructions_of
 from hapfi_ros.cameras import MIXED_SCENE_STYLE, TRAINING_SCENE_STYLES
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
-from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.inputs import box_mask, image_array
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string, noted_refusals
 from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
@@ -165,16 +165,17 @@ class Batch:
 
 def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer) -> Batch:
     """Tokenize and (where the row uses them) convert frames and boxes for a list of episodes."""
-    instruction_ids, instruction_mask = trim_padding(*encode_texts(
+    instruction_ids, instruction_mask = map(torch.from_numpy, trim_padding(*encode_texts(
         tokenizer, [instruction_text(sequence.instruction, sequence.step_instructions, config.instructions)
-                    for sequence in sequences], config.max_instruction_tokens))
+                    for sequence in sequences], config.max_instruction_tokens)))
     lengths = [len(sequence.subgoals) for sequence in sequences]
     episode_of_step = torch.repeat_interleave(torch.arange(len(sequences)), torch.tensor(lengths))
     subgoal_ids = subgoal_mask = rgb = boxes = None
     if config.uses_subgoals:
         texts = [text for sequence in sequences for text in history_strings(
             sequence.executed, config.subgoal_words, sequence.refusals, config.refusal_input)]
-        subgoal_ids, subgoal_mask = trim_padding(*encode_texts(tokenizer, texts, config.max_subgoal_tokens, keep="end"))
+        subgoal_ids, subgoal_mask = map(torch.from_numpy, trim_padding(*encode_texts(
+            tokenizer, texts, config.max_subgoal_tokens, keep="end")))
     rgb_embedding = None
     if config.uses_vision:
         if config.uses_rgb and all(sequence.rgb_embedding is not None for sequence in sequences):
@@ -187,8 +188,8 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
                 raise ValueError(f"row {config.row!r} needs frames, episode {missing[0]} has none "
                                  "(train visual rows on synthetic episodes or bags)")
             if config.uses_rgb and rgb_embedding is None:
-                rgb = torch.stack([image_tensor(image, config.image_size)
-                                   for sequence in sequences for image in sequence.images])
+                rgb = torch.from_numpy(np.stack([image_array(image, config.image_size)
+                                                 for sequence in sequences for image in sequence.images]))
             if config.uses_boxes and boxes is None:
                 boxes = torch.cat([frame_box_masks(sequence, config.image_size) for sequence in sequences])
     targets = torch.tensor([subgoal.indices for sequence in sequences for subgoal in sequence.subgoals])
@@ -203,9 +204,9 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
 
 def frame_box_masks(sequence: StepSequence, size: int) -> torch.Tensor:
     """B_k of every frame of a sequence: (T, size, size) int64."""
-    return torch.stack([
+    return torch.from_numpy(np.stack([
         box_mask(d.get("detections", []), d.get("width", image.shape[1]), d.get("height", image.shape[0]), size)
-        for d, image in zip(sequence.detections, sequence.images, strict=True)])
+        for d, image in zip(sequence.detections, sequence.images, strict=True)]))
 
 
 @torch.no_grad()
@@ -217,8 +218,9 @@ def cache_frames(sequence: StepSequence, model, chunk: int = 128) -> StepSequenc
         if not config.freeze_rgb:
             raise ValueError("only a frozen RGB encoder's output can be cached (freeze_rgb)")
         device = next(model.rgb.parameters()).device
-        images = [image_tensor(image, config.image_size) for image in sequence.images]
-        sequence.rgb_embedding = torch.cat([model.rgb(torch.stack(images[start:start + chunk]).to(device)).cpu()
+        images = [image_array(image, config.image_size) for image in sequence.images]
+        sequence.rgb_embedding = torch.cat([model.rgb(torch.from_numpy(np.stack(images[start:start + chunk]))
+                                                      .to(device)).cpu()
                                             for start in range(0, len(images), chunk)]).half()
     if config.uses_boxes:
         sequence.box_masks = frame_box_masks(sequence, config.image_size).to(torch.uint8)
@@ -290,7 +292,8 @@ class FrameDropout:
     def encode_with(self, model) -> None:
         """Compute the frozen RGB encoder's E^O of the blank and noise frames, for sequences whose E^O is cached."""
         device = next(model.rgb.parameters()).device
-        frames = torch.stack([image_tensor(image, self.image_size) for image in [self.blank, *self.noise]])
+        frames = torch.from_numpy(np.stack([image_array(image, self.image_size)
+                                            for image in [self.blank, *self.noise]]))
         embedding = model.rgb(frames.to(device)).cpu().half()
         self.blank_embedding, self.noise_embedding = embedding[:1], embedding[1:]
 
