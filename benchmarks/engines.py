@@ -6,7 +6,7 @@ The shipped full row (``models/hapfi-full``, l = 4) steps the bundled bags with 
 - ``torch``: ``engines.TorchStep``, the model itself (eager);
 - ``compile``: ``CompiledStep`` below, ``torch.compile`` (inductor, weights frozen, text lengths dynamic) of
   the exported step, ``export.StepGraph``;
-- ``onnxruntime``: the step written by ``export.export_onnx`` to a temporary folder and run by
+- ``onnxruntime``: the graphs written by ``export.export_onnx`` to a temporary folder and run by
   ``engines.OnnxRuntimeStep`` (only when onnx, onnxscript and onnxruntime are importable; said otherwise).
 
 Everything around the step (tokenising, the input tensors, the history buffer) is ``step_together``'s. For each
@@ -34,7 +34,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from common import bundled_episodes, describe_machine, machine
-from torch import Tensor
 from torch.utils.flop_counter import FlopCounterMode
 
 from hapfi_ros.alfred.synth import SyntheticEpisode
@@ -72,25 +71,27 @@ class CompiledStep:
                             "instruction_mask": config.max_instruction_tokens,
                             "subgoal_ids": config.max_subgoal_tokens, "subgoal_mask": config.max_subgoal_tokens}
         self.compiled = torch.compile(StepGraph(model).eval(), dynamic=None)
-        with torch.inference_mode():
-            self(random_step_inputs(config, 1, 7, 11, seed=0))
+        self.config = config
+        self.encode_instruction = TorchStep(model).encode_instruction
+        self({name: value.numpy() for name, value in random_step_inputs(config, 1, 7, 11, seed=0).items()})
 
-    def __call__(self, inputs: StepInputs) -> tuple[dict[str, Tensor], Tensor | None]:
-        values = [inputs[name] for name in self.input_names]
+    def __call__(self, inputs: StepInputs) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        values = [torch.from_numpy(inputs[name]) for name in self.input_names]
         for name, value in zip(self.input_names, values, strict=True):
             if name in self.text_bounds:   # [CLS] and [SEP]: at least 2 tokens
                 torch._dynamo.mark_dynamic(value, 1, min=2, max=self.text_bounds[name])
-        outputs = dict(zip(self.output_names, self.compiled(*values), strict=True))
+        with torch.inference_mode():
+            outputs = {name: value.numpy() for name, value in zip(self.output_names, self.compiled(*values),
+                                                                  strict=True)}
         current = outputs.pop("current", None)
         return outputs, current
 
 
 def onnxruntime_step(model: HAPFI, checkpoint: Path, threads: int, folder: Path) -> OnnxRuntimeStep:
-    """The step exported by ``export_onnx`` into ``folder`` (once) and run by ONNX Runtime on ``threads``."""
-    path = folder / ONNX_FILE
-    if not path.exists():
-        export_onnx(model, checkpoint, path)
-    return OnnxRuntimeStep(path, model.config, threads)
+    """The graphs exported by ``export_onnx`` into ``folder`` (once) and run by ONNX Runtime on ``threads``."""
+    if not (folder / ONNX_FILE).exists():
+        export_onnx(model, checkpoint, folder)
+    return OnnxRuntimeStep(folder, model.config, threads)
 
 
 def missing_onnx_modules() -> list[str]:
@@ -117,7 +118,7 @@ def compare_on_bags(model: HAPFI, tokenizer, engine: StepEngine, episodes: Seque
             expected, got = reference.step(*frame_of(step)), candidate.step(*frame_of(step))
             steps += 1
             same += expected.subgoal == got.subgoal
-            largest = max(largest, *(float((expected.logits[name] - got.logits[name]).abs().max()) for name in HEADS))
+            largest = max(largest, *(float(np.abs(expected.logits[name] - got.logits[name]).max()) for name in HEADS))
             reference.executed(step.expert)
             candidate.executed(step.expert)
     return {"steps": steps, "same_subgoal": same, "max_logit_diff": largest}

@@ -3,7 +3,7 @@
 Cached: ``hapfi_ros.streaming.StreamingPlanner.step`` encodes only the current frame; the past l frames'
 embeddings come from its buffer. Naive (a plain reading of the paper): every step re-encodes all l past
 frames and the current one with ``HAPFI.encode_frames`` and averages the past ones. Both convert the
-current camera frame and detections (``image_tensor``, ``box_mask``), trim the text padding and reuse the
+current camera frame and detections (``image_array``, ``box_mask``), trim the text padding and reuse the
 episode's instruction encoding, so the difference is the history alone. Frames and detections come from
 the bundled bags (300x300 rgb8); the models have random weights (``full`` row: RGB, boxes, visual and
 sub-goal history).
@@ -36,7 +36,7 @@ from tokenizers import Tokenizer
 
 from hapfi_ros.alfred.synth import SyntheticEpisode
 from hapfi_ros.model.hapfi import HAPFI
-from hapfi_ros.model.inputs import box_mask, image_tensor
+from hapfi_ros.model.inputs import box_mask, image_array
 from hapfi_ros.model.tokenizer import encode_texts, trim_padding
 from hapfi_ros.streaming import Prediction, StreamingPlanner
 from hapfi_ros.subgoal import SubGoal, history_string
@@ -70,7 +70,8 @@ class NaivePlanner:
         self.instruction: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def reset(self, instruction: str) -> None:
-        ids, mask = trim_padding(*encode_texts(self.tokenizer, [instruction], self.model.config.max_instruction_tokens))
+        ids, mask = map(torch.from_numpy, trim_padding(*encode_texts(self.tokenizer, [instruction],
+                                                                     self.model.config.max_instruction_tokens)))
         with torch.inference_mode():
             self.instruction = (self.model.encode_instruction(ids, mask), mask)
         self.past.clear()
@@ -81,7 +82,7 @@ class NaivePlanner:
 
     def inputs(self, rgb: np.ndarray, detections: Sequence[Mapping], width: int, height: int):
         size = self.model.config.image_size
-        return image_tensor(rgb, size), box_mask(detections, width, height, size)
+        return torch.from_numpy(image_array(rgb, size)), torch.from_numpy(box_mask(detections, width, height, size))
 
     def step(self, rgb: np.ndarray, detections: Sequence[Mapping], width: int, height: int) -> Prediction:
         config = self.model.config
@@ -95,12 +96,12 @@ class NaivePlanner:
             count = len(frames) - 1
             history = (embeddings[:-1].to(torch.float64).mean(0, keepdim=True).to(current.dtype) if count
                        else torch.zeros_like(current))
-            subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
-                self.tokenizer, [history_string(self.subgoals)], config.max_subgoal_tokens, keep="end"))
+            subgoal_ids, subgoal_mask = map(torch.from_numpy, trim_padding(*encode_texts(
+                self.tokenizer, [history_string(self.subgoals)], config.max_subgoal_tokens, keep="end")))
             logits = self.model(None, instruction_mask, subgoal_ids, subgoal_mask, current, history,
                                 torch.tensor([count]), instruction_embedding=instruction)
         self.past.append(current_inputs)
-        return Prediction.from_logits(logits)
+        return Prediction.from_logits({name: value.numpy() for name, value in logits.items()})
 
 
 def prepared_planners(model: HAPFI, tokenizer: Tokenizer, episode: SyntheticEpisode, history_length: int,
@@ -118,7 +119,7 @@ def prepared_planners(model: HAPFI, tokenizer: Tokenizer, episode: SyntheticEpis
     with torch.inference_mode():
         embedding = model.encode_frames(past_inputs[0][None], past_inputs[1][None])[0]
     for _ in range(history_length):  # the window's content does not change the cost, its size does
-        cached.buffer.add_frame(embedding)
+        cached.buffer.add_frame(embedding.numpy())
         naive.past.append(past_inputs)
     return cached, naive
 
@@ -132,7 +133,7 @@ def agreement(model: HAPFI, tokenizer: Tokenizer, episode: SyntheticEpisode, his
     for step in episode.steps:
         inputs = (step.image, step.detections["detections"], step.detections["width"], step.detections["height"])
         first, second = cached.step(*inputs), naive.step(*inputs)
-        worst = max(worst, *(float((first.logits[h] - second.logits[h]).abs().max()) for h in first.logits))
+        worst = max(worst, *(float(np.abs(first.logits[h] - second.logits[h]).max()) for h in first.logits))
         cached.executed(step.expert)
         naive.executed(step.expert)
     return worst

@@ -16,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 from common import bundled_episodes
 
@@ -42,7 +43,7 @@ def predictions(checkpoint: str, threads: tuple[int, ...] = (1, 2)) -> dict:
                 for step in episode.steps:
                     message = step.detections
                     prediction = planner.step(step.image, message["detections"], message["width"], message["height"])
-                    logits = torch.cat([prediction.logits[name].float() for name in HEADS]).numpy()
+                    logits = np.concatenate([prediction.logits[name].astype(np.float32) for name in HEADS])
                     kept.append([str(prediction.subgoal), hashlib.sha256(logits.tobytes()).hexdigest()[:16]])
                     planner.executed(step.expert)
     return steps
