@@ -1,7 +1,8 @@
 """Issue 29 item 4: what the torch-free planner saves. A fresh python process per run builds the planner of an
 exported checkpoint (``StreamingPlanner.from_checkpoint``) with each engine and plans one bundled-bag step; it
-reports the time to build the planner (imports included) and to its first step, its peak RSS
-(``resource.getrusage`` maxrss), and the installed size of the distributions its imports came from
+reports the time to build the planner (imports included) and to its first step, its peak RSS (VmHWM of
+/proc/self/status: ``resource.getrusage``'s maxrss keeps the forking parent's peak across exec on Linux), and the
+installed size of the distributions its imports came from
 (``importlib.metadata``: every file each distribution installed, its bundled libraries included). The
 onnxruntime process cannot import torch or transformers.
 
@@ -29,8 +30,9 @@ from common import bundled_episodes
 
 ENGINES = ("torch", "onnxruntime")
 CHILD = """
-import json, resource, sys, time
+import json, sys, time
 started = time.perf_counter()
+at_start = set(sys.modules)  # the interpreter's own (site, the .pth hooks): not the planner's
 folder, engine, frame = sys.argv[1:4]
 if engine == "onnxruntime":
     sys.modules["torch"] = sys.modules["transformers"] = None  # import torch: ImportError
@@ -43,8 +45,9 @@ planner.reset(str(step["instruction"]))
 planner.step(step["image"], json.loads(str(step["detections"])), int(step["width"]), int(step["height"]))
 stepped = time.perf_counter()
 print(json.dumps({"build_s": built - started, "first_step_s": stepped - built,
-                  "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "modules": sorted({name.split(".")[0] for name, module in sys.modules.items() if module})}))
+                  "maxrss_mb": int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]) / 1024,
+                  "modules": sorted({name.split(".")[0] for name, module in sys.modules.items()
+                                     if module and name not in at_start})}))
 """
 
 

@@ -8,7 +8,7 @@
     checkpoint: ""               # checkpoint folder or shipped name (hapfi-lang, ...); "" = hapfi-full
     device: "cpu"                # torch device: cpu, cuda, cuda:0, ...
     threads: 1                   # torch CPU threads for inference; 0 = torch's default (one per core)
-    engine: "torch"              # torch, or onnxruntime (CPU; runs the checkpoint's model.onnx: hapfi export)
+    engine: "torch"              # torch, or onnxruntime (CPU, needs no torch; runs the graphs hapfi export wrote)
     history_length: 0            # l, the number of past steps averaged; 0 = the checkpoint's own
     trigger: "executed"          # executed: plan after each hapfi/executed report; frame: on every new frame
     sync_slop_s: 0.02            # image and detections pair when their stamps differ by at most this

@@ -149,8 +149,11 @@ class StreamingPlanner:
             config, tokenizer, _ = read_checkpoint(folder)
             return cls(None, tokenizer, history_length, device, score_threshold,
                        onnxruntime_engine(config, folder, device, threads))
-        import torch
-
+        try:
+            import torch
+        except ImportError:
+            raise InvalidInput("the torch engine needs torch (pip install -r requirements.txt); without it, use "
+                               "engine onnxruntime on an exported checkpoint") from None
         if threads:
             torch.set_num_threads(threads)
         model, tokenizer, _ = load_checkpoint(folder, device)

@@ -73,9 +73,9 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
     PlannerParameter("threads", 1, "torch CPU threads for inference; 0 = torch's default, one per core (two "
                      "threads are about 20 % faster on an idle machine and 10x slower when another process "
                      "holds one of two cores: benchmarks/threads.py)", bounds=(0, 1024)),
-    PlannerParameter("engine", "torch", "what runs the model's step: torch, or onnxruntime (CPU only; the "
-                     "checkpoint's model.onnx written by `hapfi export --checkpoint DIR`; 1.5x faster on one thread: "
-                     "docs/performance.md)", choices=ENGINES),
+    PlannerParameter("engine", "torch", "what runs the model: torch, or onnxruntime (CPU only; the checkpoint's "
+                     "model.onnx and instruction.onnx written by `hapfi export --checkpoint DIR`; 1.5x faster on one "
+                     "thread, and needs no torch: docs/performance.md)", choices=ENGINES),
     PlannerParameter("history_length", 0, "l, the number of past steps averaged; 0 = the checkpoint's own",
                      bounds=(0, 10_000)),
     PlannerParameter("trigger", "executed", "executed: plan after each hapfi/executed report; frame: on every "
@@ -165,7 +165,8 @@ def load_planner(checkpoint: str, device: str, history_length: int, score_thresh
         raise StartupError(f"cannot load the checkpoint: {error}; pass one with "
                            "--ros-args -p checkpoint:=<folder or shipped name>") from None
     except InvalidInput as error:
-        raise StartupError(f"cannot start engine {engine}: {error} (or -p engine:=torch)") from None
+        other = "onnxruntime" if engine == "torch" else "torch"
+        raise StartupError(f"cannot start engine {engine}: {error} (or -p engine:={other})") from None
     return planner, planner.config, folder
 
 
