@@ -37,7 +37,7 @@ from .ros_shell import (
     stop_group,
 )
 
-#: The shortest bundled episode (5 steps), given by name: the player finds it in the installed bags/.
+#: A short bundled episode (7 steps), given by name: the player finds it in the installed bags/.
 EPISODE = "trial_T20190907_054906_608944_0"
 #: How long the planner may take to load its model and become active on a loaded 2-core machine.
 ACTIVE_TIMEOUT_S = 120
@@ -145,7 +145,8 @@ def test_alfred_player_and_alfred_sim_run_bundled_episodes_by_name_from_anywhere
     player = run_sourced(["ros2", "run", "hapfi_ros", "alfred_player", "--episode", EPISODE, "--timeout", "60"],
                          planner["env"], timeout=180, cwd=planner["cwd"])
     assert player.returncode == 0, player.stdout
-    assert len(table_row(player.stdout)) == 5 and "Traceback" not in player.stdout
+    # Actions, Objects, Receptacles, Total, Plan exact and Recovery Total (the episode has a recovery step)
+    assert len(table_row(player.stdout)) == 6 and "Traceback" not in player.stdout
     sim = run_sourced(["ros2", "run", "hapfi_ros", "alfred_sim", "--episode", "bags/", "--limit", "1",
                        "--timeout", "60"], planner["env"], timeout=180, cwd=planner["cwd"])
     assert sim.returncode == 0, sim.stdout
@@ -194,7 +195,8 @@ def test_ros2_launch_replays_and_records_an_episode_that_hapfi_score_scores(ros_
         (steps, 1, 0, 0), summary
     # The recording scores what the player measured live.
     live = table_row(output)
-    assert live == [round(summary[key], 2) for key in ("actions", "objects", "receptacles", "total", "plan_exact")]
+    assert live == [round(summary[key], 2)
+                    for key in ("actions", "objects", "receptacles", "total", "plan_exact", "recovery_total")]
     assert table_row(score.stdout) == live
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from .conftest import FIXTURE_ALFRED
 
 HAPFI = Path(sys.prefix) / "bin" / "hapfi"
-#: The shortest bundled episode (5 steps).
+#: A short bundled episode (7 steps).
 EPISODE = "trial_T20190907_054906_608944_0"
 
 
@@ -34,7 +34,7 @@ def test_evaluate_scores_the_bundled_bags_with_the_shipped_planner(tmp_path):
 def test_evaluate_takes_a_checkpoint_and_an_episode_by_name(tmp_path):
     summary = last_json(hapfi(tmp_path, "evaluate", "--checkpoint", "hapfi-lang-synth", "--bags", f"bags/{EPISODE}",
                               "--json"))
-    assert summary["checkpoint"] == "hapfi-lang-synth" and summary["episodes"] == 1 and summary["steps"] == 5
+    assert summary["checkpoint"] == "hapfi-lang-synth" and summary["episodes"] == 1 and summary["steps"] == 7
 
 
 def test_rollout_runs_the_shipped_planner(tmp_path):

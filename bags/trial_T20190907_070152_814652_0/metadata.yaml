@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 10200000000
+    nanoseconds: 9200000000
   files:
   - duration:
-      nanoseconds: 10200000000
-    message_count: 45
+      nanoseconds: 9200000000
+    message_count: 41
     path: trial_T20190907_070152_814652_0.mcap
     starting_time:
       nanoseconds_since_epoch: 800000000
-  message_count: 45
+  message_count: 41
   relative_file_paths:
   - trial_T20190907_070152_814652_0.mcap
   ros_distro: rosbags
@@ -65,7 +65,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 11
+  - message_count: 10
     topic_metadata:
       name: camera/image_raw
       offered_qos_profiles:
@@ -88,7 +88,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/Image
       type_description_hash: 
         RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
-  - message_count: 11
+  - message_count: 10
     topic_metadata:
       name: detections
       offered_qos_profiles:
@@ -111,7 +111,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 11
+  - message_count: 10
     topic_metadata:
       name: alfred/expert_subgoal
       offered_qos_profiles:
@@ -134,7 +134,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 10
+  - message_count: 9
     topic_metadata:
       name: hapfi/executed
       offered_qos_profiles:
