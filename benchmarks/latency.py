@@ -3,7 +3,7 @@
 Cached: ``hapfi_ros.streaming.StreamingPlanner.step`` encodes only the current frame; the past l frames'
 embeddings come from its buffer. Naive (a plain reading of the paper): every step re-encodes all l past
 frames and the current one with ``HAPFI.encode_frames`` and averages the past ones. Both convert the
-current camera frame and detections (``image_array``, ``box_mask``), trim the text padding and reuse the
+current camera frame and detections (``image_input``, ``box_mask``), trim the text padding and reuse the
 episode's instruction encoding, so the difference is the history alone. Frames and detections come from
 the bundled bags (300x300 rgb8); the models have random weights (``full`` row: RGB, boxes, visual and
 sub-goal history).
@@ -36,7 +36,7 @@ from tokenizers import Tokenizer
 
 from hapfi_ros.alfred.synth import SyntheticEpisode
 from hapfi_ros.model.hapfi import HAPFI
-from hapfi_ros.model.inputs import box_mask, image_array
+from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts, trim_padding
 from hapfi_ros.streaming import Prediction, StreamingPlanner
 from hapfi_ros.subgoal import SubGoal, history_string
@@ -82,7 +82,7 @@ class NaivePlanner:
 
     def inputs(self, rgb: np.ndarray, detections: Sequence[Mapping], width: int, height: int):
         size = self.model.config.image_size
-        return torch.from_numpy(image_array(rgb, size)), torch.from_numpy(box_mask(detections, width, height, size))
+        return torch.from_numpy(image_input(rgb, size)), torch.from_numpy(box_mask(detections, width, height, size))
 
     def step(self, rgb: np.ndarray, detections: Sequence[Mapping], width: int, height: int) -> Prediction:
         config = self.model.config

@@ -23,7 +23,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.engines import StepEngine, load_engine, onnxruntime_engine
 from hapfi_ros.model.heads import HEADS, decode_avoiding, log_softmax
-from hapfi_ros.model.inputs import box_mask, image_array
+from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string, noted_refusals
 
@@ -206,7 +206,7 @@ class StreamingPlanner:
         if config.uses_rgb:
             if rgb is None:
                 raise InvalidInput(f"row {config.row!r} needs the camera image at every step")
-            rgb_input = image_array(rgb, config.image_size)[None]
+            rgb_input = image_input(rgb, config.image_size)[None]
         if config.uses_boxes:
             if detections is None:
                 raise InvalidInput(f"row {config.row!r} needs the detections at every step")

@@ -13,7 +13,7 @@ from hapfi_ros.model.config import ROWS, HAPFIConfig, preset_config
 from hapfi_ros.model.fusion import FusionBlock
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode, subgoal_loss
-from hapfi_ros.model.inputs import box_mask, image_array
+from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts, train_tokenizer
 from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECT_INDEX, OBJECTS, RECEPTACLES
@@ -131,26 +131,26 @@ def test_model_needs_text_vocab_size():
 
 # --- inputs -------------------------------------------------------------------------------------------
 
-def test_image_array_resizes_to_unit_range():
+def test_image_input_resizes_to_unit_range():
     rgb = np.zeros((300, 200, 3), dtype=np.uint8)
     rgb[:, :, 0] = 255
     rgb[:150, :, 2] = 51
-    array = image_array(rgb, 28)
+    array = image_input(rgb, 28)
     assert array.shape == (3, 28, 28) and array.dtype == np.float32
     assert np.allclose(array[0], np.ones((28, 28)))
     assert np.allclose(array[2, :14], np.full((14, 28), 0.2)) and float(array[2, 14:].max()) == 0.0
     with pytest.raises(InvalidInput, match="uint8"):
-        image_array(rgb.astype(np.float32), 28)
+        image_input(rgb.astype(np.float32), 28)
     with pytest.raises(InvalidInput, match="height, width, 3"):
-        image_array(rgb[:, :, 0], 28)
+        image_input(rgb[:, :, 0], 28)
 
 
-def test_image_array_is_torch_s_division_bit_for_bit():
+def test_image_input_is_torch_s_division_bit_for_bit():
     rgb = np.random.default_rng(0).integers(0, 256, (28, 28, 3), dtype=np.uint8)  # every uint8 value likely
     divided = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
-    assert np.array_equal(image_array(rgb, 28), divided.numpy())
+    assert np.array_equal(image_input(rgb, 28), divided.numpy())
     every = np.arange(256, dtype=np.uint8).repeat(3).reshape(16, 16, 3)
-    assert np.array_equal(image_array(every, 16), torch.from_numpy(every).permute(2, 0, 1).float().div_(255.0))
+    assert np.array_equal(image_input(every, 16), torch.from_numpy(every).permute(2, 0, 1).float().div_(255.0))
 
 
 def test_box_mask_draws_smaller_box_on_top_and_clips():

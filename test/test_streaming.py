@@ -10,7 +10,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import ROWS, preset_config
 from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode, decode_avoiding, ranked_candidates, subgoal_of
-from hapfi_ros.model.inputs import box_mask, image_array
+from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts
 from hapfi_ros.streaming import HistoryBuffer, PlannerInput, Prediction, StreamingPlanner, step_together
 from hapfi_ros.subgoal import SubGoal, history_string
@@ -51,7 +51,7 @@ def batched_logits(model: HAPFI, tokenizer, instruction: str, images, detections
     current = history = counts = None
     with torch.no_grad():
         if config.uses_vision:
-            rgb = torch.from_numpy(np.stack([image_array(image, config.image_size) for image in images]))
+            rgb = torch.from_numpy(np.stack([image_input(image, config.image_size) for image in images]))
             boxes = torch.from_numpy(np.stack([box_mask(frame, 80, 60, config.image_size, score_threshold)
                                                for frame in detections]))
             current = model.encode_frames(rgb, boxes)

@@ -13,7 +13,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.vocab import class_id_of_label
 
 
-def image_array(rgb: np.ndarray, size: int) -> np.ndarray:
+def image_input(rgb: np.ndarray, size: int) -> np.ndarray:
     """(H, W, 3) uint8 RGB image -> (3, size, size) float32 in [0, 1], resized with INTER_AREA."""
     if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         described = f"{rgb.dtype} array of shape {rgb.shape}" if isinstance(rgb, np.ndarray) else type(rgb).__name__

@@ -21,7 +21,7 @@ from hapfi_ros.alfred.trajectories import Episode, step_instructions_of
 from hapfi_ros.cameras import MIXED_SCENE_STYLE, TRAINING_SCENE_STYLES
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
-from hapfi_ros.model.inputs import box_mask, image_array
+from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
 from hapfi_ros.subgoal import SubGoal, history_string, noted_refusals
 from hapfi_ros.vocab import OBJECT_INDEX, TASK_TYPES
@@ -188,8 +188,7 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
                 raise ValueError(f"row {config.row!r} needs frames, episode {missing[0]} has none "
                                  "(train visual rows on synthetic episodes or bags)")
             if config.uses_rgb and rgb_embedding is None:
-                rgb = torch.from_numpy(np.stack([image_array(image, config.image_size)
-                                                 for sequence in sequences for image in sequence.images]))
+                rgb = image_batch([image for sequence in sequences for image in sequence.images], config.image_size)
             if config.uses_boxes and boxes is None:
                 boxes = torch.cat([frame_box_masks(sequence, config.image_size) for sequence in sequences])
     targets = torch.tensor([subgoal.indices for sequence in sequences for subgoal in sequence.subgoals])
@@ -200,6 +199,11 @@ def make_batch(sequences: Sequence[StepSequence], config: HAPFIConfig, tokenizer
                if any(sequence.refusals is not None for sequence in sequences) else None)
     return Batch(instruction_ids, instruction_mask, episode_of_step, lengths, subgoal_ids, subgoal_mask,
                  rgb, boxes, targets, recovery, rgb_embedding, task, carried)
+
+
+def image_batch(images: Sequence[np.ndarray], size: int) -> torch.Tensor:
+    """O_k of every (H, W, 3) uint8 image: (T, 3, size, size) float32 (``inputs.image_input``, stacked)."""
+    return torch.from_numpy(np.stack([image_input(image, size) for image in images]))
 
 
 def frame_box_masks(sequence: StepSequence, size: int) -> torch.Tensor:
@@ -218,8 +222,8 @@ def cache_frames(sequence: StepSequence, model, chunk: int = 128) -> StepSequenc
         if not config.freeze_rgb:
             raise ValueError("only a frozen RGB encoder's output can be cached (freeze_rgb)")
         device = next(model.rgb.parameters()).device
-        images = [image_array(image, config.image_size) for image in sequence.images]
-        sequence.rgb_embedding = torch.cat([model.rgb(torch.from_numpy(np.stack(images[start:start + chunk]))
+        images = sequence.images
+        sequence.rgb_embedding = torch.cat([model.rgb(image_batch(images[start:start + chunk], config.image_size)
                                                       .to(device)).cpu()
                                             for start in range(0, len(images), chunk)]).half()
     if config.uses_boxes:
@@ -292,8 +296,7 @@ class FrameDropout:
     def encode_with(self, model) -> None:
         """Compute the frozen RGB encoder's E^O of the blank and noise frames, for sequences whose E^O is cached."""
         device = next(model.rgb.parameters()).device
-        frames = torch.from_numpy(np.stack([image_array(image, self.image_size)
-                                            for image in [self.blank, *self.noise]]))
+        frames = image_batch([self.blank, *self.noise], self.image_size)
         embedding = model.rgb(frames.to(device)).cpu().half()
         self.blank_embedding, self.noise_embedding = embedding[:1], embedding[1:]
 

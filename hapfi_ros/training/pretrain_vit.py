@@ -44,7 +44,7 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.encoders import RGBEncoder
-from hapfi_ros.model.inputs import image_array
+from hapfi_ros.model.inputs import image_input
 from hapfi_ros.training.dataset import episode_scene_styles
 from hapfi_ros.training.holdout import in_holdout
 from hapfi_ros.vocab import OBJECTS
@@ -114,7 +114,7 @@ def render_frames(episodes: list[Episode], image_size: int, failure_rate: float,
         for step in rendered.steps:
             image = step.image
             if size != image_size:
-                image = np.round(image_array(image, image_size) * 255.0).astype(np.uint8).transpose(1, 2, 0)
+                image = np.round(image_input(image, image_size) * 255.0).astype(np.uint8).transpose(1, 2, 0)
             images.append(image)
             in_view = np.zeros(len(OBJECTS), bool)
             in_view[step.labels["in_view"]] = True
