@@ -7,7 +7,7 @@
     autostart: true              # configure and activate at start-up; false: wait for `ros2 lifecycle set`
     checkpoint: ""               # checkpoint folder or shipped name (hapfi-lang, ...); "" = hapfi-full
     device: "cpu"                # torch device: cpu, cuda, cuda:0, ...
-    threads: 1                   # torch CPU threads for inference; 0 = torch's default (one per core)
+    threads: 1                   # CPU threads for inference (torch's or ONNX Runtime's); 0 = one per core
     engine: "torch"              # torch, or onnxruntime (CPU, needs no torch; runs the graphs hapfi export wrote)
     history_length: 0            # l, the number of past steps averaged; 0 = the checkpoint's own
     trigger: "executed"          # executed: plan after each hapfi/executed report; frame: on every new frame

@@ -70,7 +70,7 @@ PARAMETERS: tuple[PlannerParameter, ...] = (
     PlannerParameter("checkpoint", "", "HAPFI checkpoint folder or shipped name (hapfi-full, hapfi-lang, ...); "
                      "empty = the shipped models/hapfi-full"),
     PlannerParameter("device", "cpu", "torch device: cpu, cuda, cuda:0, ..."),
-    PlannerParameter("threads", 1, "torch CPU threads for inference; 0 = torch's default, one per core (two "
+    PlannerParameter("threads", 1, "CPU threads for inference (torch's or ONNX Runtime's); 0 = one per core (two "
                      "threads are about 20 % faster on an idle machine and 10x slower when another process "
                      "holds one of two cores: benchmarks/threads.py)", bounds=(0, 1024)),
     PlannerParameter("engine", "torch", "what runs the model: torch, or onnxruntime (CPU only; the checkpoint's "
