@@ -56,10 +56,11 @@ _VISION_MSGS_LIBRARIES = ("generator_c", "typesupport_c", "typesupport_cpp", "ty
 
 
 def ros_env(tmp_path: Path, domain: int) -> dict[str, str]:
-    """A node subprocess's environment: its own domain and log folder, and the workspace's vision_msgs
-    where ``make ros-tools`` built it."""
+    """A node subprocess's environment: its own domain and log folder, faulthandler on, and the workspace's
+    vision_msgs where ``make ros-tools`` built it."""
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_LOG_DIR=str(tmp_path / "ros_log"), RCUTILS_LOGGING_BUFFERED_STREAM="0", PYTHONUNBUFFERED="1")
+               ROS_LOG_DIR=str(tmp_path / "ros_log"), RCUTILS_LOGGING_BUFFERED_STREAM="0", PYTHONUNBUFFERED="1",
+               PYTHONFAULTHANDLER="1")  # a crash leaves its Python stack in the node's log
     if _VISION_MSGS_SITE.is_dir():
         for name, path in (("PYTHONPATH", _VISION_MSGS_SITE), ("LD_LIBRARY_PATH", WORKSPACE_VISION_MSGS / "lib")):
             env[name] = os.pathsep.join(filter(None, [str(path), env.get(name, "")]))

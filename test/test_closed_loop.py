@@ -147,7 +147,7 @@ def test_a_closed_loop_with_vision_msgs_detections_runs_what_rollout_runs(tmp_pa
                               "--detections-format", "vision_msgs", "--record", str(tmp_path / "closed_loop"),
                               "--timeout", "30"], env=env, capture_output=True, text=True, timeout=300)
     finally:
-        assert stop_process(planner) == 0
+        assert stop_process(planner) == 0, (tmp_path / "planner.log").read_text()
     assert sim.returncode == 0, sim.stderr[-3000:]
     episodes, scenes = executable_episodes(find_episode_bags(BUNDLED))
     outcomes = rollout(spread_over_task_types(episodes, 2), CheckpointRollout(str(find_shipped_model("hapfi-full"))),

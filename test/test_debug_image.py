@@ -166,4 +166,4 @@ def test_capture_the_docs_screenshot_from_the_closed_loop(tmp_path):
         assert cv2.imwrite(os.environ["HAPFI_DEBUG_IMAGE_PNG"], pixels[..., ::-1])
     finally:
         robot.close()
-        assert stop_process(planner) == 0
+        assert stop_process(planner) == 0, (tmp_path / "planner.log").read_text()

@@ -79,7 +79,7 @@ def test_loop_against_a_planner(tmp_path):
         if loop is not None and loop.poll() is None:
             loop.kill()
         robot.close()
-        assert stop_process(planner) == 0
+        assert stop_process(planner) == 0, (tmp_path / "planner.log").read_text()
     text = log.read_text()
     steps = [reply["step"] for reply in robot.replies]
     assert steps[:1] == [0] and steps == sorted(set(steps)) and len(steps) <= 3, steps

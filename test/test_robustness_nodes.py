@@ -239,7 +239,7 @@ def test_planner_restart_mid_episode_starts_the_episode_over(tmp_path, checkpoin
         robot.report(PICKUP, s(1.5))
         robot.frame(s(2), frames[1])
         robot.wait_until(lambda: len(robot.replies) == 2, 20, "step 1")
-        assert stop_process(first, signal.SIGINT) == 0  # Ctrl-C
+        assert stop_process(first, signal.SIGINT) == 0, log.read_text()  # Ctrl-C
         second = start_planner(env, params, log)
         try:
             robot.wait_for_planner()
@@ -250,7 +250,7 @@ def test_planner_restart_mid_episode_starts_the_episode_over(tmp_path, checkpoin
             robot.frame(s(4), frames[0])
             robot.wait_until(lambda: len(robot.replies) == 4, 20, "step 1 after the restart")
         finally:
-            assert stop_process(second, signal.SIGTERM) == 0
+            assert stop_process(second, signal.SIGTERM) == 0, log.read_text()
     finally:
         robot.close()
     assert [(reply["episode"], reply["step"]) for reply in robot.replies] == [
@@ -277,7 +277,7 @@ def test_sigterm_to_the_planner_during_a_recording_leaves_every_step_so_far(tmp_
                                   env=env, stdout=out, stderr=subprocess.STDOUT)
     try:
         wait_for_text(player_log, "step 1: planned", 60, player)
-        assert stop_process(process, signal.SIGTERM) == 0
+        assert stop_process(process, signal.SIGTERM) == 0, planner_log.read_text()
         assert player.wait(timeout=30) == 2
     finally:
         if player.poll() is None:

@@ -58,7 +58,7 @@ def replay(tmp_path, detections_format: str) -> dict:
         player = run_player(env, "--episode", str(find_shipped_path("bags")), "--record", str(folder / "plans"),
                             "--detections-format", detections_format, "--timeout", "60", timeout=600)
     finally:
-        assert stop_process(planner) == 0
+        assert stop_process(planner) == 0, (folder / "planner.log").read_text()
     assert player.returncode == 0, player.stderr[-2000:]
     plans = {}
     for topic, _, text in read_bag(folder / "plans"):
@@ -124,7 +124,7 @@ def test_a_best_effort_detector_with_numeric_class_ids_and_bad_arrays_counted(tm
         after = robot.fresh_diagnostics(lambda d: d["steps_planned"] == "2", 10)
     finally:
         robot.close()
-        assert stop_process(planner) == 0
+        assert stop_process(planner) == 0, (tmp_path / "planner.log").read_text()
     assert [reply["step"] for reply in robot.replies] == [0, 1]
     assert int(before["unknown_labels"]) == 0  # "7" is an Apple
     assert int(after["inputs_rejected"]) - int(before["inputs_rejected"]) == 3

@@ -32,6 +32,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
+from rclpy.signals import uninstall_signal_handlers
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
@@ -219,6 +220,9 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
+        # rclpy's signal thread may still be waking the executor or shutting the context down: joined first,
+        # before either is destroyed under it (which crashed the process with SIGSEGV, rarely, on Ctrl-C).
+        uninstall_signal_handlers()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
