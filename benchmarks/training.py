@@ -125,18 +125,23 @@ def measure_one(preset: str, row: str, quick: bool) -> dict:
             "peak_training_mib": round(peak_rss_mib() - rss_before_model, 1)}
 
 
-#: The shipped full row's recipe (models/hapfi-full/README.md, step 5: dropout 0.1, frozen RGB ViT, float32).
-SHIPPED_FULL = {"dropout": 0.1, "freeze_rgb": True, "fusion_layer_scale": 0.1}
-#: The recipes timed against each other: the one before the RGB ViT was frozen, the shipped one, and the shipped
-#: one without dropout on the attention probabilities (SDPA's fused kernel instead of its math path).
-FULL_RECIPES = {"rgb_trained": {}, "shipped": SHIPPED_FULL,
-                "no_attention_dropout": {**SHIPPED_FULL, "attention_dropout": 0.0}}
+#: The shipped full row's recipe (models/hapfi-full/README.md, steps 6 to 8: dropout 0.1 but none on the attention
+#: probabilities, frozen RGB ViT, float32).
+SHIPPED_FULL = {"dropout": 0.1, "attention_dropout": 0.0, "freeze_rgb": True, "fusion_layer_scale": 0.1}
+#: The recipes timed against each other: the one before the RGB ViT was frozen, step 5's (dropout 0.1 on the
+#: attention probabilities too: SDPA's math path instead of its fused kernel), and the shipped one.
+FULL_RECIPES = {"rgb_trained": {}, "attention_dropout": {**SHIPPED_FULL, "attention_dropout": 0.1},
+                "shipped": SHIPPED_FULL}
 
 
 def measure_full_recipes(quick: bool) -> dict:
     """Samples/s of the small full row's update under each of ``FULL_RECIPES`` (float32; a frozen RGB ViT's
     output cached with the box masks once per render, as ``hapfi train`` does), timed round-robin on the same
-    episodes."""
+    episodes; with the FLOPs of the shipped recipe's forward and backward pass (``FlopCounterMode``, on the
+    warm-up batch) against a 2048-square matmul timed in each round, its ratio to the FLOP ideal."""
+    from flops import PEAK_SIZE, matmul_gflops
+    from torch.utils.flop_counter import FlopCounterMode
+
     from hapfi_ros.model.config import preset_config
     from hapfi_ros.model.hapfi import HAPFI
     from hapfi_ros.training.dataset import cache_frames, episode_batches, make_batch
@@ -162,17 +167,29 @@ def measure_full_recipes(quick: bool) -> dict:
         recipes[name] = {"model": model, "optimizer": model.configure_optimizer(5e-4), "batches": build,
                          "seconds": [], "cache_s": cache}
 
+    shipped = recipes["shipped"]
+    with FlopCounterMode(display=False) as counter:
+        timed_update(shipped["model"], shipped["optimizer"], shipped["batches"][0])
+    flop_per_sample = counter.get_total_flops() / shipped["batches"][0].steps
+    matmul = []
     for index in range(rounds + 1):  # round-robin; round 0 is warm-up
         for recipe in recipes.values():
             seconds = timed_update(recipe["model"], recipe["optimizer"], recipe["batches"][index])
             if index:
                 recipe["seconds"].append(seconds)
+        if index:
+            matmul.append(matmul_gflops(PEAK_SIZE, 10))
     steps = sum(batch.steps for batch in recipes["shipped"]["batches"][1:])
     result = {name: {"samples_per_s": round(steps / sum(recipe["seconds"]), 2),
                      "cache_s_per_step": round(recipe["cache_s"] / sum(b.steps for b in recipe["batches"]), 5)}
               for name, recipe in recipes.items()}
-    result["no_attention_dropout_over_shipped"] = round(
-        result["no_attention_dropout"]["samples_per_s"] / result["shipped"]["samples_per_s"], 2)
+    result["shipped_over_attention_dropout"] = round(
+        result["shipped"]["samples_per_s"] / result["attention_dropout"]["samples_per_s"], 2)
+    matmul_rate = float(np.median(matmul))
+    ideal = matmul_rate * 1e9 / flop_per_sample
+    result["shipped_flop_ideal"] = {"gflop_per_sample": round(flop_per_sample / 1e9, 3),
+                                    "matmul_gflop_s": round(matmul_rate, 1), "ideal_samples_per_s": round(ideal, 1),
+                                    "over_ideal": round(ideal / result["shipped"]["samples_per_s"], 2)}
     return result
 
 
@@ -192,10 +209,11 @@ def measure_rows(quick: bool) -> dict:
                   file=sys.stderr, flush=True)
     recipes = in_fork(measure_full_recipes, quick)
     print(f"  small full row, float32: RGB ViT trained {recipes['rgb_trained']['samples_per_s']:.1f} samples/s; "
-          f"shipped recipe (frozen cached RGB, dropout 0.1) {recipes['shipped']['samples_per_s']:.1f}; "
-          f"without attention dropout {recipes['no_attention_dropout']['samples_per_s']:.1f} "
-          f"({recipes['no_attention_dropout_over_shipped']:.2f}x the shipped); caching "
-          f"{1000 * recipes['shipped']['cache_s_per_step']:.1f} ms per step once per render", file=sys.stderr,
+          f"with attention dropout (step 5's) {recipes['attention_dropout']['samples_per_s']:.1f}; shipped "
+          f"(frozen cached RGB, dropout 0.1, none on attention) {recipes['shipped']['samples_per_s']:.1f} "
+          f"({recipes['shipped_over_attention_dropout']:.2f}x step 5's); caching "
+          f"{1000 * recipes['shipped']['cache_s_per_step']:.1f} ms per step once per render; shipped "
+          f"{recipes['shipped_flop_ideal']['over_ideal']:.2f}x of its FLOP ideal", file=sys.stderr,
           flush=True)
     return {"rows": rows, "full_recipes": recipes}
 
