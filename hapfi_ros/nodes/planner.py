@@ -220,8 +220,8 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
-        # rclpy's signal thread may still be waking the executor or shutting the context down: joined first,
-        # before either is destroyed under it (which crashed the process with SIGSEGV, rarely, on Ctrl-C).
+        # rclpy's signal thread may still be triggering the executor's guard condition, which shutdown destroys:
+        # joined first (a crash with SIGSEGV on Ctrl-C, rarely, otherwise).
         uninstall_signal_handlers()
         if node is not None:
             node.destroy_node()
