@@ -85,7 +85,7 @@ class AlfredPlayer(Node):
         detections_type = import_vision_msgs().Detection2DArray if self.vision_msgs else String
         self.detections_pub = self.create_publisher(detections_type, DETECTIONS, RELIABLE)
         self.executed_pub = self.create_publisher(String, EXECUTED, EVERY_MESSAGE)
-        self.create_subscription(String, SUBGOAL, self.on_subgoal, EVERY_MESSAGE)
+        self.subgoal_sub = self.create_subscription(String, SUBGOAL, self.on_subgoal, EVERY_MESSAGE)
         self.answers: list[str] = []
         #: Signals received (appended by the handlers main installs); checked at every spin.
         self.stop_signals = stop_signals
@@ -116,16 +116,22 @@ class AlfredPlayer(Node):
         executor.spin_once(timeout_sec=SPIN_PERIOD_S)
 
     def wait_for_planner(self, executor: SingleThreadedExecutor, timeout_s: float) -> None:
-        """Wait until a planner subscribes to the instruction and publishes sub-goals."""
+        """Wait until a planner is matched on every topic: it subscribes to each one this node publishes and
+        publishes the sub-goals it subscribes to (a message sent before its reader is matched is lost, e.g.
+        the first executed report of a replay while discovery is still under way)."""
         end = time.monotonic() + timeout_s
-        while not (self.instruction_pub.get_subscription_count() and self.count_publishers(
-                self.resolve_topic_name(SUBGOAL))):
+        while unmatched := self.unmatched_topics():
             if time.monotonic() > end:
                 raise PlayerError(
-                    f"no planner on {self.resolve_topic_name(INSTRUCTION)} / "
-                    f"{self.resolve_topic_name(SUBGOAL)} after {timeout_s:g} s: start it with "
+                    f"no planner on {', '.join(unmatched)} after {timeout_s:g} s: start it with "
                     "`ros2 run hapfi_ros planner` on the same ROS_DOMAIN_ID (and the same topic remaps)")
             self.spin_once(executor)
+
+    def unmatched_topics(self) -> list[str]:
+        """The topics on which no planner endpoint is matched with this node's yet."""
+        publishers = (self.episode_pub, self.instruction_pub, self.image_pub, self.detections_pub, self.executed_pub)
+        unmatched = [publisher.topic_name for publisher in publishers if not publisher.get_subscription_count()]
+        return unmatched + ([] if self.subgoal_sub.get_publisher_count() else [self.subgoal_sub.topic_name])
 
     def publish_frame(self, stamp_ns: int, rgb: np.ndarray, detections: dict[str, Any]) -> None:
         self.image_pub.publish(image_message(rgb, stamp_ns, frame_id=detections.get("frame_id", "camera")))
