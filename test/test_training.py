@@ -239,6 +239,28 @@ def test_cached_frames_give_the_logits_of_rendering_and_encoding_them(tmp_path) 
         cache_frames(fresh[0], unfrozen)
 
 
+def test_a_frame_store_on_disk_keeps_exactly_the_cached_inputs_and_leaves_no_file(tmp_path) -> None:
+    from hapfi_ros.alfred.trajectories import load_episodes
+    from hapfi_ros.training.dataset import FrameStore, make_batch
+    from hapfi_ros.training.trainer import SequenceSource
+
+    from .test_model import tiny_model, tiny_tokenizer
+
+    tokenizer = tiny_tokenizer()
+    model = tiny_model("full", tokenizer, freeze_rgb=True)
+    episodes = load_episodes(FIXTURE_ALFRED, "train")
+    in_memory = SequenceSource(episodes, True, 48, 0.5, cache_model=model, cache_seed=1)
+    store = FrameStore(tmp_path / "frames", segment_steps=8)  # several segments, an episode may outgrow one
+    on_disk = SequenceSource(episodes, True, 48, 0.5, cache_model=model, cache_seed=1, store=store)
+    assert store.segments > 2 and not any((tmp_path / "frames").iterdir())
+    for kept, stored in zip(in_memory.cached, on_disk.cached, strict=True):
+        assert torch.equal(kept.rgb_embedding, stored.rgb_embedding) and torch.equal(kept.box_masks, stored.box_masks)
+    indices = list(range(len(episodes)))
+    expected = make_batch(in_memory.sequences(indices, 0), model.config, tokenizer)
+    got = make_batch(on_disk.sequences(indices, 0), model.config, tokenizer)
+    assert torch.equal(got.rgb_embedding, expected.rgb_embedding) and torch.equal(got.boxes, expected.boxes)
+
+
 def test_selection_weighs_recovery_where_the_holdout_has_recovery_steps() -> None:
     from hapfi_ros.training.trainer import selection_score
 

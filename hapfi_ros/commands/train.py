@@ -96,6 +96,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--camera", type=camera_argument, default=DEFAULT_CAMERA, metavar="NAME|MODULE:FUNCTION",
                         help="the camera of the training, hold-out and closed-loop frames (never the held-out "
                              f"family {', '.join(HELDOUT_CAMERAS)}): {CAMERA_HELP}")
+    parser.add_argument("--frame-cache-dir", default="", metavar="DIR",
+                        help="visual rows with a frozen RGB encoder: keep the cached frame inputs (E^O, box masks; "
+                             "about 62 KB per step at 112 px) in memory-mapped files in DIR, paged in and out by "
+                             "the kernel, instead of in memory: an epoch over all of ALFRED train caches about "
+                             "20 GB. The files are unlinked as they are made: DIR holds nothing once the run ends "
+                             "(default: in memory)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -177,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
         closed_loop_from=closed_loop_from, closed_loop_episodes=args.closed_loop_episodes,
         closed_loop_failure_rate=args.closed_loop_failure_rate, save_epochs=args.save_epochs,
         frame_dropout=args.frame_dropout, selection_camera=args.selection_camera, scene_style=args.scene_style,
-        camera=args.camera.name, progress=not args.no_progress))
+        camera=args.camera.name, frame_cache_dir=args.frame_cache_dir, progress=not args.no_progress))
     print(f"best hold-out selection score {result['best_holdout_selection']:.2f}, checkpoint in {result['out']}")
     return 0
 

@@ -9,8 +9,11 @@ reports it did), or for a sequence collected closed loop (``dagger``) the sub-go
 
 from __future__ import annotations
 
+import os
+import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -213,21 +216,60 @@ def frame_box_masks(sequence: StepSequence, size: int) -> torch.Tensor:
         for d, image in zip(sequence.detections, sequence.images, strict=True)]))
 
 
+class FrameStore:
+    """Where ``cache_frames`` keeps the cached inputs of a run: memory-mapped files in a folder on disk, so that
+    the kernel pages them in and out and a run's cache may exceed its memory (an epoch over all of ALFRED train
+    caches about 20 GB). Each kind of tensor (E^O, box masks) fills segments of ``segment_steps`` frames; a
+    segment file is unlinked as soon as it is mapped, so nothing is left on disk when the process ends, however
+    it ends. ``keep`` returns views of the stored copy, read as the tensors they replace."""
+
+    def __init__(self, folder: str | os.PathLike, segment_steps: int = 16_384):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.segment_steps = segment_steps
+        #: Per kind (dtype and frame shape): the segment being filled and the frames it holds.
+        self.filling: dict[tuple, tuple[np.memmap, int]] = {}
+        self.segments = 0
+
+    def keep(self, frames: torch.Tensor) -> torch.Tensor:
+        """A view of ``frames`` (T, ...) stored in this store's files."""
+        array = frames.numpy()
+        kind = (array.dtype.str, array.shape[1:])
+        segment, used = self.filling.get(kind, (None, 0))
+        if segment is None or used + len(array) > len(segment):
+            segment, used = self._new_segment(array.dtype, array.shape[1:], max(self.segment_steps, len(array))), 0
+        segment[used:used + len(array)] = array
+        self.filling[kind] = (segment, used + len(array))
+        return torch.from_numpy(segment[used:used + len(array)])
+
+    def _new_segment(self, dtype: np.dtype, frame_shape: tuple[int, ...], steps: int) -> np.memmap:
+        handle, name = tempfile.mkstemp(prefix="frames-", suffix=".bin", dir=self.folder)
+        try:
+            segment = np.memmap(name, dtype=dtype, mode="w+", shape=(steps, *frame_shape))
+        finally:
+            os.close(handle)
+            os.unlink(name)
+        self.segments += 1
+        return segment
+
+
 @torch.no_grad()
-def cache_frames(sequence: StepSequence, model, chunk: int = 128) -> StepSequence:
+def cache_frames(sequence: StepSequence, model, chunk: int = 128, store: FrameStore | None = None) -> StepSequence:
     """The sequence with its model inputs computed once: E^O of the model's frozen RGB encoder (float16)
-    and the box masks (uint8), its images and detections dropped (what training over epochs keeps)."""
+    and the box masks (uint8), its images and detections dropped (what training over epochs keeps); in
+    ``store``'s files where one is given, else in memory."""
     config = model.config
+    keep = store.keep if store is not None else (lambda frames: frames)
     if config.uses_rgb:
         if not config.freeze_rgb:
             raise ValueError("only a frozen RGB encoder's output can be cached (freeze_rgb)")
         device = next(model.rgb.parameters()).device
         images = sequence.images
-        sequence.rgb_embedding = torch.cat([model.rgb(image_batch(images[start:start + chunk], config.image_size)
-                                                      .to(device)).cpu()
-                                            for start in range(0, len(images), chunk)]).half()
+        sequence.rgb_embedding = keep(torch.cat([model.rgb(image_batch(images[start:start + chunk],
+                                                                       config.image_size).to(device)).cpu()
+                                                 for start in range(0, len(images), chunk)]).half())
     if config.uses_boxes:
-        sequence.box_masks = frame_box_masks(sequence, config.image_size).to(torch.uint8)
+        sequence.box_masks = keep(frame_box_masks(sequence, config.image_size).to(torch.uint8))
     sequence.images = sequence.detections = None
     return sequence
 

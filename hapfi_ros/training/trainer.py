@@ -45,6 +45,7 @@ from hapfi_ros.model.tokenizer import instruction_text, train_tokenizer
 from hapfi_ros.training.dataset import (
     Batch,
     FrameDropout,
+    FrameStore,
     StepSequence,
     cache_frames,
     episode_batches,
@@ -115,6 +116,7 @@ class TrainOptions:
     selection_camera: str = SELECTION_CAMERA  # rows reading RGB: the hold-out also scored through it ("none": not)
     scene_style: str = DEFAULT_SCENE_STYLE  # how training renders: plain, randomised or mixed (episode_scene_styles)
     camera: str = DEFAULT_CAMERA    # the camera of the training, hold-out and closed-loop renders (never held-out)
+    frame_cache_dir: str = ""       # cached frame inputs in memory-mapped files there (FrameStore); "": in memory
     progress: bool = True
 
 
@@ -150,9 +152,11 @@ class SequenceSource:
 
     def __init__(self, episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
                  cache_model: HAPFI | None = None, cache_seed: int = 0, progress: bool = False,
-                 camera: CameraSpec | None = None, scene_style: str = DEFAULT_SCENE_STYLE):
+                 camera: CameraSpec | None = None, scene_style: str = DEFAULT_SCENE_STYLE,
+                 store: FrameStore | None = None):
         """``camera``: the frames are rendered through it (never one of the held-out family); ``scene_style``:
-        in that style, or ``mixed``, a half of the episodes drawn with ``cache_seed`` randomised."""
+        in that style, or ``mixed``, a half of the episodes drawn with ``cache_seed`` randomised; ``store``: where
+        the cached inputs are kept (None: in memory)."""
         self.episodes = list(episodes)
         self.rendered = rendered
         self.image_size = image_size
@@ -166,7 +170,7 @@ class SequenceSource:
             indices = range(len(self.episodes))
             for start in tqdm(range(0, len(self.episodes), 64), desc="render and encode", unit="batch",
                               disable=not progress):
-                self.cached += [cache_frames(sequence, cache_model)
+                self.cached += [cache_frames(sequence, cache_model, store=store)
                                 for sequence in self._render(indices[start:start + 64], cache_seed)]
         self.steps = ([len(sequence.subgoals) for sequence in self.cached] if self.cached is not None
                       else [self._step_count(episode) for episode in self.episodes])
@@ -271,11 +275,11 @@ def check_closed_loop(options: TrainOptions) -> None:
 
 def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], image_size: int,
                           cache_model: HAPFI | None, device: str, progress: bool,
-                          keep_refused: bool = False) -> list[StepSequence]:
+                          keep_refused: bool = False, store: FrameStore | None = None) -> list[StepSequence]:
     """DAgger (``dagger``): the states ``closed_loop_from`` reaches on ``closed_loop_episodes`` of the train
     episodes drawn with the seed, frames rendered at ``image_size`` (the trained model's, as its other
-    episodes), labelled by the oracle, their frames cached when ``cache_model`` is given; ``keep_refused`` for a
-    model that reads refusals (``dagger.Trace``)."""
+    episodes), labelled by the oracle, their frames cached (in ``store`` where given) when ``cache_model`` is given;
+    ``keep_refused`` for a model that reads refusals (``dagger.Trace``)."""
     from hapfi_ros.alfred.synth import Appearance
     from hapfi_ros.closed_loop import CheckpointRollout
     from hapfi_ros.training.dagger import collect
@@ -297,20 +301,20 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
               f"({collection.cut} cut by the oracle) in {collection.seconds:.0f} s")
     if cache_model is None:
         return collection.sequences
-    return [cache_frames(sequence, cache_model) for sequence in collection.sequences]
+    return [cache_frames(sequence, cache_model, store=store) for sequence in collection.sequences]
 
 
 def holdout_sources(episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
                     camera: CameraSpec | None, cache_model: HAPFI | None = None, progress: bool = False,
                     scene_style: str = DEFAULT_SCENE_STYLE, training_camera: CameraSpec | None = None,
-                    ) -> tuple[SequenceSource, SequenceSource | None]:
+                    store: FrameStore | None = None) -> tuple[SequenceSource, SequenceSource | None]:
     """The hold-out as selection scores it (render seed ``HOLDOUT_SEED``), in the run's ``scene_style``: through
     the run's ``training_camera`` (None: the frames as drawn), and through ``camera`` where there is one (the
-    same worlds, failures and detections; only the frames differ)."""
+    same worlds, failures and detections; only the frames differ); cached inputs in ``store`` where given."""
     plain = SequenceSource(episodes, rendered, image_size, failure_rate, cache_model, HOLDOUT_SEED, progress,
-                           training_camera, scene_style)
+                           training_camera, scene_style, store)
     seen = (None if camera is None else SequenceSource(episodes, rendered, image_size, failure_rate, cache_model,
-                                                       HOLDOUT_SEED, progress, camera, scene_style))
+                                                       HOLDOUT_SEED, progress, camera, scene_style, store))
     return plain, seen
 
 
@@ -548,22 +552,23 @@ def data_sources(options: TrainOptions, model: HAPFI, train_episodes: Sequence[E
                  holdout_episodes: Sequence[Episode], device: str,
                  progress: bool) -> tuple[SequenceSource, SequenceSource, SequenceSource | None]:
     """(training, hold-out, hold-out through the selection camera or None) sequences: rendered for a visual
-    row or ``--synthetic``, their frames cached where the RGB encoder does not train, the closed-loop states
-    added to the training side."""
+    row or ``--synthetic``, their frames cached where the RGB encoder does not train (on disk with
+    ``frame_cache_dir``), the closed-loop states added to the training side."""
     config = model.config
     rendered = config.uses_vision or options.synthetic
     cache_model = model if config.uses_vision and (config.freeze_rgb or not config.uses_rgb) else None
+    store = FrameStore(options.frame_cache_dir) if options.frame_cache_dir and cache_model is not None else None
     camera = resolve_camera(options.camera)
     train_source = SequenceSource(train_episodes, rendered, config.image_size, options.failure_rate,
                                   cache_model, cache_seed=options.seed, progress=progress, camera=camera,
-                                  scene_style=options.scene_style)
+                                  scene_style=options.scene_style, store=store)
     if options.closed_loop_episodes:
         train_source.add(closed_loop_sequences(options, train_episodes, config.image_size, cache_model, device,
-                                               progress, keep_refused=config.refusal_input))
+                                               progress, keep_refused=config.refusal_input, store=store))
     return (train_source, *holdout_sources(holdout_episodes, rendered, config.image_size,
                                            options.holdout_failure_rate,
                                            selection_camera(options.selection_camera, config.uses_rgb),
-                                           cache_model, progress, options.scene_style, camera))
+                                           cache_model, progress, options.scene_style, camera, store))
 
 
 def frame_dropout(options: TrainOptions, model: HAPFI, cached: bool) -> FrameDropout | None:
