@@ -9,6 +9,8 @@ reports it did), or for a sequence collected closed loop (``dagger``) the sub-go
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -251,6 +253,17 @@ class FrameStore:
             os.unlink(name)
         self.segments += 1
         return segment
+
+
+def release_free_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc's ``malloc_trim``; nothing elsewhere). Rendering
+    and encoding thousands of episodes leaves the heap fragmented: on the 2-core VM, caching 256 episodes kept
+    about 690 KB per episode of freed but resident memory, 12 GB over all of ALFRED train, against about 30 MB
+    in all after a trim."""
+    name = ctypes.util.find_library("c")
+    libc = ctypes.CDLL(name) if name else None
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
 
 
 @torch.no_grad()

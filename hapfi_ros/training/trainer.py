@@ -52,6 +52,7 @@ from hapfi_ros.training.dataset import (
     episode_scene_styles,
     from_episode,
     make_batch,
+    release_free_memory,
 )
 from hapfi_ros.training.holdout import HOLDOUT_FRACTION, in_holdout
 from hapfi_ros.training.prediction import StepModel, predict_sequences
@@ -172,6 +173,7 @@ class SequenceSource:
                               disable=not progress):
                 self.cached += [cache_frames(sequence, cache_model, store=store)
                                 for sequence in self._render(indices[start:start + 64], cache_seed)]
+                release_free_memory()
         self.steps = ([len(sequence.subgoals) for sequence in self.cached] if self.cached is not None
                       else [self._step_count(episode) for episode in self.episodes])
 
@@ -301,7 +303,9 @@ def closed_loop_sequences(options: TrainOptions, episodes: Sequence[Episode], im
               f"({collection.cut} cut by the oracle) in {collection.seconds:.0f} s")
     if cache_model is None:
         return collection.sequences
-    return [cache_frames(sequence, cache_model, store=store) for sequence in collection.sequences]
+    cached = [cache_frames(sequence, cache_model, store=store) for sequence in collection.sequences]
+    release_free_memory()
+    return cached
 
 
 def holdout_sources(episodes: Sequence[Episode], rendered: bool, image_size: int, failure_rate: float,
