@@ -10,7 +10,6 @@ reports it did), or for a sequence collected closed loop (``dagger``) the sub-go
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -260,10 +259,9 @@ def release_free_memory() -> None:
     and encoding thousands of episodes leaves the heap fragmented: on the 2-core VM, caching 256 episodes kept
     about 690 KB per episode of freed but resident memory, 12 GB over all of ALFRED train, against about 30 MB
     in all after a trim."""
-    name = ctypes.util.find_library("c")
-    libc = ctypes.CDLL(name) if name else None
-    if libc is not None and hasattr(libc, "malloc_trim"):
-        libc.malloc_trim(0)
+    process = ctypes.CDLL(None)  # the symbols the process has loaded, the C library's among them
+    if hasattr(process, "malloc_trim"):
+        process.malloc_trim(0)
 
 
 @torch.no_grad()
