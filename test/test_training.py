@@ -12,6 +12,7 @@ from safetensors.torch import load_file
 
 from hapfi_ros.alfred.bags import find_episode_bags
 from hapfi_ros.cli import main
+from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.heads import subgoal_loss
 from hapfi_ros.subgoal import SubGoal
 from hapfi_ros.training.dataset import episode_batches, history_strings
@@ -259,6 +260,9 @@ def test_a_frame_store_on_disk_keeps_exactly_the_cached_inputs_and_leaves_no_fil
     expected = make_batch(in_memory.sequences(indices, 0), model.config, tokenizer)
     got = make_batch(on_disk.sequences(indices, 0), model.config, tokenizer)
     assert torch.equal(got.rgb_embedding, expected.rgb_embedding) and torch.equal(got.boxes, expected.boxes)
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(InvalidInput, match="cannot keep the frame cache in"):
+        FrameStore(tmp_path / "a-file" / "frames")
 
 
 def test_selection_weighs_recovery_where_the_holdout_has_recovery_steps() -> None:

@@ -100,7 +100,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="visual rows with a frozen RGB encoder: keep the cached frame inputs (E^O, box masks; "
                              "about 62 KB per step at 112 px) in memory-mapped files in DIR, paged in and out by "
                              "the kernel, instead of in memory: an epoch over all of ALFRED train caches about "
-                             "20 GB. The files are unlinked as they are made: DIR holds nothing once the run ends "
+                             "17 GB. The files are unlinked as they are made: DIR holds nothing once the run ends "
                              "(default: in memory)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--overrides", default="", help="JSON object of model config overrides")

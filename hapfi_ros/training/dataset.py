@@ -220,13 +220,18 @@ def frame_box_masks(sequence: StepSequence, size: int) -> torch.Tensor:
 class FrameStore:
     """Where ``cache_frames`` keeps the cached inputs of a run: memory-mapped files in a folder on disk, so that
     the kernel pages them in and out and a run's cache may exceed its memory (an epoch over all of ALFRED train
-    caches about 20 GB). Each kind of tensor (E^O, box masks) fills segments of ``segment_steps`` frames; a
+    caches about 17 GB). Each kind of tensor (E^O, box masks) fills segments of ``segment_steps`` frames; a
     segment file is unlinked as soon as it is mapped, so nothing is left on disk when the process ends, however
     it ends. ``keep`` returns views of the stored copy, read as the tensors they replace."""
 
     def __init__(self, folder: str | os.PathLike, segment_steps: int = 16_384):
         self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=self.folder).close()
+        except OSError as error:
+            raise InvalidInput(f"cannot keep the frame cache in {self.folder}: {error.strerror or error}; "
+                               "give a folder on a disk this process can write to") from error
         self.segment_steps = segment_steps
         #: Per kind (dtype and frame shape): the segment being filled and the frames it holds.
         self.filling: dict[tuple, tuple[np.memmap, int]] = {}

@@ -481,7 +481,8 @@ class Processes:
 
 def check_frame_inputs(options: TrainOptions) -> None:
     """``--frame-dropout`` is a share and applies to rows that read RGB; ``--selection-camera`` and ``--camera``
-    are cameras outside the held-out family, ``--scene-style`` a training style (checked before any data loads)."""
+    are cameras outside the held-out family, ``--scene-style`` a training style, ``--frame-cache-dir`` a folder the
+    frame cache can be written to (checked before any data loads)."""
     reads_rgb = HAPFIConfig(row=options.row).uses_rgb
     if not 0.0 <= options.frame_dropout <= 1.0:
         raise InvalidInput(f"--frame-dropout takes a share between 0 and 1, got {options.frame_dropout}")
@@ -490,6 +491,8 @@ def check_frame_inputs(options: TrainOptions) -> None:
     selection_camera(options.selection_camera, reads_rgb)
     refuse_heldout(resolve_camera(options.camera), "--camera of hapfi train")
     episode_scene_styles(options.scene_style, 0, options.seed)
+    if options.frame_cache_dir:
+        FrameStore(options.frame_cache_dir)  # a folder it can write to
 
 
 def start_processes(options: TrainOptions) -> Processes:
