@@ -262,7 +262,7 @@ class FrameStore:
 def release_free_memory() -> None:
     """Hand the C heap's free pages back to the system (glibc's ``malloc_trim``; nothing elsewhere). Rendering
     and encoding thousands of episodes leaves the heap fragmented: on the 2-core VM, caching 256 episodes kept
-    about 690 KB per episode of freed but resident memory, 12 GB over all of ALFRED train, against about 30 MB
+    about 690 KB per episode of freed but resident memory, about 14 GB over all of ALFRED train, against 30 MB
     in all after a trim."""
     process = ctypes.CDLL(None)  # the symbols the process has loaded, the C library's among them
     if hasattr(process, "malloc_trim"):
