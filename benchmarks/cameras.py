@@ -12,6 +12,8 @@ Teacher forcing: the protocol bags (valid_seen, ``--episodes`` 150, failure rate
 the folders of ``make evaluate``, ``.cache/protocol-r<version>/seed<N>``, rendered here where missing; other
 sizes in ``.cache/cameras-r<version>/``) scored by ``hapfi evaluate --bags FOLDER --camera NAME --json`` for each
 camera of ``CAMERAS``: ``swap`` is ``--ablate frames`` (each bag's frames from the next bag, detections too),
+``swap-images`` ``--ablate images`` (the next bag's images, the bag's own detections: issue 27's "images
+unrelated to the scene"),
 ``mild-light`` and ``noise`` are this module's ``module:function`` cameras. Closed loop: ``hapfi rollout
 --split valid_seen --limit N --failure-rate R --seed 0 --camera NAME --json``. Both run in this process through
 the command line's own ``main``, so every figure is what the command prints. Total and recovery Total are
@@ -66,6 +68,7 @@ CAMERAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "heldout-lens": ("heldout-lens", ()),
     "heldout-sensor": ("heldout-sensor", ()),
     "swap": ("identity", ("--ablate", "frames")),
+    "swap-images": ("identity", ("--ablate", "images")),
     "noise": ("benchmarks.cameras:noise", ()),
     "monochrome": ("monochrome", ()),
 }
@@ -199,7 +202,8 @@ def main() -> int:
     parser.add_argument("--rollout-failure-rates", type=float, nargs="+", default=[0.0, 0.5],
                         help="closed-loop failure rates (default 0 0.5)")
     parser.add_argument("--rollout-cameras", nargs="+", choices=list(CAMERAS), default=list(ROLLOUT_CAMERAS),
-                        help=f"closed-loop cameras (default {' '.join(ROLLOUT_CAMERAS)}; swap is teacher forcing only)")
+                        help=f"closed-loop cameras (default {' '.join(ROLLOUT_CAMERAS)}; swap and swap-images are "
+                             "teacher forcing only)")
     parser.add_argument("--alfred-valid-seen", type=Path, default=VALID_SEEN_TAR, help="valid_seen json or .tar.xz")
     parser.add_argument("--full", default="hapfi-full", help="the row the goals are about (default hapfi-full)")
     parser.add_argument("--language", default="hapfi-lang-synth",
@@ -207,8 +211,10 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=REPO / ".cache" / "results" / "cameras",
                         help="folder for each run's JSON and the summary (default .cache/results/cameras)")
     args = parser.parse_args()
-    if "swap" in args.rollout_cameras:
-        parser.error("swap (another episode's frames) is teacher forcing only: a camera sees one episode")
+    swapped = sorted({"swap", "swap-images"} & set(args.rollout_cameras))
+    if swapped:
+        parser.error(f"{' and '.join(swapped)} (another episode's frames) is teacher forcing only: a camera sees "
+                     "one episode")
     args.out.mkdir(parents=True, exist_ok=True)
     bags = [protocol_bags(args.alfred_valid_seen, args.episodes, seed) for seed in args.seeds]
     teacher = teacher_forced(args.checkpoints, args.cameras, bags, args.out)

@@ -151,6 +151,21 @@ def random_checkpoint(folder: Path, preset: str, row: str, **overrides: Any) -> 
     return folder
 
 
+def top_ops(work: Callable[[], Any], count: int) -> list[dict[str, Any]]:
+    """The ``count`` torch ops with the most self CPU time while ``work()`` runs (torch.profiler), each with
+    its milliseconds, share of all ops' self time and calls."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        work()
+    events = [event for event in profiler.key_averages() if event.self_cpu_time_total > 0]
+    total = sum(event.self_cpu_time_total for event in events)
+    events.sort(key=lambda event: event.self_cpu_time_total, reverse=True)
+    return [{"op": event.key, "self_ms": round(event.self_cpu_time_total / 1e3, 2),
+             "share": round(100 * event.self_cpu_time_total / total, 1), "calls": event.count}
+            for event in events[:count]]
+
+
 def median(values: list[float]) -> float:
     return float(statistics.median(values))
 

@@ -55,6 +55,7 @@ from hapfi_ros.streaming import StreamingPlanner
 
 HISTORY_LENGTH = 4
 PEAK_SIZE = 2048
+SETTLE_S = 0.005
 
 
 class CompiledStep:
@@ -144,20 +145,24 @@ class Walk:
         return elapsed
 
 
-def timed_rounds(walks: dict[str, Walk], rounds: int) -> tuple[dict[str, list[float]], list[float]]:
-    """Seconds of one step of every walk and of one 2048 matmul per round, after two warm-up rounds."""
+def timed_rounds(walks: dict[str, Walk], rounds: int, block: int) -> tuple[dict[str, list[float]], list[float]]:
+    """Seconds of each step of every walk, ``block`` steps at a time, and of one 2048 matmul per round, after two
+    warm-up rounds. Each block starts after ``SETTLE_S`` of sleep: a thread pool that spins after its work
+    (libgomp's, ONNX Runtime's) would otherwise take the second core from the engine timed next."""
     a, b = torch.randn(PEAK_SIZE, PEAK_SIZE), torch.randn(PEAK_SIZE, PEAK_SIZE)
     durations: dict[str, list[float]] = {name: [] for name in walks}
     matmuls = []
     for round_number in range(rounds + 2):
         for name, walk in walks.items():
-            elapsed = walk.timed_step()
+            time.sleep(SETTLE_S)
+            elapsed = [walk.timed_step() for _ in range(block)]
             if round_number >= 2:
-                durations[name].append(elapsed)
+                durations[name].extend(elapsed)
+        time.sleep(SETTLE_S)
         started = time.perf_counter()
         torch.mm(a, b)
         if round_number >= 2:
-            matmuls.append(time.perf_counter() - started)
+            matmuls.extend([time.perf_counter() - started] * block)
     return durations, matmuls
 
 
@@ -176,6 +181,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (default 1 2)")
     parser.add_argument("--engines", nargs="+", default=["compile", "onnxruntime"],
                         choices=["compile", "onnxruntime"], help="engines beside torch eager")
+    parser.add_argument("--block", type=int, default=10, help="steps per engine per round (default 10)")
     parser.add_argument("--checkpoint", default="hapfi-full", help="a folder or a shipped name (default hapfi-full)")
     arguments = parser.parse_args()
     checkpoint = find_shipped_model(arguments.checkpoint)
@@ -207,7 +213,7 @@ def main() -> None:
                       flush=True)
                 walks[name] = Walk(planner(model, tokenizer, engine), episodes)
             load_before = os.getloadavg()[0]
-            durations, matmuls = timed_rounds(walks, rounds)
+            durations, matmuls = timed_rounds(walks, rounds, arguments.block)
             gflops = [2 * PEAK_SIZE ** 3 / seconds / 1e9 for seconds in matmuls]
             print(f"  {threads} thread(s), {rounds} rounds, load {load_before:.2f} -> {os.getloadavg()[0]:.2f}: "
                   f"matmul p50 {statistics.median(gflops):.0f} GFLOP/s", flush=True)

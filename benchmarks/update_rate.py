@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 import torch
-from common import VALID_SEEN_TAR
+from common import VALID_SEEN_TAR, top_ops
 from torch.utils.flop_counter import FlopCounterMode
 
 from hapfi_ros.alfred.trajectories import load_episodes
@@ -49,7 +49,7 @@ def timed(work) -> float:
     return time.perf_counter() - started
 
 
-def measure(overrides: dict, episodes_count: int, batches: int, warmup: int) -> dict:
+def measure(overrides: dict, episodes_count: int, batches: int, warmup: int, profile: int = 0) -> dict:
     shipped, tokenizer, _ = load_checkpoint(find_shipped_model("hapfi-full"))
     config = HAPFIConfig.from_dict({**shipped.config.to_dict(), **overrides})
     torch.manual_seed(0)
@@ -72,10 +72,15 @@ def measure(overrides: dict, episodes_count: int, batches: int, warmup: int) -> 
     result = trainer.train_epoch(step_model, model, optimizer, schedule, loader[warmup:], options, processes, "timed")
     after = matmul_rate()
     samples = result["samples_per_s"]
-    return {"overrides": overrides, "threads": torch.get_num_threads(), "batches": batches,
-            "steps": sum(steps for _, steps in loader[warmup:]), "samples_per_s": round(samples, 2),
-            "mflop_per_sample": round(flops / 1e6, 1), "matmul_gflop_per_s": round((rate + after) / 2e9, 1),
-            "ratio_to_ideal": round((rate + after) / 2 / (samples * flops), 2)}
+    figures = {"overrides": overrides, "threads": torch.get_num_threads(), "batches": batches,
+               "steps": sum(steps for _, steps in loader[warmup:]), "samples_per_s": round(samples, 2),
+               "mflop_per_sample": round(flops / 1e6, 1), "matmul_gflop_per_s": round((rate + after) / 2e9, 1),
+               "ratio_to_ideal": round((rate + after) / 2 / (samples * flops), 2)}
+    if profile:  # the timed batches once more, under the profiler (its time is not in the figures above)
+        figures["profile"] = top_ops(lambda: trainer.train_epoch(step_model, model, optimizer, schedule,
+                                                                 loader[warmup:], options, processes, "profiled"),
+                                     profile)
+    return figures
 
 
 def update_flops(step_model: StepModel, batch) -> float:
@@ -93,9 +98,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=60, help="valid_seen episodes rendered (default 60)")
     parser.add_argument("--batches", type=int, default=6, help="timed batches of 64 steps (default 6)")
     parser.add_argument("--warmup", type=int, default=1, help="untimed batches first (default 1)")
+    parser.add_argument("--profile", type=int, default=0, metavar="N",
+                        help="also train the timed batches once more under torch.profiler and give its N ops "
+                             "with the most self time (default 0: none)")
     arguments = parser.parse_args()
     print(json.dumps(measure(json.loads(arguments.overrides), arguments.episodes, arguments.batches,
-                             arguments.warmup)))
+                             arguments.warmup, arguments.profile)))
 
 
 if __name__ == "__main__":

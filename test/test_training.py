@@ -174,7 +174,7 @@ def test_visual_rows_train_on_rendered_episodes_and_need_frames_to_evaluate(tmp_
     assert main(["evaluate", "--planner", "film", "--alfred-dir", str(FIXTURE_ALFRED), "--ablate", "frames"]) == 2
 
 
-def test_the_frames_ablation_gives_each_episode_the_next_ones_frames() -> None:
+def test_the_frames_ablations_give_each_episode_the_next_ones_frames_or_images_alone() -> None:
     from hapfi_ros.commands.evaluate import swap_frames
     from hapfi_ros.subgoal import SubGoal
     from hapfi_ros.training.dataset import StepSequence
@@ -186,6 +186,9 @@ def test_the_frames_ablation_gives_each_episode_the_next_ones_frames() -> None:
     a, b = swap_frames([sequence("a", 3), sequence("b", 2)])
     assert (a.episode_id, a.images, a.detections[2]) == ("a", ["b0", "b1", "b1"], {"n": "b1"})
     assert (b.episode_id, b.images) == ("b", ["a0", "a1"])
+    a, b = swap_frames([sequence("a", 3), sequence("b", 2)], "images")
+    assert (a.images, a.detections) == (["b0", "b1", "b1"], [{"n": "a0"}, {"n": "a1"}, {"n": "a2"}])
+    assert (b.images, b.detections) == (["a0", "a1"], [{"n": "b0"}, {"n": "b1"}])
 
 
 def test_a_visual_row_started_from_the_language_row_keeps_its_text_side_and_trains_its_vision(tmp_path) -> None:

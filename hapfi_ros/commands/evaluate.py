@@ -21,6 +21,8 @@ if TYPE_CHECKING:
 
 #: Bags scored in one batched forward by ``evaluate --bags``.
 EPISODES_PER_FORWARD = 16
+#: ``--ablate``: another episode's camera images and detections ("frames"), or its images alone ("images").
+ABLATIONS = ("frames", "images")
 TEMPLATE_NOTE = ("note: template planners navigate to the next interaction's target (the 'object' convention); "
                  "under 'location' they cannot know where things lie, so their Navigate steps mostly miss.")
 
@@ -54,10 +56,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                "scored; index compares step n with the plan's n-th sub-goal, so one deviation "
                                "shifts every later step")
     evaluate.add_argument("--limit", type=int, help="score only the first N episodes (or bags)")
-    evaluate.add_argument("--ablate", choices=("frames",),
-                          help="frames: every bag's frames and detections are taken from the next bag (the "
-                               "instruction, sub-goal history and labels stay), to measure what a row reads "
-                               "from what it sees")
+    evaluate.add_argument("--ablate", choices=ABLATIONS,
+                          help="frames: every bag's frames and detections are taken from the next bag; images: "
+                               "only its camera images, the detections staying its own (a camera that sees "
+                               "another scene than the detector reports); the instruction, sub-goal history "
+                               "and labels stay. To measure what a row reads from what it sees")
     add_camera_arg(evaluate)
     evaluate.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
     evaluate.add_argument("--plot", metavar="OUT.png",
@@ -98,17 +101,18 @@ def make_teacher_forced_planner(args: argparse.Namespace) -> tuple[TeacherForced
     return planner, identity
 
 
-def swap_frames(sequences: list[StepSequence]) -> list[StepSequence]:
-    """The frames ablation: episode i gets the frames and detections of episode i + 1 (the last gets the
-    first's), cut to its length or padded with that episode's last frame; text and labels stay its own."""
+def swap_frames(sequences: list[StepSequence], ablate: str = "frames") -> list[StepSequence]:
+    """The ``ablate`` ablation (``ABLATIONS``): episode i gets the images (and with "frames" the detections) of
+    episode i + 1 (the last gets the first's), cut to its length or padded with that episode's last frame;
+    text and labels stay its own."""
     if len(sequences) < 2:
-        raise InvalidInput("--ablate frames needs at least two episodes to swap frames between")
+        raise InvalidInput(f"--ablate {ablate} needs at least two episodes to swap frames between")
     swapped = []
     for index, sequence in enumerate(sequences):
         donor = sequences[(index + 1) % len(sequences)]
         picks = [min(step, len(donor.images) - 1) for step in range(len(sequence.subgoals))]
-        swapped.append(replace(sequence, images=[donor.images[k] for k in picks],
-                               detections=[donor.detections[k] for k in picks]))
+        detections = [donor.detections[k] for k in picks] if ablate == "frames" else sequence.detections
+        swapped.append(replace(sequence, images=[donor.images[k] for k in picks], detections=detections))
     return swapped
 
 
@@ -136,8 +140,8 @@ def evaluate_bags(planner, folder: str, limit: int | None, ablate: str | None = 
     if stale:
         print(f"warning: {folder} holds renders of version {', '.join(stale)}, this renderer is version "
               f"{RENDER_VERSION}; render them again with hapfi synth", file=sys.stderr)
-    if ablate == "frames":
-        sequences = swap_frames(sequences)
+    if ablate:
+        sequences = swap_frames(sequences, ablate)
     with tqdm(total=len(sequences), desc="evaluate", unit="episode") as bar:
         for start in range(0, len(sequences), EPISODES_PER_FORWARD):
             chunk = sequences[start:start + EPISODES_PER_FORWARD]
@@ -154,7 +158,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise InvalidInput(f"--limit must be at least 1, got {args.limit}")
     if args.ablate and not args.bags:
-        raise InvalidInput("--ablate frames needs episode bags (--bags FOLDER) and a checkpoint")
+        raise InvalidInput(f"--ablate {args.ablate} needs episode bags (--bags FOLDER) and a checkpoint")
     if not args.camera.is_identity and not args.bags:
         raise InvalidInput("--camera changes frames, which ALFRED json lacks: give episode bags (--bags FOLDER)")
     planner, identity = make_teacher_forced_planner(args)
