@@ -14,7 +14,7 @@ sizes in ``.cache/cameras-r<version>/``) scored by ``hapfi evaluate --bags FOLDE
 camera of ``CAMERAS``: ``swap`` is ``--ablate frames`` (each bag's frames from the next bag, detections too),
 ``swap-images`` ``--ablate images`` (the next bag's images, the bag's own detections: issue 27's "images
 unrelated to the scene"),
-``mild-light`` and ``noise`` are this module's ``module:function`` cameras. Closed loop: ``hapfi rollout
+``mild-light``, ``noise`` and ``blank`` are this module's ``module:function`` cameras. Closed loop: ``hapfi rollout
 --split valid_seen --limit N --failure-rate R --seed 0 --camera NAME --json``. Both run in this process through
 the command line's own ``main``, so every figure is what the command prints. Total and recovery Total are
 the mean over the seeds. Results: one JSON per run under ``--out`` (default ``.cache/results/cameras``) and the
@@ -60,6 +60,11 @@ def noise(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return rng.integers(0, 256, image.shape, dtype=np.uint8)
 
 
+def blank(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """No image: a black frame, what frame dropout's ``blank`` mode trains a visual row on (its fallback)."""
+    return np.zeros_like(image)
+
+
 #: Camera name in the table -> (``--camera`` value, extra ``hapfi evaluate`` arguments).
 CAMERAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "identity": ("identity", ()),
@@ -70,6 +75,7 @@ CAMERAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "swap": ("identity", ("--ablate", "frames")),
     "swap-images": ("identity", ("--ablate", "images")),
     "noise": ("benchmarks.cameras:noise", ()),
+    "blank": ("benchmarks.cameras:blank", ()),
     "monochrome": ("monochrome", ()),
 }
 ROLLOUT_CAMERAS = ("identity", "heldout-lens", "heldout-sensor")
