@@ -174,6 +174,18 @@ def test_visual_rows_train_on_rendered_episodes_and_need_frames_to_evaluate(tmp_
     assert main(["evaluate", "--planner", "film", "--alfred-dir", str(FIXTURE_ALFRED), "--ablate", "frames"]) == 2
 
 
+def test_average_renders_the_hold_out_in_the_scene_style_it_is_given(tmp_path, capsys) -> None:
+    def selection(*style: str) -> str:
+        assert main(["average", "hapfi-full", "hapfi-full", "--out", str(tmp_path / "soup"), "--alfred-dir",
+                     str(FIXTURE_ALFRED), "--holdout", "0.3", "--selection-camera", "none", *style]) == 0
+        scores = [line for line in capsys.readouterr().out.splitlines() if "hold-out total" in line]
+        return scores[0].split(": ", 1)[1]
+
+    plain = selection()
+    assert selection("--scene-style", "plain") == plain  # the default, as hapfi train's
+    assert selection("--scene-style", "randomised") != plain  # randomised scenes: other frames, other scores
+
+
 def test_the_frames_ablations_give_each_episode_the_next_ones_frames_or_images_alone() -> None:
     from hapfi_ros.commands.evaluate import swap_frames
     from hapfi_ros.subgoal import SubGoal

@@ -211,6 +211,7 @@ def register_average(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--synthetic", action="store_true", help="the run's --synthetic (language rows)")
     parser.add_argument("--selection-camera", default="randomised", metavar="NAME|MODULE:FUNCTION",
                         help="the run's --selection-camera (rows that read RGB; default randomised)")
+    add_training_style_arg(parser, "the hold-out's episodes (give the run's --scene-style)")
     parser.set_defaults(func=run_average)
 
 
@@ -227,7 +228,8 @@ def run_average(args: argparse.Namespace) -> int:
     _, holdout = run_episodes(args.alfred_dir, model.config.navigate_target, args.limit, args.seed, args.holdout)
     rendered = model.config.uses_vision or args.synthetic
     for folder in [Path(args.out), *folders]:
-        score = score_replaced(folder, holdout, rendered, args.holdout_failure_rate, "cpu", args.selection_camera)
+        score = score_replaced(folder, holdout, rendered, args.holdout_failure_rate, "cpu", args.selection_camera,
+                               args.scene_style)
         recovery = f", recovery {score['recovery_total']:.2f} %" if score.get("recovery_steps") else ""
         print(f"{folder}: hold-out total {score['total']:.2f} %{recovery}, selection {score['selection']:.2f}")
     return 0
