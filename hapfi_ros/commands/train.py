@@ -211,7 +211,7 @@ def register_average(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--synthetic", action="store_true", help="the run's --synthetic (language rows)")
     parser.add_argument("--selection-camera", default="randomised", metavar="NAME|MODULE:FUNCTION",
                         help="the run's --selection-camera (rows that read RGB; default randomised)")
-    add_training_style_arg(parser, "the hold-out's episodes (give the run's --scene-style)")
+    add_training_style_arg(parser, "the hold-out's episodes (as in the run: give its --scene-style)")
     parser.set_defaults(func=run_average)
 
 
