@@ -38,6 +38,9 @@ RESULTS = BENCH_DIR / "results.json"
 #: --quick runs (tiny settings, figures not meant to be quoted) stay out of the repository.
 QUICK_RESULTS = Path(tempfile.gettempdir()) / "hapfi-bench-quick" / "results.json"
 BUNDLED_BAGS = REPO / "bags"
+#: Sleep before a timed call, so that a thread pool spinning after the call before it (libgomp's after a
+#: matmul, ONNX Runtime's after a step) does not take the second core from it.
+SETTLE_S = 0.005
 SHARED_ALFRED = REPO.parent / "shared" / "data" / "alfred"
 TRAIN_TAR = SHARED_ALFRED / "alfred-json_2.1.0-train.tar.xz"
 VALID_SEEN_TAR = SHARED_ALFRED / "alfred-json_2.1.0-valid_seen.tar.xz"

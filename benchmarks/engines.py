@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import bundled_episodes, describe_machine, machine
+from common import SETTLE_S, bundled_episodes, describe_machine, machine
 from torch.utils.flop_counter import FlopCounterMode
 
 from hapfi_ros.alfred.synth import SyntheticEpisode
@@ -55,7 +55,6 @@ from hapfi_ros.streaming import StreamingPlanner
 
 HISTORY_LENGTH = 4
 PEAK_SIZE = 2048
-SETTLE_S = 0.005
 
 
 class CompiledStep:
@@ -147,7 +146,7 @@ class Walk:
 
 def timed_rounds(walks: dict[str, Walk], rounds: int, block: int) -> tuple[dict[str, list[float]], list[float]]:
     """Seconds of each step of every walk, ``block`` steps at a time, and of one 2048 matmul per round, after two
-    warm-up rounds. Each block starts after ``SETTLE_S`` of sleep: a thread pool that spins after its work
+    warm-up rounds. Each block starts after ``common.SETTLE_S`` of sleep: a thread pool that spins after its work
     (libgomp's, ONNX Runtime's) would otherwise take the second core from the engine timed next."""
     a, b = torch.randn(PEAK_SIZE, PEAK_SIZE), torch.randn(PEAK_SIZE, PEAK_SIZE)
     durations: dict[str, list[float]] = {name: [] for name in walks}

@@ -6,7 +6,7 @@ Runs under any checkout's PYTHONPATH, so that two code versions alternate:
     PYTHONPATH=/tmp/hapfi-before .venv/bin/python benchmarks/step_rate.py
     .venv/bin/python benchmarks/step_rate.py --engine onnxruntime --checkpoint DIR   # DIR exported by hapfi export
 
-Each step and each matmul starts after ``SETTLE_S`` of sleep, so that a thread pool spinning after its work
+Each step and each matmul starts after ``common.SETTLE_S`` of sleep, so that a thread pool spinning after its work
 (libgomp's after the matmul, ONNX Runtime's after a step) does not take the second core from the next one.
 The FLOPs are the torch step's (FlopCounterMode cannot see into ONNX Runtime; both run the same graph).
 """
@@ -20,7 +20,7 @@ import statistics
 import time
 
 import torch
-from common import bundled_episodes, top_ops
+from common import SETTLE_S, bundled_episodes, top_ops
 from torch.utils.flop_counter import FlopCounterMode
 
 from hapfi_ros.model.checkpoint import load_checkpoint
@@ -28,7 +28,6 @@ from hapfi_ros.paths import find_shipped_model
 from hapfi_ros.streaming import StreamingPlanner
 
 MATMUL = 2048
-SETTLE_S = 0.005
 
 
 def measure(threads: tuple[int, ...], rounds: int, engine: str = "torch", checkpoint: str = "hapfi-full",
