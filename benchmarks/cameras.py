@@ -217,10 +217,10 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=REPO / ".cache" / "results" / "cameras",
                         help="folder for each run's JSON and the summary (default .cache/results/cameras)")
     args = parser.parse_args()
-    swapped = sorted({"swap", "swap-images"} & set(args.rollout_cameras))
-    if swapped:
-        parser.error(f"{' and '.join(swapped)} (another episode's frames) is teacher forcing only: a camera sees "
-                     "one episode")
+    ablations = [name for name in args.rollout_cameras if CAMERAS[name][1]]  # rows made by hapfi evaluate's options
+    if ablations:
+        parser.error(f"{' and '.join(ablations)} (another episode's frames) only exist in teacher forcing: a camera "
+                     "sees one episode")
     args.out.mkdir(parents=True, exist_ok=True)
     bags = [protocol_bags(args.alfred_valid_seen, args.episodes, seed) for seed in args.seeds]
     teacher = teacher_forced(args.checkpoints, args.cameras, bags, args.out)
