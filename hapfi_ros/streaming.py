@@ -24,8 +24,8 @@ from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.engines import StepEngine, load_engine, onnxruntime_engine
 from hapfi_ros.model.heads import HEADS, decode_avoiding, log_softmax
 from hapfi_ros.model.inputs import box_mask, image_input
-from hapfi_ros.model.tokenizer import encode_texts, instruction_text, trim_padding
-from hapfi_ros.subgoal import SubGoal, history_string, noted_refusals
+from hapfi_ros.model.tokenizer import encode_texts, instruction_text, pack_token_ids, trim_padding
+from hapfi_ros.subgoal import SubGoal, as_words, noted_refusals, refusal_piece
 
 if TYPE_CHECKING:
     from hapfi_ros.model.hapfi import HAPFI
@@ -108,6 +108,43 @@ class HistoryBuffer:
         return tuple(self._subgoals)
 
 
+class HistoryTokens:
+    """The token ids of sub-goal histories (``subgoal.history_string`` through ``encode_texts``), each sub-goal
+    and each refusal tokenized once.
+
+    BERT's normaliser and pre-tokenizer split a history at its spaces before WordPiece reads each word (and
+    ``as_words`` changes words one by one), so a history's ids are its sub-goals' and refusals' ids one after
+    the other. A planner step then tokenizes only what it has not met before: a 60-sub-goal history cost
+    0.6 ms a step to tokenize afresh. The cache holds one entry per distinct sub-goal and refusal met, a few
+    hundred in an episode's vocabulary.
+    """
+
+    def __init__(self, tokenizer: Tokenizer, words: bool):
+        self.tokenizer, self.words = tokenizer, words
+        self._ids: dict[SubGoal | tuple[SubGoal, str], list[int]] = {}
+
+    def encode(self, histories: Sequence[tuple[Sequence[SubGoal], Sequence[tuple[SubGoal, str]]]],
+               max_tokens: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sub-goals, refusals) of each history -> what ``encode_texts(tokenizer, [history_string(...)],
+        max_tokens, keep="end")`` gives: ids and mask (B, max_tokens), the most recent tokens kept."""
+        token_ids = []
+        for subgoals, refusals in histories:
+            ids: list[int] = []
+            for subgoal in subgoals:
+                ids += self._piece(subgoal, subgoal.words())
+            for subgoal, reason in refusals:
+                ids += self._piece((subgoal, reason), refusal_piece(subgoal, reason))
+            token_ids.append(ids)
+        return pack_token_ids(self.tokenizer, token_ids, max_tokens, keep="end")
+
+    def _piece(self, key: SubGoal | tuple[SubGoal, str], text: str) -> list[int]:
+        ids = self._ids.get(key)
+        if ids is None:
+            ids = self._ids[key] = self.tokenizer.encode(as_words(text) if self.words else text,
+                                                         add_special_tokens=False).ids
+        return ids
+
+
 class StreamingPlanner:
     """One episode at a time: ``reset(instruction)``, then ``step(frame)`` / ``executed(subgoal, success)`` in turn.
 
@@ -130,6 +167,7 @@ class StreamingPlanner:
         self.engine = load_engine(engine, self.model, checkpoint, device) if isinstance(engine, str) else engine
         self.config: HAPFIConfig = self.engine.config
         self.score_threshold = score_threshold
+        self.history_tokens = HistoryTokens(tokenizer, self.config.subgoal_words)
         self.buffer = HistoryBuffer(history_length if history_length is not None else self.config.history_length)
         self._instruction: tuple[np.ndarray, np.ndarray] | None = None  # E^I (1, T, Dt), mask (1, T)
         self._steps = 0
@@ -238,9 +276,13 @@ class PlannerInput:
 
 def _stack_padded(arrays: Sequence[np.ndarray]) -> np.ndarray:
     """(1, T_i, ...) arrays -> (B, max T_i, ...), zero (False) padded at the end of axis 1."""
+    if len(arrays) == 1:
+        return arrays[0]
     length = max(array.shape[1] for array in arrays)
-    return np.concatenate([np.pad(array, [(0, 0), (0, length - array.shape[1])] + [(0, 0)] * (array.ndim - 2))
-                           for array in arrays])
+    stacked = np.zeros((len(arrays), length, *arrays[0].shape[2:]), dtype=arrays[0].dtype)
+    for row, array in enumerate(arrays):
+        stacked[row, :array.shape[1]] = array[0]
+    return stacked
 
 
 def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[PlannerInput]) -> list[Prediction]:
@@ -267,11 +309,9 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Planner
     if config.uses_subgoals:
         # Each sub-goal is at least one token, so the last max_subgoal_tokens - 2 of them hold every
         # token encode_texts keeps: a step costs the same however long the episode has run.
-        texts = [history_string(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):], config.subgoal_words,
-                                planner.refusal_notes if config.refusal_input else ())
-                 for planner in planners]
-        subgoal_ids, subgoal_mask = trim_padding(*encode_texts(
-            first.tokenizer, texts, config.max_subgoal_tokens, keep="end"))
+        histories = [(planner.buffer.subgoals[-(config.max_subgoal_tokens - 2):],
+                      planner.refusal_notes if config.refusal_input else ()) for planner in planners]
+        subgoal_ids, subgoal_mask = trim_padding(*first.history_tokens.encode(histories, config.max_subgoal_tokens))
     if config.uses_visual_history:
         means = [planner.buffer.frame_mean() for planner in planners]
         empty = np.zeros((config.num_patches, config.vision_width), dtype=np.float32)

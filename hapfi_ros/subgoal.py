@@ -84,12 +84,17 @@ def as_words(name: str) -> str:
     return re.sub(r"(?<=[a-z])(?=[A-Z])", " ", name).lower()
 
 
+def refusal_piece(subgoal: SubGoal, reason: str) -> str:
+    """One refusal as ``history_string`` reads it: ``"refused PickupObject Knife hand full"``."""
+    return f"refused {subgoal.words()} {reason.replace('_', ' ')}".rstrip()
+
+
 def history_string(history: Iterable[SubGoal], words: bool = False,
                    refusals: Sequence[tuple[SubGoal, str]] = ()) -> str:
     """The sub-goal history S_<n for the language encoder: ``"Navigate Fridge OpenObject Fridge"``, or
     with ``words`` the class names as words (``"navigate fridge open object fridge"``). ``refusals``: refused
     sub-goals with the executor's reason (``refusals.REFUSALS``; those ``noted_refusals`` keeps), read after
     the history (``config.refusal_input``): ``"... refused PickupObject Knife hand full"``."""
-    refused = (f"refused {subgoal.words()} {reason.replace('_', ' ')}".rstrip() for subgoal, reason in refusals)
-    text = " ".join([*(subgoal.words() for subgoal in history), *refused])
+    text = " ".join([*(subgoal.words() for subgoal in history),
+                     *(refusal_piece(subgoal, reason) for subgoal, reason in refusals)])
     return as_words(text) if words else text

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tokenizers import Tokenizer
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import ROWS, preset_config
@@ -12,7 +13,9 @@ from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode, decode_avoiding, ranked_candidates, subgoal_of
 from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts
-from hapfi_ros.streaming import HistoryBuffer, PlannerInput, Prediction, StreamingPlanner, step_together
+from hapfi_ros.paths import find_shipped_model
+from hapfi_ros.refusals import REFUSALS
+from hapfi_ros.streaming import HistoryBuffer, HistoryTokens, PlannerInput, Prediction, StreamingPlanner, step_together
 from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECTS, RECEPTACLES
 
@@ -296,3 +299,26 @@ def test_a_sequence_with_refused_steps_trains_on_what_the_streaming_planner_sees
             assert np.allclose(prediction.logits[name], expected[name][step], atol=1e-5), (step, name)
         planner.executed(executed[step], refusals[step] is None, refusals[step] or "")
     assert len(planner.buffer) == 2 and planner.buffer.subgoals == (executed[0], *executed[3:])
+
+
+@pytest.mark.parametrize("words", [False, True])
+def test_history_tokens_are_the_history_strings_tokens(words):
+    """The planner tokenizes each sub-goal and refusal once (HistoryTokens): its ids equal encode_texts of the
+    history string, cut at the same place, for random histories with refusals, on the shipped tokenizer."""
+    tokenizer = Tokenizer.from_file(str(find_shipped_model("hapfi-full") / "tokenizer.json"))
+    rng = np.random.default_rng(3)
+    objects, receptacles = [o for o in OBJECTS if o != "empty"], [r for r in RECEPTACLES if r != "empty"]
+    cached = HistoryTokens(tokenizer, words)
+    histories = []
+    for _ in range(40):
+        subgoals = [SubGoal(str(rng.choice(ACTIONS)), str(rng.choice(objects)),
+                            str(rng.choice(receptacles)) if rng.random() < 0.3 else "empty")
+                    for _ in range(int(rng.integers(0, 70)))]
+        refusals = [(subgoal, str(rng.choice(REFUSALS))) for subgoal in subgoals[:int(rng.integers(0, 4))]]
+        histories.append((subgoals, refusals))
+    for max_tokens in (12, 64):
+        ids, mask = cached.encode(histories, max_tokens)
+        texts = [history_string(subgoals, words, refusals) for subgoals, refusals in histories]
+        expected_ids, expected_mask = encode_texts(tokenizer, texts, max_tokens, keep="end")
+        np.testing.assert_array_equal(ids, expected_ids)
+        np.testing.assert_array_equal(mask, expected_mask)

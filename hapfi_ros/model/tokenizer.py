@@ -86,6 +86,13 @@ def encode_texts(tokenizer: Tokenizer, texts: Sequence[str], max_tokens: int,
     Longer texts are cut to fit: ``keep="start"`` keeps the first tokens (instructions), ``keep="end"``
     the most recent ones (the sub-goal history).
     """
+    return pack_token_ids(tokenizer, [encoding.ids for encoding in tokenizer.encode_batch(
+        list(texts), add_special_tokens=False)], max_tokens, keep)
+
+
+def pack_token_ids(tokenizer: Tokenizer, token_ids: Sequence[Sequence[int]], max_tokens: int,
+                   keep: str = "start") -> tuple[np.ndarray, np.ndarray]:
+    """Each text's token ids (no special tokens) -> ``encode_texts``' ids and mask, cut as ``keep`` says."""
     if keep not in KEEP_CHOICES:
         raise InvalidInput(f"keep must be one of {', '.join(KEEP_CHOICES)}, got {keep!r}")
     if max_tokens < 2:
@@ -93,10 +100,10 @@ def encode_texts(tokenizer: Tokenizer, texts: Sequence[str], max_tokens: int,
     cls_id, sep_id = tokenizer.token_to_id(CLS), tokenizer.token_to_id(SEP)
     if cls_id is None or sep_id is None or tokenizer.token_to_id(PAD) != 0:
         raise InvalidInput("the tokenizer lacks [CLS]/[SEP] or has [PAD] != 0; make it with train_tokenizer")
-    ids = np.zeros((len(texts), max_tokens), dtype=np.int64)
+    ids = np.zeros((len(token_ids), max_tokens), dtype=np.int64)
     room = max_tokens - 2
-    for row, encoding in enumerate(tokenizer.encode_batch(list(texts), add_special_tokens=False)):
-        body = encoding.ids[:room] if keep == "start" else encoding.ids[-room:] if room else []
+    for row, text_ids in enumerate(token_ids):
+        body = text_ids[:room] if keep == "start" else text_ids[-room:] if room else []
         tokens = [cls_id, *body, sep_id]
         ids[row, :len(tokens)] = tokens
     return ids, ids != 0
