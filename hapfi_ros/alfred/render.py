@@ -191,7 +191,7 @@ def _paste(image: np.ndarray, look: Look, box: tuple[float, float, float, float]
         return None
     sub_patch = patch[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0]
     sub_mask = mask[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0]
-    image[cy0:cy1, cx0:cx1][sub_mask] = sub_patch[sub_mask]
+    np.copyto(image[cy0:cy1, cx0:cx1], sub_patch, where=sub_mask[..., None])
     return cx0, cy0, cx1, cy1
 
 
@@ -363,10 +363,13 @@ def _light(image: np.ndarray, rng: np.random.Generator, episode_light: np.ndarra
     field = cv2.resize(rng.normal(0.0, 0.08, size=(4, 4)).astype(np.float32), (size, size),
                        interpolation=cv2.INTER_LINEAR)
     gain = (rng.uniform(0.75, 1.2) * rng.uniform(0.92, 1.08, size=3)).astype(np.float32)
-    lit = image.astype(np.float32) * gain * (1.0 + field[..., None])
+    lit = image.astype(np.float32)  # in place from here: the same products in the same order, fewer copies
+    lit *= gain
+    field += 1.0
+    lit *= field[..., None]
     if episode_light is not None:
         lit *= episode_light
-    return np.clip(lit, 0, 255).astype(np.uint8)
+    return np.clip(lit, 0, 255, out=lit).astype(np.uint8)
 
 
 
