@@ -25,7 +25,7 @@ from hapfi_ros.model.engines import StepEngine, load_engine, onnxruntime_engine
 from hapfi_ros.model.heads import HEADS, decode_avoiding, log_softmax
 from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, pack_token_ids, trim_padding
-from hapfi_ros.subgoal import SubGoal, as_words, noted_refusals, refusal_piece
+from hapfi_ros.subgoal import SubGoal, as_words, history_parts, noted_refusals
 
 if TYPE_CHECKING:
     from hapfi_ros.model.hapfi import HAPFI
@@ -113,10 +113,10 @@ class HistoryTokens:
     and each refusal tokenized once.
 
     BERT's normaliser and pre-tokenizer split a history at its spaces before WordPiece reads each word (and
-    ``as_words`` changes words one by one), so a history's ids are its sub-goals' and refusals' ids one after
-    the other. A planner step then tokenizes only what it has not met before: a 60-sub-goal history cost
-    0.6 ms a step to tokenize afresh. The cache holds one entry per distinct sub-goal and refusal met, a few
-    hundred in an episode's vocabulary.
+    ``as_words`` changes words one by one), so a history's ids are the ids of its parts
+    (``subgoal.history_parts``, which ``history_string`` joins) one after the other. A planner step then
+    tokenizes only what it has not met before: a 60-sub-goal history cost 0.6 ms a step to tokenize afresh.
+    The cache holds one entry per distinct sub-goal and refusal met, a few hundred in an episode's vocabulary.
     """
 
     def __init__(self, tokenizer: Tokenizer, words: bool):
@@ -130,10 +130,8 @@ class HistoryTokens:
         token_ids = []
         for subgoals, refusals in histories:
             ids: list[int] = []
-            for subgoal in subgoals:
-                ids += self._piece(subgoal, subgoal.words())
-            for subgoal, reason in refusals:
-                ids += self._piece((subgoal, reason), refusal_piece(subgoal, reason))
+            for key, text in history_parts(subgoals, refusals):
+                ids += self._piece(key, text)
             token_ids.append(ids)
         return pack_token_ids(self.tokenizer, token_ids, max_tokens, keep="end")
 

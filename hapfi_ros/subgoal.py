@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -84,9 +84,14 @@ def as_words(name: str) -> str:
     return re.sub(r"(?<=[a-z])(?=[A-Z])", " ", name).lower()
 
 
-def refusal_piece(subgoal: SubGoal, reason: str) -> str:
-    """One refusal as ``history_string`` reads it: ``"refused PickupObject Knife hand full"``."""
-    return f"refused {subgoal.words()} {reason.replace('_', ' ')}".rstrip()
+def history_parts(history: Iterable[SubGoal], refusals: Sequence[tuple[SubGoal, str]] = ()
+                  ) -> Iterator[tuple[SubGoal | tuple[SubGoal, str], str]]:
+    """The parts of ``history_string`` in order, each with what it is made from: every sub-goal with its
+    ``words()``, then every refusal (sub-goal, reason) as ``"refused PickupObject Knife hand full"``."""
+    for subgoal in history:
+        yield subgoal, subgoal.words()
+    for subgoal, reason in refusals:
+        yield (subgoal, reason), f"refused {subgoal.words()} {reason.replace('_', ' ')}".rstrip()
 
 
 def history_string(history: Iterable[SubGoal], words: bool = False,
@@ -95,6 +100,5 @@ def history_string(history: Iterable[SubGoal], words: bool = False,
     with ``words`` the class names as words (``"navigate fridge open object fridge"``). ``refusals``: refused
     sub-goals with the executor's reason (``refusals.REFUSALS``; those ``noted_refusals`` keeps), read after
     the history (``config.refusal_input``): ``"... refused PickupObject Knife hand full"``."""
-    text = " ".join([*(subgoal.words() for subgoal in history),
-                     *(refusal_piece(subgoal, reason) for subgoal, reason in refusals)])
+    text = " ".join(part for _, part in history_parts(history, refusals))
     return as_words(text) if words else text
