@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import gc
 import json
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -221,8 +222,12 @@ def main(args: list[str] | None = None) -> int:
             raise
     finally:
         # rclpy's signal thread may still be triggering the executor's guard condition, which shutdown destroys:
-        # joined first (a crash with SIGSEGV on Ctrl-C, rarely, otherwise).
+        # joined first (a crash with SIGSEGV on Ctrl-C, rarely, otherwise). Further Ctrl-Cs are ignored from here:
+        # ros2 launch forwards a SIGINT the terminal already sent the whole group, and Python's own handler, back
+        # after the uninstall, would raise KeyboardInterrupt into the clean-up or the interpreter's exit (a
+        # traceback, seen once in CI). SIGTERM and SIGKILL still end the process.
         uninstall_signal_handlers()
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
