@@ -65,7 +65,7 @@ $(PROTOCOL)/size112: | setup
 	$(HAPFI) synth --alfred-dir $(VALID) --split valid_seen --out $@ --limit 150 --failure-rate 0.5 --seed 11 \
 	  --size 112
 
-VISUAL_ROWS := hapfi-lang-synth hapfi-current hapfi-rgb-history hapfi-full
+VISUAL_ROWS := hapfi-lang-synth hapfi-current hapfi-rgb-history hapfi-boxes hapfi-full
 
 ## Every number of the README's result tables (JSON per run in .cache/results/).
 evaluate: setup $(foreach seed,$(PROTOCOL_SEEDS),$(PROTOCOL)/seed$(seed)) $(PROTOCOL)/size112

@@ -15,7 +15,7 @@ import statistics
 import sys
 from pathlib import Path
 
-ROWS = ("hapfi-lang-synth", "hapfi-current", "hapfi-rgb-history", "hapfi-full")
+ROWS = ("hapfi-lang-synth", "hapfi-current", "hapfi-rgb-history", "hapfi-boxes", "hapfi-full")
 KINDS = ("first_navigate", "later_navigate", "interaction", "stop", "recovery")
 
 
