@@ -88,3 +88,15 @@ def test_evaluate_and_rollout_give_the_same_results_through_any_camera(boxes_che
         result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         outcomes.append({key: value for key, value in result.items() if key != "camera"})
     assert outcomes[0]["row"] == "boxes" and outcomes[0] == outcomes[1]
+
+
+def test_the_shipped_row_reads_no_pixels_of_the_bundled_bags(capsys):
+    planner, config, _ = load_planner("hapfi-boxes", "cpu", 0, 0.0, 0)
+    assert config.row == "boxes" and planner.model.rgb is None
+    results = []
+    for camera in ("identity", "heldout-lens"):
+        assert main(["evaluate", "--checkpoint", "hapfi-boxes", "--bags", "bags", "--limit", "3",
+                     "--camera", camera, "--json"]) == 0
+        result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        results.append({key: value for key, value in result.items() if key != "camera"})
+    assert results[0]["steps"] > 0 and results[0] == results[1]
