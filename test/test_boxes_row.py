@@ -68,16 +68,21 @@ def test_the_row_has_no_image_encoder_and_the_node_plans_the_same_on_noise(boxes
     assert session.on_detections(Detections(S, "camera", None, None, ()), S) == []
 
 
+def evaluated_through(checkpoint: str, camera: str, limit: int, capsys) -> dict:
+    """``hapfi evaluate --json`` of the first ``limit`` bundled bags seen through ``camera``, less the camera's
+    name."""
+    assert main(["evaluate", "--checkpoint", checkpoint, "--bags", "bags", "--limit", str(limit),
+                 "--camera", camera, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    return {key: value for key, value in result.items() if key != "camera"}
+
+
 def test_evaluate_and_rollout_give_the_same_results_through_any_camera(boxes_checkpoint, tmp_path, capsys):
-    results = {}
-    for camera in ("identity", "heldout-sensor", "test.test_boxes_row:noise"):
-        assert main(["evaluate", "--checkpoint", str(boxes_checkpoint), "--bags", "bags", "--limit", "4",
-                     "--camera", camera, "--json"]) == 0
-        results[camera] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert results["identity"]["row"] == "boxes" and results["identity"]["recovery_steps"] > 0
-    plain = {key: value for key, value in results.pop("identity").items() if key != "camera"}
-    for result in results.values():
-        assert {key: value for key, value in result.items() if key != "camera"} == plain
+    plain, *others = [evaluated_through(str(boxes_checkpoint), camera, 4, capsys)
+                      for camera in ("identity", "heldout-sensor", "test.test_boxes_row:noise")]
+    assert plain["row"] == "boxes" and plain["recovery_steps"] > 0
+    for result in others:
+        assert result == plain
     scene_file = tmp_path / "scene_objects.json"
     scene_file.write_text(json.dumps({"FloorPlan1": ROOM}))
     outcomes = []
@@ -93,10 +98,5 @@ def test_evaluate_and_rollout_give_the_same_results_through_any_camera(boxes_che
 def test_the_shipped_row_reads_no_pixels_of_the_bundled_bags(capsys):
     planner, config, _ = load_planner("hapfi-boxes", "cpu", 0, 0.0, 0)
     assert config.row == "boxes" and planner.model.rgb is None
-    results = []
-    for camera in ("identity", "heldout-lens"):
-        assert main(["evaluate", "--checkpoint", "hapfi-boxes", "--bags", "bags", "--limit", "3",
-                     "--camera", camera, "--json"]) == 0
-        result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        results.append({key: value for key, value in result.items() if key != "camera"})
-    assert results[0]["steps"] > 0 and results[0] == results[1]
+    plain, lens = [evaluated_through("hapfi-boxes", camera, 3, capsys) for camera in ("identity", "heldout-lens")]
+    assert plain["steps"] > 0 and plain == lens
