@@ -108,6 +108,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
     register_pretrain(subparsers)
     register_average(subparsers)
+    register_frame_check(subparsers)
 
 
 def add_training_style_arg(parser: argparse.ArgumentParser, rendered: str) -> None:
@@ -232,4 +233,45 @@ def run_average(args: argparse.Namespace) -> int:
                                args.scene_style)
         recovery = f", recovery {score['recovery_total']:.2f} %" if score.get("recovery_steps") else ""
         print(f"{folder}: hold-out total {score['total']:.2f} %{recovery}, selection {score['selection']:.2f}")
+    return 0
+
+
+def register_frame_check(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "frame-check", help="fit a row's frame check: frames that contradict their detections are read as no frame",
+        description="Fit the frame check of a row reading RGB and boxes with a frozen RGB encoder (full, current): a "
+                    "small ViT over the frame's E^O and its box mask that tells the frame's own image from another "
+                    "episode's. Trained on --episodes ALFRED train annotations outside the train hold-out, rendered "
+                    "as the row was trained (its failure rate and scene style); the threshold withdraws "
+                    "--false-alarm of the hold-out's own frames (renderer's frames and the selection camera). A "
+                    "frame below it is then read as the black frame, which frame dropout taught the row to read as "
+                    "no frame, so that the row falls back on its detections and sub-goal history. Writes --out: "
+                    "the checkpoint with the check, and frame_check.json (threshold, losses, share of own, other "
+                    "episodes' and noise frames withdrawn on the hold-out). Never reads valid_seen.")
+    add_alfred_args(parser, split=None)
+    parser.add_argument("--checkpoint", required=True, help="the row's checkpoint (a folder or a shipped name)")
+    parser.add_argument("--out", required=True, help="checkpoint folder to write")
+    parser.add_argument("--episodes", type=int, default=2500, help="train annotations to render (default 2500)")
+    parser.add_argument("--epochs", type=int, default=8, help="epochs (default 8)")
+    parser.add_argument("--batch-size", type=int, default=128, help="own frames per update (default 128)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--false-alarm", type=float, default=0.02,
+                        help="share of the hold-out's own frames the check may withdraw (default 0.02)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--frame-cache-dir", default="",
+                        help="keep the cached frame inputs in memory-mapped files in this folder (default memory)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run_frame_check)
+
+
+def run_frame_check(args: argparse.Namespace) -> int:
+    from hapfi_ros.training.frame_check import FrameCheckOptions, fit_frame_check
+
+    report = fit_frame_check(FrameCheckOptions(
+        checkpoint=str(find_shipped_model(args.checkpoint)), alfred_dir=args.alfred_dir, out=args.out,
+        episodes=args.episodes, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        false_alarm=args.false_alarm, seed=args.seed, frame_cache_dir=args.frame_cache_dir,
+        progress=not args.no_progress))
+    print(f"frame check in {args.out}: threshold {report['threshold']}, frames withdrawn on the hold-out: "
+          + ", ".join(f"{name} {share:.1f} %" for name, share in report["withdrawn_percent"].items()))
     return 0

@@ -76,6 +76,10 @@ class HAPFIConfig:
     freeze_rgb: bool = False         # the RGB ViT is not trained (no dropout, no gradient; its output can be cached)
     subgoal_words: bool = False      # the sub-goal history's class names as words ("salt shaker", not "SaltShaker")
     refusal_input: bool = False      # the sub-goals refused since the last success, and why, read after S_<n
+    #: Rows reading RGB and boxes: a frame whose ``FrameCheck`` logit is below this is read as a black frame
+    #: (``hapfi frame-check`` fits the check and sets it); None = no check.
+    frame_check_threshold: float | None = None
+    frame_check_width: int = 64
     # training only: loss weight of task heads that predict ALFRED's task_type and pddl_params from the
     # instruction's [CLS] (0 = no task heads); never used at inference, never saved in a checkpoint
     aux_task_weight: float = 0.0
@@ -106,6 +110,9 @@ class HAPFIConfig:
             raise InvalidInput(f"aux_task_weight must not be negative, got {self.aux_task_weight}")
         if self.history_length < 1:
             raise InvalidInput(f"history_length must be at least 1, got {self.history_length}")
+        if self.frame_check_threshold is not None and not (self.uses_rgb and self.uses_boxes and self.freeze_rgb):
+            raise InvalidInput(f"a frame check needs a row reading RGB and boxes with a frozen RGB encoder; "
+                               f"row {self.row!r} (freeze_rgb {self.freeze_rgb}) has none")
         if self.max_instruction_tokens < 2 or self.max_subgoal_tokens < 2:
             raise InvalidInput("max_instruction_tokens and max_subgoal_tokens must be at least 2 ([CLS], [SEP])")
 
@@ -129,6 +136,10 @@ class HAPFIConfig:
     @property
     def uses_subgoals(self) -> bool:
         return _ROW_INPUTS[self.row]["subgoals"]
+
+    @property
+    def uses_frame_check(self) -> bool:
+        return self.frame_check_threshold is not None
 
     @property
     def uses_vision(self) -> bool:

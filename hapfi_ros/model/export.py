@@ -67,6 +67,8 @@ class StepGraph(nn.Module):
         current = None
         if model.rgb is not None:
             current = model.rgb(inputs["rgb"])
+            if model.frame_check is not None:
+                current = model.frame_check(current, inputs["boxes"])
         if model.boxes is not None:
             boxes = self.embed_boxes(inputs["boxes"])
             current = boxes if current is None else current + boxes

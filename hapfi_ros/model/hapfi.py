@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.encoders import BoxEncoder, GridEncoder, RGBEncoder, TextEncoder, TextLayer
+from hapfi_ros.model.frame_check import FrameCheck
 from hapfi_ros.model.fusion import FusionBlock
 from hapfi_ros.model.heads import HEADS, TASK_FIELDS
 
@@ -57,6 +58,7 @@ class HAPFI(nn.Module):
         self.text_stage2 = TextLayer(config)
         self.rgb = RGBEncoder(config, load_pretrained) if config.uses_rgb else None
         self.boxes = BoxEncoder(config) if config.uses_boxes else None
+        self.frame_check = FrameCheck(config) if config.uses_frame_check else None
         self.empty_history = (nn.Parameter(torch.randn(config.num_patches, config.vision_width) * 0.02)
                               if config.uses_visual_history else None)
         if config.uses_vision:
@@ -86,7 +88,8 @@ class HAPFI(nn.Module):
             nn.init.zeros_(module.bias)
 
     def encode_frames(self, rgb: Tensor | None, boxes: Tensor | None, rgb_embedding: Tensor | None = None) -> Tensor:
-        """Per-frame visual embedding E^O + E^B (only the row's encoders): (N, P, Dv).
+        """Per-frame visual embedding E^O + E^B (only the row's encoders): (N, P, Dv); where the row has a frame
+        check, E^O of a frame failing it is the black frame's.
 
         rgb (N, 3, S, S) float in [0, 1], or its E^O already computed by a frozen RGB encoder
         (``rgb_embedding`` (N, P, Dv), any float dtype); boxes (N, S, S) int64 class ids.
@@ -104,6 +107,8 @@ class HAPFI(nn.Module):
         if self.boxes is not None:
             if boxes is None:
                 raise InvalidInput(f"row {self.config.row!r} needs the box image (detections)")
+            if self.frame_check is not None:
+                embedding = self.frame_check(embedding, boxes)
             box_embedding = self.boxes(boxes)
             embedding = box_embedding if embedding is None else embedding + box_embedding
         return embedding

@@ -179,7 +179,8 @@ def build_session(value: Callable[[str], Any], logger: Any,
                               trigger=value("trigger"), sync_slop_s=value("sync_slop_s"),
                               frame_timeout_s=value("frame_timeout_s"),
                               detections_required=value("detections_required"), logger=logger, resolve=resolve)
-    return session, (f"{folder} ({config.row} row, l={planner.history_length}) on {value('device')} "
+    check = ", frames checked against their detections" if config.uses_frame_check else ""
+    return session, (f"{folder} ({config.row} row{check}, l={planner.history_length}) on {value('device')} "
                      f"({value('threads') or 'all'} CPU threads, engine {value('engine')}), trigger {value('trigger')}")
 
 
