@@ -177,7 +177,7 @@ def fit_frame_check(options: FrameCheckOptions) -> dict:
     threshold = round(float(torch.quantile(own, options.false_alarm)), 4)
     checked.config.frame_check_threshold = checked.frame_check.threshold = threshold
     report = {"threshold": threshold, "false_alarm": options.false_alarm, "train_episodes": len(drawn),
-              "train_frames": len(source.steps) and sum(source.steps), "holdout_episodes": len(holdout),
+              "train_frames": sum(source.steps), "holdout_episodes": len(holdout),
               "epoch_losses": [round(loss, 4) for loss in losses],
               "withdrawn_percent": withdrawn(checked, holdouts, threshold, options.seed),
               "seconds": {"render_and_encode": round(rendered), "all": round(time.perf_counter() - started)},
