@@ -12,6 +12,7 @@ import torch
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.model.config import preset_config
+from hapfi_ros.model.frame_check import FrameCheck
 from hapfi_ros.training.frame_check import FrameCheckOptions, Frames, checked_model, fit, other_episode_frames, scores
 
 from .test_model import random_frames, tiny_model, tiny_tokenizer
@@ -29,6 +30,15 @@ def test_a_frame_check_needs_a_frozen_rgb_encoder():
     with pytest.raises(InvalidInput, match="freeze_rgb False"):
         preset_config("small", "full", frame_check_threshold=0.0)
     assert preset_config("small", "current", freeze_rgb=True, frame_check_threshold=0.0).uses_frame_check
+
+
+def test_the_paper_preset_has_a_frame_check_of_its_own_width():
+    config = preset_config("paper", "full", freeze_rgb=True, frame_check_threshold=0.0)
+    check = FrameCheck(config)
+    assert check.blank.shape == (config.num_patches, config.vision_width)
+    assert check.vit.config.hidden_size == config.frame_check_width
+    with pytest.raises(InvalidInput, match="frame_check_width must be a positive multiple of 4"):
+        preset_config("small", "full", freeze_rgb=True, frame_check_threshold=0.0, frame_check_width=30)
 
 
 def with_threshold(model, threshold: float):

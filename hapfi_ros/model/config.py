@@ -20,6 +20,8 @@ PRESETS: tuple[str, ...] = ("small", "paper")
 INSTRUCTIONS: tuple[str, ...] = ("goal", "goal+steps")
 #: ``max_instruction_tokens`` of a goal+steps row: 99.7 % of ALFRED train annotations fit (median 87 tokens).
 STEPS_INSTRUCTION_TOKENS = 256
+#: Attention heads of the frame check's ViT layer (``frame_check_width`` must be a multiple).
+FRAME_CHECK_HEADS = 4
 
 _ROW_INPUTS: dict[str, dict[str, bool]] = {
     "lang": {"rgb": False, "boxes": False, "visual_history": False, "subgoals": True},
@@ -110,6 +112,9 @@ class HAPFIConfig:
             raise InvalidInput(f"aux_task_weight must not be negative, got {self.aux_task_weight}")
         if self.history_length < 1:
             raise InvalidInput(f"history_length must be at least 1, got {self.history_length}")
+        if self.frame_check_width < FRAME_CHECK_HEADS or self.frame_check_width % FRAME_CHECK_HEADS:
+            raise InvalidInput(f"frame_check_width must be a positive multiple of {FRAME_CHECK_HEADS} (its ViT's "
+                               f"heads), got {self.frame_check_width}")
         if self.frame_check_threshold is not None and not (self.uses_rgb and self.uses_boxes and self.freeze_rgb):
             raise InvalidInput(f"a frame check needs a row reading RGB and boxes with a frozen RGB encoder; "
                                f"row {self.row!r} (freeze_rgb {self.freeze_rgb}) has none")

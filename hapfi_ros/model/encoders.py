@@ -39,11 +39,11 @@ AttentionMaskInterface.register(ATTENTION, sdpa_mask)
 
 
 def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
-               channels: int, dropout: float | None = None) -> ViTConfig:
-    """A ViT of the vision width; ``dropout`` (hidden and attention) defaults to the config's two."""
+               channels: int, dropout: float | None = None, width: int | None = None) -> ViTConfig:
+    """A ViT of the vision width (or ``width``); ``dropout`` (hidden and attention) defaults to the config's two."""
     hidden_dropout = config.dropout if dropout is None else dropout
     attention_dropout = config.attention_dropout_rate if dropout is None else dropout
-    return ViTConfig(hidden_size=config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
+    return ViTConfig(hidden_size=width or config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
                      intermediate_size=mlp, hidden_dropout_prob=hidden_dropout,
                      attention_probs_dropout_prob=attention_dropout, image_size=image_size,
                      patch_size=patch_size, num_channels=channels, attn_implementation=ATTENTION)

@@ -4,14 +4,12 @@ sub-goal history (issue 27: a planner is never worse for looking)."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 import torch.nn.functional as functional
 from torch import Tensor, nn
 from transformers import ViTModel
 
-from hapfi_ros.model.config import HAPFIConfig
+from hapfi_ros.model.config import FRAME_CHECK_HEADS, HAPFIConfig
 from hapfi_ros.model.encoders import embedded_patch_tokens, vit_config
 
 
@@ -28,11 +26,10 @@ class FrameCheck(nn.Module):
     def __init__(self, config: HAPFIConfig):
         super().__init__()
         width = config.frame_check_width
-        narrow = dataclasses.replace(config, vision_width=width)
         self.patch = config.patch_size
         self.classes = nn.Embedding(config.n_box_classes, width)
-        self.vit = ViTModel(vit_config(narrow, 1, 4, 2 * width, config.grid_size, 1, config.vision_width, 0.0),
-                            add_pooling_layer=False)
+        self.vit = ViTModel(vit_config(config, 1, FRAME_CHECK_HEADS, 2 * width, config.grid_size, 1,
+                                       config.vision_width, 0.0, width), add_pooling_layer=False)
         self.out = nn.Linear(width, 1)
         self.threshold = config.frame_check_threshold
         #: E^O of a black frame (P, Dv), set when the check is fitted.
