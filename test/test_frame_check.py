@@ -74,7 +74,7 @@ def test_the_check_learns_to_tell_own_frames_from_another_episodes():
     rgb[:, 0] += boxes.float() / 20.0                                                # the frame shows its box
     with torch.no_grad():
         frames = Frames(model.rgb(rgb).half(), boxes, episodes)
-    losses = fit(model, frames, FrameCheckOptions("", "", "", epochs=10, batch_size=32, lr=3e-3, progress=False))
+    losses = fit(model, frames, FrameCheckOptions("", "", "", epochs=12, batch_size=32, lr=1e-2, progress=False))
     own = scores(model, frames.rgb_embedding, frames.boxes)
     other = scores(model, frames.rgb_embedding[other_episode_frames(episodes, generator)], frames.boxes)
     assert losses[-1] < 0.5 * losses[0]
@@ -85,6 +85,18 @@ def test_another_episodes_frames_are_of_another_episode():
     episodes = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2, 2])
     picks = other_episode_frames(episodes, torch.Generator().manual_seed(0))
     assert (episodes[picks] != episodes).all()
+
+
+def test_a_new_check_starts_afresh_from_its_seed_whatever_check_the_model_had():
+    model = checked_model(tiny_model("full", freeze_rgb=True), seed=1)
+    with torch.no_grad():
+        model.frame_check.out.bias.fill_(5.0)
+    again, other = checked_model(model, seed=1), checked_model(model, seed=2)
+    fresh = checked_model(tiny_model("full", freeze_rgb=True), seed=1)
+    assert torch.equal(again.frame_check.out.weight, fresh.frame_check.out.weight)
+    assert float(again.frame_check.out.bias) != 5.0
+    assert not torch.equal(again.frame_check.out.weight, other.frame_check.out.weight)
+    assert torch.equal(again.heads["action"].net[0].weight, model.heads["action"].net[0].weight)
 
 
 def test_a_checked_checkpoint_loads_with_its_check_and_threshold(tmp_path):

@@ -84,11 +84,14 @@ def scores(model: HAPFI, rgb_embedding: torch.Tensor, boxes: torch.Tensor, batch
                       for start in range(0, len(boxes), batch)])
 
 
-def checked_model(model: HAPFI) -> HAPFI:
-    """``model`` with an untrained frame check (threshold 0) and the black frame's E^O, its other weights copied."""
+def checked_model(model: HAPFI, seed: int = 0) -> HAPFI:
+    """``model`` with a new frame check (initialised with ``seed``, threshold 0; one it had is dropped) and the
+    black frame's E^O, its other weights copied."""
     config = dataclasses.replace(model.config, frame_check_threshold=0.0)
+    torch.manual_seed(seed)
     checked = HAPFI(config, load_pretrained=False)
-    missing, unexpected = checked.load_state_dict(model.state_dict(), strict=False)
+    weights = {name: tensor for name, tensor in model.state_dict().items() if not name.startswith("frame_check.")}
+    missing, unexpected = checked.load_state_dict(weights, strict=False)
     if unexpected or any(not name.startswith("frame_check.") for name in missing):
         raise InvalidInput(f"cannot add a frame check to this checkpoint: {unexpected or missing}")
     with torch.no_grad():
@@ -170,7 +173,7 @@ def fit_frame_check(options: FrameCheckOptions) -> dict:
                                   selection_camera(SELECTION_CAMERA, True), model, options.progress, scene_style,
                                   store=store)
     rendered = time.perf_counter() - started
-    checked = checked_model(model)
+    checked = checked_model(model, options.seed)
     losses = fit(checked, Frames.of(source), options)
     holdouts = {"renderer's frames": Frames.of(plain), f"{seen.camera.name} camera": Frames.of(seen)}
     own = torch.cat([scores(checked, frames.rgb_embedding, frames.boxes) for frames in holdouts.values()])
