@@ -94,7 +94,7 @@ def test_a_new_check_starts_afresh_from_its_seed_whatever_check_the_model_had():
     again, other = checked_model(model, seed=1), checked_model(model, seed=2)
     fresh = checked_model(tiny_model("full", freeze_rgb=True), seed=1)
     assert torch.equal(again.frame_check.out.weight, fresh.frame_check.out.weight)
-    assert float(again.frame_check.out.bias) != 5.0
+    assert float(again.frame_check.out.bias.detach()) != 5.0
     assert not torch.equal(again.frame_check.out.weight, other.frame_check.out.weight)
     assert torch.equal(again.heads["action"].net[0].weight, model.heads["action"].net[0].weight)
 
