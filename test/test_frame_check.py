@@ -26,6 +26,11 @@ def test_a_frame_check_needs_a_row_reading_rgb_and_boxes(row):
         preset_config("small", row, freeze_rgb=True, frame_check_threshold=0.0)
 
 
+def test_a_check_is_refused_for_a_row_without_rgb_before_anything_is_fitted():
+    with pytest.raises(InvalidInput, match="frame check needs a row reading RGB and boxes"):
+        checked_model(tiny_model("boxes"))
+
+
 def test_a_frame_check_needs_a_frozen_rgb_encoder():
     with pytest.raises(InvalidInput, match="freeze_rgb False"):
         preset_config("small", "full", frame_check_threshold=0.0)
@@ -42,7 +47,7 @@ def test_the_paper_preset_has_a_frame_check_of_its_own_width():
 
 
 def with_threshold(model, threshold: float):
-    model.config.frame_check_threshold = model.frame_check.threshold = threshold
+    model.config.frame_check_threshold = threshold
     return model
 
 
@@ -104,7 +109,8 @@ def test_a_checked_checkpoint_loads_with_its_check_and_threshold(tmp_path):
     model = with_threshold(checked_model(tiny_model("full", tokenizer, freeze_rgb=True)), 0.25)
     save_checkpoint(tmp_path / "checked", model, tokenizer)
     loaded, _, _ = load_checkpoint(tmp_path / "checked")
-    assert loaded.config == dataclasses.replace(model.config) and loaded.frame_check.threshold == 0.25
+    assert loaded.config == dataclasses.replace(model.config) and loaded.config.frame_check_threshold == 0.25
+    assert loaded.frame_check.config is loaded.config
     rgb, boxes = random_frames(model.config, 4)
     with torch.no_grad():
         assert torch.equal(loaded.encode_frames(rgb, boxes), model.encode_frames(rgb, boxes))

@@ -31,7 +31,7 @@ class FrameCheck(nn.Module):
         self.vit = ViTModel(vit_config(config, 1, FRAME_CHECK_HEADS, 2 * width, config.grid_size, 1,
                                        config.vision_width, 0.0, width), add_pooling_layer=False)
         self.out = nn.Linear(width, 1)
-        self.threshold = config.frame_check_threshold
+        self.config = config  # the model's own: its frame_check_threshold is the check's
         #: E^O of a black frame (P, Dv), set when the check is fitted.
         self.register_buffer("blank", torch.zeros(config.num_patches, config.vision_width))
 
@@ -46,6 +46,6 @@ class FrameCheck(nn.Module):
 
     def forward(self, rgb_embedding: Tensor, boxes: Tensor) -> Tensor:
         """E^O with every frame that fails the check replaced by the black frame's: (N, P, Dv)."""
-        passed = self.score(rgb_embedding, boxes) >= self.threshold
+        passed = self.score(rgb_embedding, boxes) >= self.config.frame_check_threshold
         return torch.where(passed[:, None, None], rgb_embedding.float(), self.blank)
 

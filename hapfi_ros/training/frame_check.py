@@ -135,15 +135,16 @@ def fit(model: HAPFI, frames: Frames, options: FrameCheckOptions) -> list[float]
     return losses
 
 
-def withdrawn(model: HAPFI, holdouts: dict[str, Frames], threshold: float, seed: int) -> dict[str, float]:
-    """Share in % of hold-out frames the check withdraws: own frames per hold-out, another episode's frames, and
-    the frame dropout's noise frames, each with the frames' own detections."""
+def withdrawn(model: HAPFI, holdouts: dict[str, Frames], own: dict[str, torch.Tensor], threshold: float,
+              seed: int) -> dict[str, float]:
+    """Share in % of hold-out frames the check withdraws: own frames per hold-out (their ``scores`` in ``own``),
+    another episode's frames, and the frame dropout's noise frames, each with the frames' own detections."""
     generator = torch.Generator().manual_seed(seed)
     dropout = FrameDropout(1.0, seed, model.config.image_size)
     dropout.encode_with(model)
     shares = {}
     for name, frames in holdouts.items():
-        shares[f"own, {name}"] = scores(model, frames.rgb_embedding, frames.boxes)
+        shares[f"own, {name}"] = own[name]
         shares[f"another episode's, {name}"] = scores(
             model, frames.rgb_embedding[other_episode_frames(frames.episode, generator)], frames.boxes)
         picks = torch.randint(len(dropout.noise_embedding), (len(frames),), generator=generator)
@@ -158,31 +159,28 @@ def fit_frame_check(options: FrameCheckOptions) -> dict:
         raise InvalidInput(f"--false-alarm must lie between 0 and 1, got {options.false_alarm}")
     started = time.perf_counter()
     model, tokenizer, metadata = load_checkpoint(options.checkpoint)
-    config = model.config
-    if not (config.uses_rgb and config.uses_boxes and config.freeze_rgb):
-        raise InvalidInput(f"{options.checkpoint}: a frame check needs a row reading RGB and boxes with a frozen RGB "
-                           f"encoder (full or current), not the {config.row} row")
+    checked = checked_model(model, options.seed)  # before rendering: the config refuses a row without a check
+    config = checked.config
     training = metadata.get("training", {})
     failure_rate, scene_style = training.get("failure_rate", 0.8), training.get("scene_style", "mixed")
     train, holdout = run_episodes(options.alfred_dir, config.navigate_target, 0, 0, HOLDOUT_FRACTION)
     drawn = np.random.default_rng(options.seed).choice(len(train), min(options.episodes, len(train)), replace=False)
     store = FrameStore(options.frame_cache_dir) if options.frame_cache_dir else None
-    source = SequenceSource([train[index] for index in sorted(drawn)], True, config.image_size, failure_rate, model,
-                            options.seed, options.progress, None, scene_style, store)
+    source = SequenceSource([train[index] for index in sorted(drawn)], True, config.image_size, failure_rate,
+                            checked, options.seed, options.progress, None, scene_style, store)
     plain, seen = holdout_sources(holdout, True, config.image_size, training.get("holdout_failure_rate", 0.5),
-                                  selection_camera(SELECTION_CAMERA, True), model, options.progress, scene_style,
+                                  selection_camera(SELECTION_CAMERA, True), checked, options.progress, scene_style,
                                   store=store)
     rendered = time.perf_counter() - started
-    checked = checked_model(model, options.seed)
     losses = fit(checked, Frames.of(source), options)
     holdouts = {"renderer's frames": Frames.of(plain), f"{seen.camera.name} camera": Frames.of(seen)}
-    own = torch.cat([scores(checked, frames.rgb_embedding, frames.boxes) for frames in holdouts.values()])
-    threshold = round(float(torch.quantile(own, options.false_alarm)), 4)
-    checked.config.frame_check_threshold = checked.frame_check.threshold = threshold
+    own = {name: scores(checked, frames.rgb_embedding, frames.boxes) for name, frames in holdouts.items()}
+    threshold = round(float(torch.quantile(torch.cat(list(own.values())), options.false_alarm)), 4)
+    config.frame_check_threshold = threshold
     report = {"threshold": threshold, "false_alarm": options.false_alarm, "train_episodes": len(drawn),
               "train_frames": sum(source.steps), "holdout_episodes": len(holdout),
               "epoch_losses": [round(loss, 4) for loss in losses],
-              "withdrawn_percent": withdrawn(checked, holdouts, threshold, options.seed),
+              "withdrawn_percent": withdrawn(checked, holdouts, own, threshold, options.seed),
               "seconds": {"render_and_encode": round(rendered), "all": round(time.perf_counter() - started)},
               "options": dataclasses.asdict(options)}
     out = Path(options.out)
