@@ -46,6 +46,11 @@ LATENCY_WINDOW = 500
 PROBLEM_COUNTERS = ("stale_frame_steps", "inputs_rejected", "missed_reports", "repeated_reports",
                     "detections_dropped", "late_detections")
 HEALTH_WINDOW_S = 30
+#: /diagnostics also says WARN while the frame check withdrew the frame of more than this share of the window's
+#: steps (at least WITHDRAWN_MIN_STEPS of them): a camera unlike the training frames, not the check's rare
+#: false alarm (2 % of the training frames).
+WITHDRAWN_SHARE = 0.5
+WITHDRAWN_MIN_STEPS = 3
 #: Events the window holds at most (a flood of bad input fills it; the WARN stays while it lasts).
 HEALTH_EVENTS = 10_000
 #: Unknown detection labels warned about (each once); a detector with ever new labels is not warned past it.
@@ -54,6 +59,10 @@ MAX_WARNED_LABELS = 100
 
 def _ns(seconds: float) -> int:
     return int(seconds * 1e9)
+
+
+def _mostly_withdrawn(withdrawn: int, steps: int) -> bool:
+    return steps >= WITHDRAWN_MIN_STEPS and withdrawn > WITHDRAWN_SHARE * steps
 
 
 def _seconds(stamp_ns: int) -> str:
@@ -113,6 +122,7 @@ class PlanningSession:
         self.unknown_labels = 0
         self.missed_reports = 0
         self.repeated_reports = 0
+        self.frames_withdrawn = 0
         self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         #: For the debug image: the last step planned, and the episode's last report with success false.
         self.last_planned: PlannedStep | None = None
@@ -249,6 +259,7 @@ class PlanningSession:
             "stale_frame_steps": assembler.stale_steps, "superseded_requests": assembler.superseded,
             "inputs_rejected": self.inputs_rejected, "failed_reports": self.failed_reports,
             "missed_reports": self.missed_reports, "repeated_reports": self.repeated_reports,
+            "frames_withdrawn": self.frames_withdrawn,
             "episode": self.episode_id or "", "step": assembler.step, "waiting_for_frame": assembler.waiting,
         }
         latencies = np.array(self.latencies_ms) if self.latencies_ms else None
@@ -261,13 +272,11 @@ class PlanningSession:
         """``/diagnostics``' level and message: WARN (True) while a step waits past ``frame_timeout_s`` or one of
         :data:`PROBLEM_COUNTERS` grew in the last :data:`HEALTH_WINDOW_S` seconds, the message naming each
         with its cause, e.g. ``stale_frame_steps: 3 of 12 steps in the last 30 s (no detections within
-        sync_slop_s)``; OK (False) once none did. The lifetime counters are :meth:`diagnostics`' values."""
-        while self._recent and now_ns - self._recent[0][0] > _ns(HEALTH_WINDOW_S):
-            self._recent.popleft()
-        counts: Counter[tuple[str, str]] = Counter()
-        for _, counter, cause, count in self._recent:
-            counts[counter, cause] += count
+        sync_slop_s)``, or most of its frames were withdrawn (:data:`WITHDRAWN_SHARE`); OK (False) once none
+        did. The lifetime counters are :meth:`diagnostics`' values."""
+        counts = self._window_counts(now_ns)
         steps = counts.pop(("steps_planned", ""), 0)
+        withdrawn = counts.pop(("frames_withdrawn", ""), 0)
         problems = []
         overdue_ns = self.assembler.overdue_ns(now_ns)
         if overdue_ns:
@@ -282,6 +291,9 @@ class PlanningSession:
             named = [cause if len(causes) == 1 else f"{cause}: {count}" for cause, count in causes.items() if cause]
             problems.append(f"{counter}: {sum(causes.values())}{of_steps} in the last {HEALTH_WINDOW_S} s"
                             + (f" ({', '.join(named)})" if named else ""))
+        if _mostly_withdrawn(withdrawn, steps):
+            problems.append(f"frames_withdrawn: {withdrawn} of {steps} steps in the last {HEALTH_WINDOW_S} s "
+                            "(frames that do not show what their detections say, planned as with no frame)")
         if problems:
             return True, "; ".join(problems)
         return False, f"{self.steps_planned} steps planned, {steps} in the last {HEALTH_WINDOW_S} s"
@@ -297,6 +309,15 @@ class PlanningSession:
     def _note(self, counter: str, cause: str, now_ns: int, count: int = 1) -> None:
         """Remember that ``counter`` grew by ``count`` because of ``cause``, for :meth:`health`."""
         self._recent.append((now_ns, counter, cause, count))
+
+    def _window_counts(self, now_ns: int) -> Counter[tuple[str, str]]:
+        """How much each (counter, cause) grew in the last ``HEALTH_WINDOW_S`` (older events forgotten)."""
+        while self._recent and now_ns - self._recent[0][0] > _ns(HEALTH_WINDOW_S):
+            self._recent.popleft()
+        counts: Counter[tuple[str, str]] = Counter()
+        for _, counter, cause, count in self._recent:
+            counts[counter, cause] += count
+        return counts
 
     def _warn_unknown_labels(self, labels: Iterable[str]) -> None:
         for label in dict.fromkeys(labels):
@@ -358,6 +379,19 @@ class PlanningSession:
             self._last_warning_ns[key] = now_ns
             getattr(self.logger, level)(text)
 
+    def _withdrawn(self, step: int, now_ns: int) -> None:
+        """Count a step whose frame the frame check withdrew; warn (throttled) while most of the window's were."""
+        self.frames_withdrawn += 1
+        self._note("frames_withdrawn", "", now_ns)
+        counts = self._window_counts(now_ns)
+        withdrawn, steps = counts["frames_withdrawn", ""], counts["steps_planned", ""]
+        if _mostly_withdrawn(withdrawn, steps):
+            self._warn("frames withdrawn", f"step {step}: the camera frame does not show what its detections say, "
+                       f"as in {withdrawn} of the last {steps} steps: planned as with no frame, from the detections "
+                       "and the sub-goal history (counted in /diagnostics frames_withdrawn). A camera unlike the "
+                       "training frames? checkpoint:=hapfi-boxes plans from the detections and reads no pixels",
+                       now_ns)
+
     def _plan_all(self, ready: list[StepReady], now_ns: int) -> list[dict[str, Any]]:
         """Plan each answered step; a step that fails is counted and logged, never stops the planner."""
         replies = []
@@ -405,6 +439,9 @@ class PlanningSession:
                        "stale_frame_steps)", now_ns)
         self.steps_planned += 1
         self._note("steps_planned", "", now_ns)
+        if prediction.frame_withdrawn:
+            reply["frame_withdrawn"] = True
+            self._withdrawn(ready.step, now_ns)
         self.latencies_ms.append(latency_ms)
         self.last_planned = PlannedStep(frame, reply)
         replies = [reply]

@@ -21,7 +21,7 @@ from tokenizers import Tokenizer
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
-from hapfi_ros.model.engines import StepEngine, load_engine, onnxruntime_engine
+from hapfi_ros.model.engines import FRAME_PASSED, StepEngine, load_engine, onnxruntime_engine
 from hapfi_ros.model.heads import HEADS, decode_avoiding, log_softmax
 from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts, instruction_text, pack_token_ids, trim_padding
@@ -34,21 +34,24 @@ if TYPE_CHECKING:
 @dataclass
 class Prediction:
     """The predicted sub-goal (``heads.decode``: argmax of each head, or ``heads.decode_avoiding`` the refused
-    sub-goals), the softmax probability of each of its classes, the logits."""
+    sub-goals), the softmax probability of each of its classes, the logits; ``frame_withdrawn`` where the row's
+    frame check read the frame as no frame (it did not show what its detections say)."""
 
     subgoal: SubGoal
     scores: dict[str, float]
     logits: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # (n_classes,) float32 per head
+    frame_withdrawn: bool = False
 
     @classmethod
-    def from_logits(cls, logits: Mapping[str, np.ndarray], row: int = 0,
+    def from_logits(cls, outputs: Mapping[str, np.ndarray], row: int = 0,
                     refused: Collection[SubGoal] = frozenset()) -> Prediction:
-        """The prediction for batch row ``row`` of the model's logits, none of the ``refused`` sub-goals."""
-        row_logits = {name: np.array(logits[name][row]) for name in HEADS}
+        """The prediction for batch row ``row`` of an engine's outputs (``StepEngine``), none of the ``refused``
+        sub-goals."""
+        row_logits = {name: np.array(outputs[name][row]) for name in HEADS}
         subgoal = decode_avoiding(row_logits, refused)
         scores = {name: float(np.exp(log_softmax(row_logits[name])[index]))
                   for name, index in zip(HEADS, subgoal.indices, strict=True)}
-        return cls(subgoal, scores, row_logits)
+        return cls(subgoal, scores, row_logits, FRAME_PASSED in outputs and not bool(outputs[FRAME_PASSED][row]))
 
 
 class HistoryBuffer:
@@ -317,11 +320,11 @@ def step_together(planners: Sequence[StreamingPlanner], frames: Sequence[Planner
         history_count = np.array([count for _, count in means], dtype=np.int64)
     instruction = _stack_padded([planner._instruction[0] for planner in planners])
     instruction_mask = _stack_padded([planner._instruction[1] for planner in planners])
-    logits, current = first.engine({"rgb": rgb, "boxes": boxes, "instruction": instruction,
+    outputs, current = first.engine({"rgb": rgb, "boxes": boxes, "instruction": instruction,
                                     "instruction_mask": instruction_mask, "subgoal_ids": subgoal_ids,
                                     "subgoal_mask": subgoal_mask, "history": history,
                                     "history_count": history_count})
-    predictions = [Prediction.from_logits(logits, row, planner.refused) for row, planner in enumerate(planners)]
+    predictions = [Prediction.from_logits(outputs, row, planner.refused) for row, planner in enumerate(planners)]
     for row, planner in enumerate(planners):
         if config.uses_visual_history:
             planner.buffer.add_frame(current[row])

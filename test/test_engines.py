@@ -28,6 +28,7 @@ from hapfi_ros.model.heads import HEADS
 from hapfi_ros.paths import find_shipped_model, find_shipped_path
 from hapfi_ros.streaming import PlannerInput, StreamingPlanner, step_together
 from hapfi_ros.subgoal import SubGoal
+from hapfi_ros.training.frame_check import checked_model
 
 from .test_model import TEXTS, tiny_model, tiny_tokenizer
 from .test_streaming import episode_frames
@@ -55,7 +56,7 @@ def test_the_shipped_model_exported_plans_every_bag_step_as_torch_does(shipped_e
     model, tokenizer, _ = load_checkpoint(shipped_export)
     planners = {engine: StreamingPlanner(model, tokenizer, engine=engine, checkpoint=shipped_export)
                 for engine in ("torch", "onnxruntime")}
-    steps = 0
+    steps = withdrawn = 0
     largest = 0.0
     for bag in find_episode_bags(find_shipped_path("bags")):
         episode = read_episode_bag(bag)
@@ -66,11 +67,14 @@ def test_the_shipped_model_exported_plans_every_bag_step_as_torch_does(shipped_e
                      step.detections["height"])
             expected, got = (planner.step(*frame) for planner in planners.values())
             assert got.subgoal == expected.subgoal, (bag.name, steps)
+            assert got.frame_withdrawn == expected.frame_withdrawn, (bag.name, steps)
+            withdrawn += expected.frame_withdrawn
             largest = max(largest, *(float(np.abs(expected.logits[name] - got.logits[name]).max()) for name in HEADS))
             for planner in planners.values():
                 planner.executed(step.expert)
             steps += 1
     assert steps > 300 and largest < TOLERANCE
+    assert withdrawn < 0.1 * steps  # the shipped frame check withdraws few of the renderer's own frames
 
 
 @needs_onnx
@@ -112,6 +116,7 @@ def test_a_refusal_input_model_gives_torch_s_logits_on_onnxruntime(shipped_expor
         expected, got = (planner.step(image, frame) for planner in planners)
         for name in HEADS:
             assert np.allclose(got.logits[name], expected.logits[name], atol=1e-4), (step, name)
+        assert got.frame_withdrawn == expected.frame_withdrawn, step
         for planner in planners:
             planner.executed(executed[step], refusals[step] is None, refusals[step] or "")
         assert planners[1].refusal_notes == planners[0].refusal_notes
@@ -150,10 +155,15 @@ def test_a_missing_or_stale_model_onnx_is_refused_naming_the_export_command(ship
         StreamingPlanner(model, tokenizer, engine="onnxruntime", checkpoint=folder)
     shutil.copy(shipped_export / INSTRUCTION_FILE, folder)
     tokenizer = tiny_tokenizer()
-    retrained = tiny_model("full", tokenizer)
+    retrained = checked_model(tiny_model("full", tokenizer, freeze_rgb=True))
     save_checkpoint(folder, retrained, tokenizer)
     with pytest.raises(InvalidInput, match=f"other weights.*hapfi export --checkpoint {folder}"):
         StreamingPlanner(retrained, tokenizer, engine="onnxruntime", checkpoint=folder)
+    unchecked = tiny_model("full", tokenizer)  # no frame check: the graph's outputs are not its step's
+    save_checkpoint(folder, unchecked, tokenizer)
+    with pytest.raises(InvalidInput, match=f"gives .*frame_passed.*export it again with `hapfi export --checkpoint "
+                                           f"{folder}`"):
+        StreamingPlanner(unchecked, tokenizer, engine="onnxruntime", checkpoint=folder)
 
 
 def test_the_onnxruntime_engine_without_onnxruntime_says_what_to_install(monkeypatch):

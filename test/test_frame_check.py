@@ -13,9 +13,11 @@ from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.frame_check import FrameCheck
+from hapfi_ros.streaming import StreamingPlanner
 from hapfi_ros.training.frame_check import FrameCheckOptions, Frames, checked_model, fit, other_episode_frames, scores
 
-from .test_model import random_frames, tiny_model, tiny_tokenizer
+from .test_model import TEXTS, random_frames, tiny_model, tiny_tokenizer
+from .test_streaming import episode_frames
 
 torch.set_num_threads(1)
 
@@ -64,6 +66,19 @@ def test_frames_failing_the_check_are_read_as_the_black_frame():
             assert torch.allclose(with_threshold(model, threshold).encode_frames(rgb, boxes), embedding)
     assert 0 < int((logits < middle).sum()) < len(logits)
     assert torch.allclose(black, model.rgb(torch.zeros(1, *rgb.shape[1:]))[0])
+
+
+def test_the_planner_says_which_frames_its_check_withdrew():
+    tokenizer = tiny_tokenizer()
+    model = checked_model(tiny_model("full", tokenizer, freeze_rgb=True))
+    [image], [detections] = episode_frames(1)
+    for threshold, withdrawn in ((-math.inf, False), (math.inf, True)):
+        planner = StreamingPlanner(with_threshold(model, threshold), tokenizer)
+        planner.reset(TEXTS[0])
+        assert planner.step(image, detections).frame_withdrawn is withdrawn
+    unchecked = StreamingPlanner(tiny_model("full", tokenizer), tokenizer)
+    unchecked.reset(TEXTS[0])
+    assert unchecked.step(image, detections).frame_withdrawn is False
 
 
 def test_the_check_learns_to_tell_own_frames_from_another_episodes():

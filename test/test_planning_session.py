@@ -29,6 +29,7 @@ INSTRUCTION = "Put a washed apple in the fridge."
 class Prediction:
     subgoal: SubGoal
     scores: dict[str, float]
+    frame_withdrawn: bool = False
 
 
 class FakePlanner:
@@ -41,6 +42,7 @@ class FakePlanner:
         self.successes: list[bool] = []
         self.reasons: list[str] = []
         self.fail_next = False
+        self.withdraw = False  # answer as if the frame check withdrew the frame
 
     def reset(self, instruction: str, steps=()) -> None:
         self.history = []
@@ -57,7 +59,8 @@ class FakePlanner:
             self.fail_next = False
             raise RuntimeError("model exploded")
         self.calls.append(("step", len(self.history), width, height, detections))
-        return Prediction(SubGoal("Navigate", "Fridge"), {"action": 0.91234, "object": 0.5, "receptacle": 1.0})
+        return Prediction(SubGoal("Navigate", "Fridge"), {"action": 0.91234, "object": 0.5, "receptacle": 1.0},
+                          self.withdraw)
 
 
 class Clock:
@@ -358,3 +361,30 @@ def test_the_last_step_and_the_last_failed_report_are_kept_for_the_debug_image()
     assert planning.last_failure is refused  # until the next failure or instruction
     planning.on_instruction(INSTRUCTION, 0)
     assert planning.last_failure is None
+
+
+def test_a_withdrawn_frame_is_flagged_and_counted_and_warned_about_while_most_are(caplog):
+    planning, planner = session()
+    planning.on_instruction(INSTRUCTION, 0)
+    planner.withdraw = True
+    with caplog.at_level(logging.WARNING, "session"):
+        [first] = frame(planning, 1 * S, now_ns=1 * S)
+        planner.withdraw = False
+        for second in range(2, 5):  # three frames kept: 1 of 4 withdrawn is the check's rare false alarm
+            planning.on_executed(report(second * S), second * S)
+            frame(planning, second * S, now_ns=second * S)
+    assert first["frame_withdrawn"] is True and caplog.text == ""
+    assert planning.diagnostics()["frames_withdrawn"] == 1
+    assert planning.health(5 * S) == (False, "4 steps planned, 4 in the last 30 s")
+    planner.withdraw = True
+    with caplog.at_level(logging.WARNING, "session"):
+        for second in range(5, 10):  # now 6 of 9 withdrawn: a camera unlike the training frames
+            planning.on_executed(report(second * S), second * S)
+            [reply] = frame(planning, second * S, now_ns=second * S)
+            assert reply["frame_withdrawn"] is True
+    assert caplog.text.count("does not show what its detections say") == 1  # throttled: once in 5 s
+    assert "as in 4 of the last 7 steps" in caplog.text and "checkpoint:=hapfi-boxes" in caplog.text
+    assert planning.diagnostics()["frames_withdrawn"] == 6
+    assert planning.health(10 * S) == (True, "frames_withdrawn: 6 of 9 steps in the last 30 s (frames that do not "
+                                             "show what their detections say, planned as with no frame)")
+    assert planning.health(40 * S)[0] is False

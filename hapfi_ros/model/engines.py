@@ -44,6 +44,8 @@ INSTRUCTION_OUTPUTS: tuple[str, ...] = ("instruction",)
 #: Every input a step may take, in the graph's order.
 STEP_INPUTS: tuple[str, ...] = ("rgb", "boxes", "instruction", "instruction_mask", "subgoal_ids", "subgoal_mask",
                                 "history", "history_count")
+#: The step output saying which frames passed the row's frame check ((B,) bool), where the row has one.
+FRAME_PASSED = "frame_passed"
 #: The ONNX metadata key holding the fingerprint of the checkpoint a graph was exported from.
 FINGERPRINT_KEY = "hapfi.checkpoint_sha256"
 #: The checkpoint files a graph is exported from (``checkpoint.save_checkpoint``'s weights and config).
@@ -53,8 +55,9 @@ StepInputs = Mapping[str, "np.ndarray | None"]
 
 
 class StepEngine(Protocol):
-    """One step of a batch: ``STEP_INPUTS`` -> (logits of each head (B, classes), current frame (B, P, Dv) or
-    None for a row without frames); and the instruction encoder, for the row ``config``."""
+    """One step of a batch: ``STEP_INPUTS`` -> (the logits of each head (B, classes) and, where the row checks
+    its frames, ``FRAME_PASSED`` (B,) bool; the current frame (B, P, Dv) or None for a row without frames); and
+    the instruction encoder, for the row ``config``."""
 
     @property
     def config(self) -> HAPFIConfig: ...
@@ -75,10 +78,12 @@ def step_inputs(config: HAPFIConfig) -> tuple[str, ...]:
 
 
 def step_outputs(config: HAPFIConfig) -> tuple[str, ...]:
-    """The exported graph's outputs: the heads' logits, and the current frame's embedding where the row has one."""
+    """The exported graph's outputs: the heads' logits, which frames passed the check where the row has one, and
+    the current frame's embedding where the row reads frames."""
     from hapfi_ros.model.heads import HEADS
 
-    return (*HEADS, "current") if config.uses_vision else HEADS
+    return (*HEADS, *((FRAME_PASSED,) if config.uses_frame_check else ()),
+            *(("current",) if config.uses_vision else ()))
 
 
 @dataclass(frozen=True)
@@ -104,11 +109,15 @@ class TorchStep:
 
         model = self.model
         values = dict(zip(STEP_INPUTS, self._tensors(*(inputs[name] for name in STEP_INPUTS)), strict=True))
+        current = passed = None
         with torch.inference_mode():
-            current = model.encode_frames(values["rgb"], values["boxes"]) if model.config.uses_vision else None
-            logits = model(None, values["instruction_mask"], values["subgoal_ids"], values["subgoal_mask"], current,
-                           values["history"], values["history_count"], instruction_embedding=values["instruction"])
-        return ({name: value.cpu().numpy() for name, value in logits.items()},
+            if model.config.uses_vision:
+                current, passed = model.encode_checked_frames(values["rgb"], values["boxes"])
+            outputs = model(None, values["instruction_mask"], values["subgoal_ids"], values["subgoal_mask"], current,
+                            values["history"], values["history_count"], instruction_embedding=values["instruction"])
+        if passed is not None:
+            outputs[FRAME_PASSED] = passed
+        return ({name: value.cpu().numpy() for name, value in outputs.items()},
                 None if current is None else current.cpu().numpy())
 
     def _tensors(self, *arrays: np.ndarray | None) -> list:
@@ -179,7 +188,7 @@ def _session(onnxruntime, path: Path, options, input_names: tuple[str, ...], out
     outputs = tuple(value.name for value in session.get_outputs())
     if inputs != input_names or outputs != output_names:
         raise InvalidInput(f"{path} takes {inputs} and gives {outputs}, {what} {input_names} and {output_names}: "
-                           "export it again")
+                           f"export it again with `{export_command(path.parent)}`")
     return session
 
 

@@ -19,6 +19,7 @@ from hapfi_ros.model.config import HAPFIConfig
 from hapfi_ros.model.encoders import embedded_patch_tokens
 from hapfi_ros.model.engines import (
     FINGERPRINT_KEY,
+    FRAME_PASSED,
     INSTRUCTION_FILE,
     INSTRUCTION_INPUTS,
     INSTRUCTION_OUTPUTS,
@@ -64,17 +65,18 @@ class StepGraph(nn.Module):
     def forward(self, *values: Tensor) -> tuple[Tensor, ...]:
         inputs = dict.fromkeys(STEP_INPUTS) | dict(zip(self.input_names, values, strict=True))
         model = self.model
-        current = None
+        current = passed = None
         if model.rgb is not None:
             current = model.rgb(inputs["rgb"])
             if model.frame_check is not None:
-                current = model.frame_check(current, inputs["boxes"])
+                current, passed = model.frame_check(current, inputs["boxes"])
         if model.boxes is not None:
             boxes = self.embed_boxes(inputs["boxes"])
             current = boxes if current is None else current + boxes
         logits = model(None, inputs["instruction_mask"], inputs["subgoal_ids"], inputs["subgoal_mask"], current,
                        inputs["history"], inputs["history_count"], instruction_embedding=inputs["instruction"])
-        return tuple(logits[name] for name in HEADS) + ((current,) if current is not None else ())
+        return (*(logits[name] for name in HEADS), *((passed,) if passed is not None else ()),
+                *((current,) if current is not None else ()))
 
 
 class InstructionGraph(nn.Module):
@@ -168,7 +170,7 @@ def _export(graph: nn.Module, example: dict[str, Tensor], dims: dict[str, dict],
 def check_export(model: HAPFI, engine: StepEngine, trials: int = 4) -> float:
     """Largest |logit, embedding or instruction difference| between ``engine`` and ``TorchStep`` on random
     inputs of several batch sizes and text lengths (the sub-goal text shorter and longer than the instruction);
-    raises when it exceeds ``EXPORT_TOLERANCE`` or an argmax differs."""
+    raises when it exceeds ``EXPORT_TOLERANCE``, an argmax differs or the frame check passes other frames."""
     config = model.config
     reference = TorchStep(model)
     largest = 0.0
@@ -187,6 +189,8 @@ def check_export(model: HAPFI, engine: StepEngine, trials: int = 4) -> float:
             if not np.array_equal(expected[name].argmax(-1), got[name].argmax(-1)):
                 raise InvalidInput(f"the exported step's {name} argmax differs from torch's (batch {batch}, "
                                    f"text lengths {instruction_tokens} and {subgoal_tokens})")
+        if FRAME_PASSED in expected and not np.array_equal(expected[FRAME_PASSED], got[FRAME_PASSED]):
+            raise InvalidInput(f"the exported frame check passes other frames than torch's (batch {batch})")
         if expected_current is not None:
             largest = max(largest, float(np.abs(expected_current - current).max()))
     if largest > EXPORT_TOLERANCE:

@@ -44,8 +44,9 @@ class FrameCheck(nn.Module):
         patches = patches + self.classes(classes)                                     # (N, P, width)
         return self.out(embedded_patch_tokens(self.vit, patches).mean(1)).squeeze(-1)
 
-    def forward(self, rgb_embedding: Tensor, boxes: Tensor) -> Tensor:
-        """E^O with every frame that fails the check replaced by the black frame's: (N, P, Dv)."""
+    def forward(self, rgb_embedding: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor]:
+        """(E^O with every frame that fails the check replaced by the black frame's (N, P, Dv), which frames
+        passed (N,) bool)."""
         passed = self.score(rgb_embedding, boxes) >= self.config.frame_check_threshold
-        return torch.where(passed[:, None, None], rgb_embedding.float(), self.blank)
+        return torch.where(passed[:, None, None], rgb_embedding.float(), self.blank), passed
 

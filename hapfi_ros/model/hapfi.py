@@ -89,14 +89,20 @@ class HAPFI(nn.Module):
 
     def encode_frames(self, rgb: Tensor | None, boxes: Tensor | None, rgb_embedding: Tensor | None = None) -> Tensor:
         """Per-frame visual embedding E^O + E^B (only the row's encoders): (N, P, Dv); where the row has a frame
-        check, E^O of a frame failing it is the black frame's.
+        check, E^O of a frame failing it is the black frame's (``encode_checked_frames``).
 
         rgb (N, 3, S, S) float in [0, 1], or its E^O already computed by a frozen RGB encoder
         (``rgb_embedding`` (N, P, Dv), any float dtype); boxes (N, S, S) int64 class ids.
         """
+        return self.encode_checked_frames(rgb, boxes, rgb_embedding)[0]
+
+    def encode_checked_frames(self, rgb: Tensor | None, boxes: Tensor | None,
+                              rgb_embedding: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """``encode_frames``' embedding (N, P, Dv) and, where the row has a frame check, which frames passed it
+        ((N,) bool; None without a check)."""
         if not self.config.uses_vision:
             raise InvalidInput(f"row {self.config.row!r} uses no camera frames")
-        embedding = None
+        embedding = passed = None
         if self.rgb is not None:
             if rgb_embedding is not None:
                 embedding = rgb_embedding.float()
@@ -108,10 +114,10 @@ class HAPFI(nn.Module):
             if boxes is None:
                 raise InvalidInput(f"row {self.config.row!r} needs the box image (detections)")
             if self.frame_check is not None:
-                embedding = self.frame_check(embedding, boxes)
+                embedding, passed = self.frame_check(embedding, boxes)
             box_embedding = self.boxes(boxes)
             embedding = box_embedding if embedding is None else embedding + box_embedding
-        return embedding
+        return embedding, passed
 
     def encode_instruction(self, ids: Tensor, mask: Tensor) -> Tensor:
         """E^I: (B, T) ids and bool mask -> (B, T, Dt), zero at padding."""
