@@ -387,10 +387,10 @@ class PlanningSession:
         withdrawn, steps = counts["frames_withdrawn", ""], counts["steps_planned", ""]
         if _mostly_withdrawn(withdrawn, steps):
             self._warn("frames withdrawn", f"step {step}: the camera frame does not show what its detections say, "
-                       f"as in {withdrawn} of the last {steps} steps: planned as with no frame, from the detections "
-                       "and the sub-goal history (counted in /diagnostics frames_withdrawn). A camera unlike the "
-                       "training frames? checkpoint:=hapfi-boxes plans from the detections and reads no pixels",
-                       now_ns)
+                       f"as in {withdrawn} of the {steps} steps in the last {HEALTH_WINDOW_S} s: planned as with no "
+                       "frame, from the detections and the sub-goal history (counted in /diagnostics "
+                       "frames_withdrawn). A camera unlike the training frames? checkpoint:=hapfi-boxes plans from "
+                       "the detections and reads no pixels", now_ns)
 
     def _plan_all(self, ready: list[StepReady], now_ns: int) -> list[dict[str, Any]]:
         """Plan each answered step; a step that fails is counted and logged, never stops the planner."""

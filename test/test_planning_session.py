@@ -383,7 +383,7 @@ def test_a_withdrawn_frame_is_flagged_and_counted_and_warned_about_while_most_ar
             [reply] = frame(planning, second * S, now_ns=second * S)
             assert reply["frame_withdrawn"] is True
     assert caplog.text.count("does not show what its detections say") == 1  # throttled: once in 5 s
-    assert "as in 4 of the last 7 steps" in caplog.text and "checkpoint:=hapfi-boxes" in caplog.text
+    assert "as in 4 of the 7 steps in the last 30 s" in caplog.text and "checkpoint:=hapfi-boxes" in caplog.text
     assert planning.diagnostics()["frames_withdrawn"] == 6
     assert planning.health(10 * S) == (True, "frames_withdrawn: 6 of 9 steps in the last 30 s (frames that do not "
                                              "show what their detections say, planned as with no frame)")
