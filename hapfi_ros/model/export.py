@@ -39,9 +39,10 @@ EXPORT_TOLERANCE = 1e-3
 
 
 class StepGraph(nn.Module):
-    """The step as one pure function of the row's ``step_inputs``, for export: ``TorchStep``'s computation,
-    except that the box patches sum the encoder's patch table by a gather and a sum (``BoxEncoder.embed_patches``
-    uses ``embedding_bag``, which the ONNX exporter turns into a loop over the patches, 40x slower)."""
+    """The step as one pure function of the row's ``step_inputs``, for export: ``TorchStep``'s computation
+    (``HAPFI.encode_checked_frames``, then its forward), except that the box patches sum the encoder's patch
+    table by a gather and a sum (``BoxEncoder.embed_patches`` uses ``embedding_bag``, which the ONNX exporter
+    turns into a loop over the patches, 40x slower)."""
 
     def __init__(self, model: HAPFI):
         super().__init__()
@@ -66,13 +67,9 @@ class StepGraph(nn.Module):
         inputs = dict.fromkeys(STEP_INPUTS) | dict(zip(self.input_names, values, strict=True))
         model = self.model
         current = passed = None
-        if model.rgb is not None:
-            current = model.rgb(inputs["rgb"])
-            if model.frame_check is not None:
-                current, passed = model.frame_check(current, inputs["boxes"])
-        if model.boxes is not None:
-            boxes = self.embed_boxes(inputs["boxes"])
-            current = boxes if current is None else current + boxes
+        if model.config.uses_vision:
+            boxes = self.embed_boxes(inputs["boxes"]) if model.boxes is not None else None
+            current, passed = model.encode_checked_frames(inputs["rgb"], inputs["boxes"], box_embedding=boxes)
         logits = model(None, inputs["instruction_mask"], inputs["subgoal_ids"], inputs["subgoal_mask"], current,
                        inputs["history"], inputs["history_count"], instruction_embedding=inputs["instruction"])
         return (*(logits[name] for name in HEADS), *((passed,) if passed is not None else ()),

@@ -96,10 +96,10 @@ class HAPFI(nn.Module):
         """
         return self.encode_checked_frames(rgb, boxes, rgb_embedding)[0]
 
-    def encode_checked_frames(self, rgb: Tensor | None, boxes: Tensor | None,
-                              rgb_embedding: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    def encode_checked_frames(self, rgb: Tensor | None, boxes: Tensor | None, rgb_embedding: Tensor | None = None,
+                              box_embedding: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """``encode_frames``' embedding (N, P, Dv) and, where the row has a frame check, which frames passed it
-        ((N,) bool; None without a check)."""
+        ((N,) bool; None without a check). ``box_embedding``: E^B already computed (the export's gather form)."""
         if not self.config.uses_vision:
             raise InvalidInput(f"row {self.config.row!r} uses no camera frames")
         embedding = passed = None
@@ -115,7 +115,8 @@ class HAPFI(nn.Module):
                 raise InvalidInput(f"row {self.config.row!r} needs the box image (detections)")
             if self.frame_check is not None:
                 embedding, passed = self.frame_check(embedding, boxes)
-            box_embedding = self.boxes(boxes)
+            if box_embedding is None:
+                box_embedding = self.boxes(boxes)
             embedding = box_embedding if embedding is None else embedding + box_embedding
         return embedding, passed
 
