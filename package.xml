@@ -17,7 +17,6 @@
   <!-- detections_format: vision_msgs (apt install ros-jazzy-vision-msgs); the planner runs without it -->
   <depend>vision_msgs</depend>
   <exec_depend>python3-pytorch</exec_depend>
-  <exec_depend>python3-transformers</exec_depend>
   <exec_depend>python3-tokenizers</exec_depend>
   <exec_depend>python3-safetensors</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

@@ -13,6 +13,7 @@ from safetensors.torch import load_file, save_file
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.checkpoint import CHECKPOINT_FILES, CheckpointError, load_checkpoint, save_checkpoint
 from hapfi_ros.model.heads import HEADS
+from hapfi_ros.model.transformer import ViT, ViTSettings, save_vit_folder
 from hapfi_ros.streaming import StreamingPlanner
 from hapfi_ros.vocab import vocabulary
 
@@ -119,11 +120,9 @@ def test_checkpoint_error_is_invalid_input():
 
 
 def test_a_pretrained_vit_folder_is_not_needed_to_load(tmp_path):
-    from transformers import ViTConfig, ViTModel
-
-    vit = ViTModel(ViTConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
-                             image_size=28, patch_size=2), add_pooling_layer=False)
-    vit.save_pretrained(tmp_path / "vit")
+    vit = ViT(ViTSettings(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
+                          image_size=28, patch_size=2, num_channels=3))
+    save_vit_folder(vit, tmp_path / "vit")
     tokenizer = tiny_tokenizer()
     model = tiny_model("rgb-history", tokenizer, pretrained_vit=str(tmp_path / "vit"))
     save_checkpoint(tmp_path / "model", model, tokenizer)

@@ -1,7 +1,8 @@
 """The encoders' faster computations against the ones they replace, outputs and gradients: the box and grid
-patch embeddings against the HF ViTModel on the class-embedded pixels (box) or on the tokens laid out as a
-14x14 grid (stage 2), the float32 attention under bfloat16 autocast against HF's SDPA, and the fusion's
-softmax without its explicit row-maximum shift against the one with it."""
+patch embeddings against the ViT's own patch convolution on the class-embedded pixels (box) or on the tokens
+laid out as a 14x14 grid (stage 2), the float32 attention under bfloat16 autocast against SDPA in float32,
+BERT's padding mask against the unpadded text, the transformers folder of ``models/vit-synth``, and the
+fusion's softmax without its explicit row-maximum shift against the one with it."""
 
 from __future__ import annotations
 
@@ -11,16 +12,11 @@ from torch import Tensor, nn
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model import fusion
+from hapfi_ros.model.checkpoint import load_checkpoint
 from hapfi_ros.model.config import preset_config
-from hapfi_ros.model.encoders import (
-    ATTENTION,
-    BoxEncoder,
-    GridEncoder,
-    PatchTableSum,
-    TextEncoder,
-    float32_cpu_attention,
-    patch_tokens,
-)
+from hapfi_ros.model.encoders import BoxEncoder, GridEncoder, PatchTableSum, TextEncoder, patch_tokens
+from hapfi_ros.model.transformer import ViT, attention, load_vit_folder, save_vit_folder
+from hapfi_ros.paths import find_shipped_model
 
 torch.set_num_threads(1)
 
@@ -28,12 +24,12 @@ CONFIG = preset_config("small", "full", dropout=0.0)   # 112x112 box images, 8x8
 
 
 def box_reference(encoder: BoxEncoder, boxes: Tensor) -> Tensor:
-    """The box encoder as it was: class embedding per pixel, then ViTModel (its patch conv) on that image."""
+    """The box encoder as it was: class embedding per pixel, then the ViT (its patch conv) on that image."""
     return patch_tokens(encoder.vit, encoder.class_embedding(boxes).permute(0, 3, 1, 2))
 
 
 def grid_reference(encoder: GridEncoder, tokens: Tensor) -> Tensor:
-    """The stage-2 ViT as it was: tokens (B, P, C) as a (B, C, 14, 14) grid through ViTModel (its 1x1 conv)."""
+    """The stage-2 ViT as it was: tokens (B, P, C) as a (B, C, 14, 14) grid through the ViT (its 1x1 conv)."""
     grid = tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], CONFIG.grid_size, CONFIG.grid_size)
     return patch_tokens(encoder.vit, grid)
 
@@ -132,35 +128,44 @@ def test_box_encoder_rejects_other_image_sizes(shape):
 
 def test_attention_in_bfloat16_autocast_runs_in_float32_and_matches_sdpa():
     """Under CPU autocast the attention gets bfloat16 query/key/value and returns bfloat16, computed in float32."""
-    torch.manual_seed(0)
-    encoder = TextEncoder(preset_config("small", "lang", dropout=0.0, text_vocab_size=50)).eval()
-    attention = encoder.bert.encoder.layer[0].attention.self
-    assert attention.config._attn_implementation == ATTENTION
-    query, key, value = (torch.randn(2, 4, 9, 32).bfloat16() for _ in range(3))
+    query, key, value = (torch.randn(2, 4, 9, 32, generator=torch.Generator().manual_seed(seed)).bfloat16()
+                         for seed in range(3))
     mask = torch.ones(2, 1, 9, 9, dtype=torch.bool)
     mask[1, ..., 6:] = False
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        output, _ = float32_cpu_attention(attention, query, key, value, mask, dropout=0.0, scaling=32 ** -0.5)
+        output = attention(query, key, value, mask, dropout=0.0)
     reference = torch.nn.functional.scaled_dot_product_attention(query.float(), key.float(), value.float(), mask)
-    assert output.dtype == torch.bfloat16
-    torch.testing.assert_close(output.float(), reference.transpose(1, 2), rtol=1e-2, atol=1e-2)
+    assert output.dtype == torch.bfloat16 and output.shape == (2, 9, 4 * 32)
+    torch.testing.assert_close(output.float(), reference.transpose(1, 2).reshape(2, 9, -1), rtol=1e-2, atol=1e-2)
 
 
-def test_text_encoder_attention_equals_hf_sdpa_in_float32_and_bfloat16():
+def test_text_encoder_padding_changes_nothing_of_the_real_tokens():
+    """BERT's padding mask: a padded text's real tokens get what the text alone gets, in float32 and bfloat16."""
     torch.manual_seed(0)
-    encoder = TextEncoder(preset_config("small", "lang", dropout=0.0, text_vocab_size=50)).train()
-    ids = torch.randint(1, 50, (3, 11), generator=torch.Generator().manual_seed(2))
-    mask = torch.ones(3, 11, dtype=torch.bool)
+    encoder = TextEncoder(preset_config("small", "lang", dropout=0.0, text_vocab_size=50)).eval()
+    ids = torch.randint(1, 50, (2, 11), generator=torch.Generator().manual_seed(2))
+    mask = torch.ones(2, 11, dtype=torch.bool)
     mask[0, 7:] = False
     for bf16 in (False, True):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            new, new_grads = output_and_gradients(encoder, lambda: encoder(ids, mask).float())
-            encoder.bert.config._attn_implementation = "sdpa"
-            old, old_grads = output_and_gradients(encoder, lambda: encoder(ids, mask).float())
-            encoder.bert.config._attn_implementation = ATTENTION
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16), torch.no_grad():
+            padded = encoder(ids, mask).float()
+            alone = encoder(ids[:1, :7], mask[:1, :7]).float()
         tolerance = {"rtol": 0.05, "atol": 0.05} if bf16 else {"rtol": 1e-5, "atol": 1e-5}
-        torch.testing.assert_close(new, old, **tolerance)
-        assert_close_gradients(new_grads, old_grads, **tolerance)
+        torch.testing.assert_close(padded[0, :7], alone[0], **tolerance)
+        assert torch.equal(padded[0, 7:], torch.zeros_like(padded[0, 7:]))
+
+
+def test_the_shipped_vit_folder_in_transformers_names_loads_as_the_full_row_holds_it(tmp_path):
+    """``models/vit-synth`` (written by transformers' ViTModel.save_pretrained, its older parameter names) loads
+    into the project's ViT with the weights the full row copied, and a folder written back loads the same."""
+    vit = load_vit_folder(find_shipped_model("vit-synth"))
+    shipped = load_checkpoint(find_shipped_model("hapfi-full"))[0].rgb.vit
+    assert vit.state_dict().keys() == shipped.state_dict().keys()
+    assert all(torch.equal(vit.state_dict()[name], tensor) for name, tensor in shipped.state_dict().items())
+    save_vit_folder(vit, tmp_path / "vit")
+    again = load_vit_folder(tmp_path / "vit")
+    pixels = torch.rand(2, 3, 112, 112, generator=torch.Generator().manual_seed(0))
+    assert isinstance(again, ViT) and torch.equal(again.eval()(pixels), vit.eval()(pixels))
 
 
 def shifted_bi_attention(attention: fusion.BiAttention, vision: Tensor, text: Tensor, vision_mask: Tensor,

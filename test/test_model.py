@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from transformers import ViTConfig, ViTModel
 
 from hapfi_ros.alfred.trajectories import load_episodes
 from hapfi_ros.errors import InvalidInput
@@ -15,6 +14,7 @@ from hapfi_ros.model.hapfi import HAPFI
 from hapfi_ros.model.heads import HEADS, decode, subgoal_loss
 from hapfi_ros.model.inputs import box_mask, image_input
 from hapfi_ros.model.tokenizer import encode_texts, train_tokenizer
+from hapfi_ros.model.transformer import ViT, ViTSettings, save_vit_folder
 from hapfi_ros.subgoal import SubGoal, history_string
 from hapfi_ros.vocab import ACTIONS, OBJECT_INDEX, OBJECTS, RECEPTACLES
 
@@ -106,7 +106,7 @@ def test_attention_dropout_follows_dropout_unless_set():
     vits = (model.boxes.vit, model.grid.vit, model.text.bert)
     assert all(vit.config.attention_probs_dropout_prob == 0.0 and vit.config.hidden_dropout_prob == 0.1
                for vit in vits)
-    assert model.text_stage2.layer.attention.self.dropout.p == 0.0
+    assert model.text_stage2.layer.attention.self.dropout == 0.0
     assert model.fusion1.attention.dropout.p == model.fusion2.attention.dropout.p == 0.0
     assert model.heads["action"].net[2].p == 0.1
 
@@ -431,9 +431,9 @@ def test_optimizer_decays_only_matrices():
 def test_pretrained_vit_comes_from_a_local_folder(tmp_path):
     tokenizer = tiny_tokenizer()
     torch.manual_seed(3)
-    vit = ViTModel(ViTConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
-                             image_size=28, patch_size=2), add_pooling_layer=False)
-    vit.save_pretrained(tmp_path / "vit")
+    vit = ViT(ViTSettings(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
+                          image_size=28, patch_size=2, num_channels=3))
+    save_vit_folder(vit, tmp_path / "vit")
     model = tiny_model("rgb-history", tokenizer, pretrained_vit=str(tmp_path / "vit"))
     assert torch.equal(model.rgb.vit.embeddings.patch_embeddings.projection.weight,
                        vit.embeddings.patch_embeddings.projection.weight)

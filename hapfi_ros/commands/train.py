@@ -125,9 +125,9 @@ def register_pretrain(subparsers: argparse._SubParsersAction) -> None:
         "pretrain-vit", help="pretrain the RGB ViT on rendered frames of ALFRED train (labels from the renderer)",
         description="Pretrain HAPFI's RGB ViT on rendered frames of ALFRED train trajectories (never valid_seen), "
                     "grounding-style: the class at each patch, the classes in view, the receptacle in front, "
-                    "the held object, open/on states. Writes a ViTModel folder for --overrides "
-                    "'{\"pretrained_vit\": \"DIR\"}' of hapfi train, with each label's accuracy on held-out "
-                    "train frames, rendered plain and randomised, after every epoch (labels.json, "
+                    "the held object, open/on states. Writes a ViT folder (config.json, model.safetensors) for "
+                    "--overrides '{\"pretrained_vit\": \"DIR\"}' of hapfi train, with each label's accuracy on "
+                    "held-out train frames, rendered plain and randomised, after every epoch (labels.json, "
                     "pretrain_log.jsonl).")
     add_alfred_args(parser, split=None)
     parser.add_argument("--out", required=True, help="folder to write, e.g. models/vit-synth")

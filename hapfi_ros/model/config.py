@@ -74,7 +74,7 @@ class HAPFIConfig:
     n_objects: int = len(OBJECTS)
     n_receptacles: int = len(RECEPTACLES)
     n_box_classes: int = len(OBJECTS)  # 0 = nothing, OBJECT_INDEX[label] for a detected label
-    pretrained_vit: str | None = None  # local folder for ViTModel.from_pretrained (RGB encoder); never a download
+    pretrained_vit: str | None = None  # local ViT folder (transformer.load_vit_folder), RGB encoder; no download
     freeze_rgb: bool = False         # the RGB ViT is not trained (no dropout, no gradient; its output can be cached)
     subgoal_words: bool = False      # the sub-goal history's class names as words ("salt shaker", not "SaltShaker")
     refusal_input: bool = False      # the sub-goals refused since the last success, and why, read after S_<n

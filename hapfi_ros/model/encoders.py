@@ -1,4 +1,4 @@
-"""The encoders: RGB ViT (E^O), box ViT (E^B), stage-2 ViT on the fused grid, BERT (E^I, E^S)."""
+"""The encoders: RGB ViT (E^O), box ViT (E^B), stage-2 ViT on the fused grid, BERT (E^I, E^S) (``transformer``)."""
 
 from __future__ import annotations
 
@@ -8,73 +8,38 @@ from pathlib import Path
 import torch
 import torch.nn.functional as functional
 from torch import Tensor, nn
-from transformers import AttentionInterface, BertConfig, BertLayer, BertModel, ViTConfig, ViTModel
-from transformers.integrations.sdpa_attention import sdpa_attention_forward
-from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
-
-#: The ViTs' and BERT's attention: HF's SDPA, in float32 under CPU autocast (``float32_cpu_attention``).
-ATTENTION = "sdpa_float32_cpu"
+from hapfi_ros.model.transformer import Bert, BertLayer, BertSettings, ViT, ViTSettings, load_vit_folder
 
 
-def float32_cpu_attention(module: nn.Module, query: Tensor, key: Tensor, value: Tensor,
-                          attention_mask: Tensor | None, **kwargs) -> tuple[Tensor, Tensor | None]:
-    """HF's SDPA attention, run in float32 when given bfloat16 or float16 on CPU: there, torch 2.13's
-    low-precision SDPA kernels (flash backward) take about twice the float32 time. Elsewhere it is SDPA as is.
-    query, key, value (B, heads, T, d); the output (B, T, heads, d) in the query's dtype."""
-    if query.device.type != "cpu" or query.dtype == torch.float32:
-        return sdpa_attention_forward(module, query, key, value, attention_mask, **kwargs)
-    if attention_mask is not None and attention_mask.is_floating_point():
-        attention_mask = attention_mask.float()
-    with torch.autocast("cpu", enabled=False):
-        output, weights = sdpa_attention_forward(module, query.float(), key.float(), value.float(), attention_mask,
-                                                 **kwargs)
-    return output.to(query.dtype), weights
-
-
-AttentionInterface.register(ATTENTION, float32_cpu_attention)
-AttentionMaskInterface.register(ATTENTION, sdpa_mask)
-
-
-def vit_config(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
-               channels: int, dropout: float | None = None, width: int | None = None) -> ViTConfig:
+def vit_settings(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
+                 channels: int, dropout: float | None = None, width: int | None = None) -> ViTSettings:
     """A ViT of the vision width (or ``width``); ``dropout`` (hidden and attention) defaults to the config's two."""
     hidden_dropout = config.dropout if dropout is None else dropout
     attention_dropout = config.attention_dropout_rate if dropout is None else dropout
-    return ViTConfig(hidden_size=width or config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
-                     intermediate_size=mlp, hidden_dropout_prob=hidden_dropout,
-                     attention_probs_dropout_prob=attention_dropout, image_size=image_size,
-                     patch_size=patch_size, num_channels=channels, attn_implementation=ATTENTION)
+    return ViTSettings(hidden_size=width or config.vision_width, num_hidden_layers=layers, num_attention_heads=heads,
+                       intermediate_size=mlp, image_size=image_size, patch_size=patch_size, num_channels=channels,
+                       hidden_dropout_prob=hidden_dropout, attention_probs_dropout_prob=attention_dropout)
 
 
-def bert_config(config: HAPFIConfig) -> BertConfig:
-    return BertConfig(vocab_size=config.text_vocab_size, hidden_size=config.text_width,
-                      num_hidden_layers=config.text_layers, num_attention_heads=config.text_heads,
-                      intermediate_size=config.text_mlp, hidden_dropout_prob=config.dropout,
-                      attention_probs_dropout_prob=config.attention_dropout_rate,
-                      max_position_embeddings=config.max_text_tokens, pad_token_id=0,
-                      attn_implementation=ATTENTION)
+def bert_settings(config: HAPFIConfig) -> BertSettings:
+    return BertSettings(vocab_size=config.text_vocab_size, hidden_size=config.text_width,
+                        num_hidden_layers=config.text_layers, num_attention_heads=config.text_heads,
+                        intermediate_size=config.text_mlp, max_position_embeddings=config.max_text_tokens,
+                        hidden_dropout_prob=config.dropout, attention_probs_dropout_prob=config.attention_dropout_rate)
 
 
-def patch_tokens(vit: ViTModel, pixels: Tensor) -> Tensor:
+def patch_tokens(vit: ViT, pixels: Tensor) -> Tensor:
     """ViT output without the [CLS] token: (N, C, H, W) -> (N, P, D)."""
-    return vit(pixel_values=pixels).last_hidden_state[:, 1:]
+    return vit(pixels)[:, 1:]
 
 
-def embedded_patch_tokens(vit: ViTModel, patches: Tensor) -> Tensor:
+def embedded_patch_tokens(vit: ViT, patches: Tensor) -> Tensor:
     """``patch_tokens`` from the patch embeddings (the projection's output) instead of the pixels:
-    (N, P, D) -> (N, P, D). ViTModel.forward's steps after its projection: [CLS], position embeddings,
-    dropout, layers, final LayerNorm."""
-    embeddings = vit.embeddings
-    if patches.shape[1] != embeddings.patch_embeddings.num_patches:
-        raise InvalidInput(f"{patches.shape[1]} patches where the ViT has {embeddings.patch_embeddings.num_patches}")
-    hidden = torch.cat([embeddings.cls_token.expand(patches.shape[0], -1, -1), patches], dim=1)
-    hidden = embeddings.dropout(hidden + embeddings.position_embeddings)              # (N, 1 + P, D)
-    for layer in vit.layers:
-        hidden = layer(hidden)
-    return vit.layernorm(hidden)[:, 1:]
+    (N, P, D) -> (N, P, D)."""
+    return vit.encode_patches(patches)[:, 1:]
 
 
 class PatchTableSum(torch.autograd.Function):
@@ -114,25 +79,19 @@ class RGBEncoder(nn.Module):
 
     def __init__(self, config: HAPFIConfig, load_pretrained: bool = True):
         super().__init__()
-        wanted = vit_config(config, config.rgb_layers, config.rgb_heads, config.rgb_mlp, config.image_size,
-                            config.patch_size, 3, dropout=0.0 if config.freeze_rgb else None)
+        wanted = vit_settings(config, config.rgb_layers, config.rgb_heads, config.rgb_mlp, config.image_size,
+                              config.patch_size, 3, dropout=0.0 if config.freeze_rgb else None)
         if config.pretrained_vit is not None and load_pretrained:
             self.vit = self._pretrained(Path(config.pretrained_vit), wanted)
         else:
-            self.vit = ViTModel(wanted, add_pooling_layer=False)
+            self.vit = ViT(wanted)
         self.frozen = config.freeze_rgb
         if self.frozen:
             self.vit.requires_grad_(False)
 
     @staticmethod
-    def _pretrained(folder: Path, wanted: ViTConfig) -> ViTModel:
-        if not (folder / "config.json").is_file():
-            raise InvalidInput(f"pretrained_vit {folder} is not a local ViT folder (no config.json); "
-                               "give a folder saved with ViTModel.save_pretrained, or none to train from scratch")
-        vit = ViTModel.from_pretrained(folder, add_pooling_layer=False, local_files_only=True,
-                                       attn_implementation=ATTENTION,
-                                       hidden_dropout_prob=wanted.hidden_dropout_prob,
-                                       attention_probs_dropout_prob=wanted.attention_probs_dropout_prob)
+    def _pretrained(folder: Path, wanted: ViTSettings) -> ViT:
+        vit = load_vit_folder(folder, wanted.hidden_dropout_prob, wanted.attention_probs_dropout_prob)
         fields = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size",
                   "image_size", "patch_size", "num_channels")
         wrong = [f"{name} {getattr(vit.config, name)} (config wants {getattr(wanted, name)})"
@@ -163,9 +122,8 @@ class BoxEncoder(nn.Module):
         super().__init__()
         self.n_classes = config.n_box_classes
         self.class_embedding = nn.Embedding(config.n_box_classes, config.box_class_dim)
-        self.vit = ViTModel(vit_config(config, config.box_layers, config.box_heads, config.box_mlp,
-                                       config.image_size, config.patch_size, config.box_class_dim),
-                            add_pooling_layer=False)
+        self.vit = ViT(vit_settings(config, config.box_layers, config.box_heads, config.box_mlp,
+                                    config.image_size, config.patch_size, config.box_class_dim))
         self._table: tuple[tuple, Tensor] | None = None  # (weights' identity and versions, table) without autograd
 
     def forward(self, boxes: Tensor) -> Tensor:
@@ -213,8 +171,8 @@ class GridEncoder(nn.Module):
 
     def __init__(self, config: HAPFIConfig, channels: int):
         super().__init__()
-        self.vit = ViTModel(vit_config(config, config.stage2_layers, config.stage2_heads, config.stage2_mlp,
-                                       config.grid_size, 1, channels), add_pooling_layer=False)
+        self.vit = ViT(vit_settings(config, config.stage2_layers, config.stage2_heads, config.stage2_mlp,
+                                    config.grid_size, 1, channels))
 
     def forward(self, tokens: Tensor) -> Tensor:
         # tokens (B, P, C) -> (B, P, Dv); the 1x1 patch conv over the 14x14 grid is a linear map per token
@@ -231,13 +189,13 @@ class TextEncoder(nn.Module):
         if config.text_vocab_size <= 0:
             raise InvalidInput("text_vocab_size is not set: give the tokenizer's tokenizer.get_vocab_size()")
         self.max_tokens = config.max_text_tokens
-        self.bert = BertModel(bert_config(config), add_pooling_layer=False)
+        self.bert = Bert(bert_settings(config))
 
     def forward(self, ids: Tensor, mask: Tensor) -> Tensor:
         # ids (B, T) int64, mask (B, T) bool -> (B, T, Dt)
         if ids.shape[1] > self.max_tokens:
             raise InvalidInput(f"{ids.shape[1]} text tokens is more than the model's {self.max_tokens}")
-        hidden = self.bert(input_ids=ids, attention_mask=mask.long()).last_hidden_state
+        hidden = self.bert(ids, mask)
         return hidden * mask.unsqueeze(-1)
 
 
@@ -246,10 +204,10 @@ class TextLayer(nn.Module):
 
     def __init__(self, config: HAPFIConfig):
         super().__init__()
-        self.layer = BertLayer(bert_config(config))
+        self.layer = BertLayer(bert_settings(config))
 
     def forward(self, text: Tensor, mask: Tensor) -> Tensor:
         # text (B, T, Dt), mask (B, T) bool -> (B, T, Dt)
         additive = torch.zeros(mask.shape, dtype=text.dtype, device=text.device)
         additive = additive.masked_fill(~mask, torch.finfo(text.dtype).min)[:, None, None, :]
-        return self.layer(text, attention_mask=additive)
+        return self.layer(text, additive)

@@ -7,10 +7,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as functional
 from torch import Tensor, nn
-from transformers import ViTModel
 
 from hapfi_ros.model.config import FRAME_CHECK_HEADS, HAPFIConfig
-from hapfi_ros.model.encoders import embedded_patch_tokens, vit_config
+from hapfi_ros.model.encoders import embedded_patch_tokens, vit_settings
+from hapfi_ros.model.transformer import ViT
 
 
 class FrameCheck(nn.Module):
@@ -28,8 +28,8 @@ class FrameCheck(nn.Module):
         width = config.frame_check_width
         self.patch = config.patch_size
         self.classes = nn.Embedding(config.n_box_classes, width)
-        self.vit = ViTModel(vit_config(config, 1, FRAME_CHECK_HEADS, 2 * width, config.grid_size, 1,
-                                       config.vision_width, 0.0, width), add_pooling_layer=False)
+        self.vit = ViT(vit_settings(config, 1, FRAME_CHECK_HEADS, 2 * width, config.grid_size, 1,
+                                    config.vision_width, 0.0, width))
         self.out = nn.Linear(width, 1)
         self.config = config  # the model's own: its frame_check_threshold is the check's
         #: E^O of a black frame (P, Dv), set when the check is fitted.

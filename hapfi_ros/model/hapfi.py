@@ -20,6 +20,7 @@ from hapfi_ros.model.encoders import BoxEncoder, GridEncoder, RGBEncoder, TextEn
 from hapfi_ros.model.frame_check import FrameCheck
 from hapfi_ros.model.fusion import FusionBlock
 from hapfi_ros.model.heads import HEADS, TASK_FIELDS
+from hapfi_ros.model.transformer import initialise
 
 
 class MLPHead(nn.Module):
@@ -75,17 +76,11 @@ class HAPFI(nn.Module):
         classes = {"action": config.n_actions, "object": config.n_objects, "receptacle": config.n_receptacles}
         self.heads = nn.ModuleDict({name: MLPHead(feature_width, config.head_hidden, classes[name],
                                                   config.dropout) for name in HEADS})
-        self.text_stage2.apply(self._init_weights)  # BERT's init; heads keep PyTorch's default
+        initialise(self.text_stage2)  # BERT's init; heads keep PyTorch's default
         # built last, so the other parameters start as without them
         self.task_heads = (nn.ModuleDict({name: MLPHead(config.text_width, config.head_hidden, classes,
                                                         config.dropout) for name, classes in TASK_FIELDS.items()})
                            if config.aux_task_weight > 0 else None)
-
-    @staticmethod
-    def _init_weights(module: nn.Module) -> None:
-        if isinstance(module, nn.Linear):
-            nn.init.normal_(module.weight, std=0.02)
-            nn.init.zeros_(module.bias)
 
     def encode_frames(self, rgb: Tensor | None, boxes: Tensor | None, rgb_embedding: Tensor | None = None) -> Tensor:
         """Per-frame visual embedding E^O + E^B (only the row's encoders): (N, P, Dv); where the row has a frame

@@ -45,6 +45,7 @@ from hapfi_ros.jsonio import read_json_object
 from hapfi_ros.model.config import preset_config
 from hapfi_ros.model.encoders import RGBEncoder
 from hapfi_ros.model.inputs import image_input
+from hapfi_ros.model.transformer import save_vit_folder
 from hapfi_ros.training.dataset import episode_scene_styles
 from hapfi_ros.training.holdout import in_holdout
 from hapfi_ros.vocab import OBJECTS
@@ -267,7 +268,7 @@ def probe(folder: str, config, train_frames: Frames, holdouts: dict[str, Frames]
 
 
 def pretrain_vit(options: PretrainOptions) -> dict:
-    """Pretrain the RGB ViT; writes ``options.out`` as a ``ViTModel.save_pretrained`` folder with
+    """Pretrain the RGB ViT; writes ``options.out`` as a ViT folder (``transformer.save_vit_folder``) with
     pretrain_log.jsonl, labels.json (hold-out accuracies, plain and randomised; the probes of ``compare``)
     and the options used."""
     torch.manual_seed(options.seed)
@@ -326,7 +327,7 @@ def pretrain_vit(options: PretrainOptions) -> dict:
 
     fit(model, train_frames, options, options.epochs, options.augment, "epoch", after_epoch)
     train_s = time.time() - train_started
-    vit.save_pretrained(out)
+    save_vit_folder(vit, out)
     summary = {"options": asdict(options), "render_version": RENDER_VERSION, "label_grid": LABEL_GRID,
                "train_frames": len(train_frames), "randomised_train_episodes": styles.count("randomised"),
                "holdout_frames": len(holdouts["plain"]), "render_s": render_s, "train_s": train_s,
