@@ -4,7 +4,7 @@ reports the time to build the planner (imports included) and to its first step, 
 /proc/self/status: ``resource.getrusage``'s maxrss keeps the forking parent's peak across exec on Linux), and the
 installed size of the distributions its imports came from
 (``importlib.metadata``: every file each distribution installed, its bundled libraries included). The
-onnxruntime process cannot import torch or transformers.
+onnxruntime process cannot import torch.
 
     hapfi export --checkpoint DIR    # a copy of models/hapfi-full
     .venv/bin/python benchmarks/engine_startup.py DIR [--runs 3]
@@ -35,7 +35,7 @@ started = time.perf_counter()
 at_start = set(sys.modules)  # the interpreter's own (site, the .pth hooks): not the planner's
 folder, engine, frame = sys.argv[1:4]
 if engine == "onnxruntime":
-    sys.modules["torch"] = sys.modules["transformers"] = None  # import torch: ImportError
+    sys.modules["torch"] = None  # import torch: ImportError
 import numpy as np
 from hapfi_ros.streaming import StreamingPlanner
 planner = StreamingPlanner.from_checkpoint(folder, engine, threads=1)

@@ -14,8 +14,8 @@ import pytest
 from hapfi_ros.cli import build_parser
 
 HAPFI = Path(sys.prefix) / "bin" / "hapfi"
-#: Libraries that take from a fifth of a second (cv2) to seconds (torch, transformers) to import.
-HEAVY = ("torch", "transformers", "cv2", "rosbags", "tqdm", "matplotlib", "safetensors", "tokenizers")
+#: Libraries that take from a fifth of a second (cv2) to seconds (torch) to import.
+HEAVY = ("torch", "cv2", "rosbags", "tqdm", "matplotlib", "safetensors", "tokenizers")
 #: A generous guard for a loaded 2-core machine: about 0.3 s each here (6 s before torch left the parsers).
 HELP_LIMIT_S = 3.0
 

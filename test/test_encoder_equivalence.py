@@ -6,6 +6,8 @@ fusion's softmax without its explicit row-maximum shift against the one with it.
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 from torch import Tensor, nn
@@ -197,3 +199,14 @@ def test_fusion_softmax_without_the_explicit_shift_is_the_same():
                                                                                        vision_mask, text_mask)))
     torch.testing.assert_close(new, old, rtol=1e-5, atol=1e-5)
     assert_close_gradients(new_grads, old_grads, rtol=1e-3, atol=1e-3)
+
+
+def test_a_vit_folder_of_another_kind_or_frames_of_another_size_are_refused(tmp_path):
+    vit = load_vit_folder(find_shipped_model("vit-synth"))
+    save_vit_folder(vit, tmp_path / "vit")
+    config = json.loads((tmp_path / "vit" / "config.json").read_text())
+    (tmp_path / "vit" / "config.json").write_text(json.dumps({**config, "layer_norm_eps": 1e-6}))
+    with pytest.raises(InvalidInput, match="another kind of ViT: layer_norm_eps"):
+        load_vit_folder(tmp_path / "vit")
+    with pytest.raises(InvalidInput, match="takes 3x112x112 images, got 3x96x96"):
+        vit(torch.zeros(1, 3, 96, 96))

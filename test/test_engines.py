@@ -79,7 +79,7 @@ def test_the_shipped_model_exported_plans_every_bag_step_as_torch_does(shipped_e
 
 @needs_onnx
 def test_the_planner_on_onnxruntime_runs_without_torch_as_torch_plans(shipped_export):
-    """A process in which torch and transformers cannot be imported builds the planner from the exported
+    """A process in which torch cannot be imported builds the planner from the exported
     checkpoint (``StreamingPlanner.from_checkpoint``: config, tokenizer, graphs) and walks every bag step, with
     refusals: the sub-goals torch gives here."""
     from . import torch_free_planner

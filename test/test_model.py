@@ -106,7 +106,7 @@ def test_attention_dropout_follows_dropout_unless_set():
     vits = (model.boxes.vit, model.grid.vit, model.text.bert)
     assert all(vit.config.attention_probs_dropout_prob == 0.0 and vit.config.hidden_dropout_prob == 0.1
                for vit in vits)
-    assert model.text_stage2.layer.attention.self.dropout == 0.0
+    assert model.text_stage2.layer.attention.self.attention_dropout == 0.0
     assert model.fusion1.attention.dropout.p == model.fusion2.attention.dropout.p == 0.0
     assert model.heads["action"].net[2].p == 0.1
 

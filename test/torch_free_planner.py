@@ -1,6 +1,6 @@
 """The planner on ONNX Runtime in a process where torch cannot be imported (``test_engines``).
 
-Run as a script with an exported checkpoint folder: ``import torch`` and ``import transformers`` fail, the
+Run as a script with an exported checkpoint folder: ``import torch`` fails, the
 planner is built by ``StreamingPlanner.from_checkpoint(..., engine="onnxruntime")`` and walks the bundled bags
 (``walk_bags``); prints one JSON object: the sub-goals and the modules the process loaded. The test's own
 process imports ``walk_bags`` to walk the same steps on torch.
@@ -12,7 +12,7 @@ import json
 import sys
 
 #: Modules the torch-free planner must not need.
-BLOCKED: tuple[str, ...] = ("torch", "transformers")
+BLOCKED: tuple[str, ...] = ("torch",)
 #: Every REFUSE_EVERY-th step's sub-goal is reported refused ("not_here"), so that the refused sub-goals are
 #: avoided (``heads.decode_avoiding``) and their frames withdrawn; the others execute the expert's sub-goal.
 REFUSE_EVERY = 5

@@ -11,7 +11,15 @@ from torch import Tensor, nn
 
 from hapfi_ros.errors import InvalidInput
 from hapfi_ros.model.config import HAPFIConfig
-from hapfi_ros.model.transformer import Bert, BertLayer, BertSettings, ViT, ViTSettings, load_vit_folder
+from hapfi_ros.model.transformer import (
+    VIT_SHAPE_FIELDS,
+    Bert,
+    BertLayer,
+    BertSettings,
+    ViT,
+    ViTSettings,
+    load_vit_folder,
+)
 
 
 def vit_settings(config: HAPFIConfig, layers: int, heads: int, mlp: int, image_size: int, patch_size: int,
@@ -92,10 +100,8 @@ class RGBEncoder(nn.Module):
     @staticmethod
     def _pretrained(folder: Path, wanted: ViTSettings) -> ViT:
         vit = load_vit_folder(folder, wanted.hidden_dropout_prob, wanted.attention_probs_dropout_prob)
-        fields = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size",
-                  "image_size", "patch_size", "num_channels")
         wrong = [f"{name} {getattr(vit.config, name)} (config wants {getattr(wanted, name)})"
-                 for name in fields if getattr(vit.config, name) != getattr(wanted, name)]
+                 for name in VIT_SHAPE_FIELDS if getattr(vit.config, name) != getattr(wanted, name)]
         if wrong:
             raise InvalidInput(f"pretrained_vit {folder} does not match the model config: {', '.join(wrong)}")
         return vit

@@ -4,8 +4,9 @@
 Parameter names are those of Hugging Face transformers' ``ViTModel``, ``BertModel`` and ``BertLayer`` (5.x), so
 every checkpoint saved while the encoders were those classes loads unchanged, and ``ViTFolder`` reads and writes
 their ``save_pretrained`` folders (``models/vit-synth``). Each layer does the same operations in the same order
-(SDPA attention, exact GELU, LayerNorm eps 1e-12), so the outputs are the same bit for bit; what is gone is
-their import (about 3 s of every process start) and their per-call dispatch.
+(SDPA attention, exact GELU, LayerNorm eps 1e-12) and a fresh model draws its weights as they did, so outputs,
+gradients and seeded initialisations are the same bit for bit; what is gone is their import (about 3 s of every
+process start) and their per-call dispatch.
 """
 
 from __future__ import annotations
@@ -80,22 +81,26 @@ def _split_heads(x: Tensor, heads: int) -> Tensor:
 
 
 def initialise(module: nn.Module) -> None:
-    """transformers' initialisation of these models: linear and conv weights and embeddings N(0, 0.02) (the
-    padding row zero), biases zero, LayerNorms one and zero; ViT's [CLS] and positions truncated N(0, 0.02)."""
-    for part in module.modules():
-        if isinstance(part, (nn.Linear, nn.Conv2d)):
-            nn.init.normal_(part.weight, std=INIT_STD)
-            nn.init.zeros_(part.bias)
-        elif isinstance(part, nn.Embedding):
-            nn.init.normal_(part.weight, std=INIT_STD)
-            if part.padding_idx is not None:
-                nn.init.zeros_(part.weight[part.padding_idx])
-        elif isinstance(part, nn.LayerNorm):
-            nn.init.ones_(part.weight)
-            nn.init.zeros_(part.bias)
-        elif isinstance(part, ViTEmbeddings):
-            nn.init.trunc_normal_(part.cls_token, std=INIT_STD)
-            nn.init.trunc_normal_(part.position_embeddings, std=INIT_STD)
+    """transformers' initialisation of these models, in its order (children before their parent), so that a seed
+    draws the weights it drew there: linear and conv weights and embeddings N(0, 0.02) (the padding row zero),
+    biases zero, LayerNorms one and zero; ViT's positions, then its [CLS], truncated N(0, 0.02)."""
+    module.apply(_initialise_part)
+
+
+def _initialise_part(part: nn.Module) -> None:
+    if isinstance(part, (nn.Linear, nn.Conv2d)):
+        nn.init.normal_(part.weight, std=INIT_STD)
+        nn.init.zeros_(part.bias)
+    elif isinstance(part, nn.Embedding):
+        nn.init.normal_(part.weight, std=INIT_STD)
+        if part.padding_idx is not None:
+            nn.init.zeros_(part.weight[part.padding_idx])
+    elif isinstance(part, nn.LayerNorm):
+        nn.init.ones_(part.weight)
+        nn.init.zeros_(part.bias)
+    elif isinstance(part, ViTEmbeddings):
+        nn.init.trunc_normal_(part.position_embeddings, std=INIT_STD)
+        nn.init.trunc_normal_(part.cls_token, std=INIT_STD)
 
 
 # --- ViT ---------------------------------------------------------------------------------------------------------
@@ -106,10 +111,14 @@ class PatchEmbeddings(nn.Module):
     def __init__(self, settings: ViTSettings):
         super().__init__()
         self.num_patches = (settings.image_size // settings.patch_size) ** 2
+        self.image_size = settings.image_size
         self.projection = nn.Conv2d(settings.num_channels, settings.hidden_size, kernel_size=settings.patch_size,
                                     stride=settings.patch_size)
 
     def forward(self, pixels: Tensor) -> Tensor:
+        if pixels.shape[1:] != (self.projection.in_channels, self.image_size, self.image_size):
+            raise InvalidInput(f"the ViT takes {self.projection.in_channels}x{self.image_size}x{self.image_size} "
+                               f"images, got {'x'.join(map(str, pixels.shape[1:]))}")
         return self.projection(pixels).flatten(2).transpose(1, 2)
 
 
@@ -118,10 +127,11 @@ class ViTEmbeddings(nn.Module):
 
     def __init__(self, settings: ViTSettings):
         super().__init__()
-        self.cls_token = nn.Parameter(torch.zeros(1, 1, settings.hidden_size))
+        # drawn as transformers draws them before its initialisation (which draws them again), for equal seeds
+        self.cls_token = nn.Parameter(torch.randn(1, 1, settings.hidden_size))
         self.patch_embeddings = PatchEmbeddings(settings)
-        self.position_embeddings = nn.Parameter(torch.zeros(1, self.patch_embeddings.num_patches + 1,
-                                                            settings.hidden_size))
+        self.position_embeddings = nn.Parameter(torch.randn(1, self.patch_embeddings.num_patches + 1,
+                                                           settings.hidden_size))
         self.dropout = nn.Dropout(settings.hidden_dropout_prob)
 
     def forward(self, patches: Tensor) -> Tensor:
@@ -131,10 +141,12 @@ class ViTEmbeddings(nn.Module):
 
 
 class ViTAttention(nn.Module):
+    """Multi-head self-attention, no mask."""
+
     def __init__(self, settings: ViTSettings):
         super().__init__()
         width = settings.hidden_size
-        self.heads, self.dropout = settings.num_attention_heads, settings.attention_probs_dropout_prob
+        self.heads, self.attention_dropout = settings.num_attention_heads, settings.attention_probs_dropout_prob
         self.q_proj, self.k_proj = nn.Linear(width, width), nn.Linear(width, width)
         self.v_proj, self.o_proj = nn.Linear(width, width), nn.Linear(width, width)
 
@@ -142,10 +154,12 @@ class ViTAttention(nn.Module):
         # x (N, T, D) -> (N, T, D)
         query, key, value = (_split_heads(projection(x), self.heads)
                              for projection in (self.q_proj, self.k_proj, self.v_proj))
-        return self.o_proj(attention(query, key, value, None, self.dropout if self.training else 0.0))
+        return self.o_proj(attention(query, key, value, None, self.attention_dropout if self.training else 0.0))
 
 
 class ViTMLP(nn.Module):
+    """Linear, GELU, linear."""
+
     def __init__(self, settings: ViTSettings):
         super().__init__()
         self.fc1 = nn.Linear(settings.hidden_size, settings.intermediate_size)
@@ -205,9 +219,13 @@ LEGACY_VIT_NAMES = (("encoder.layer.", "layers."), (".attention.attention.query.
                     (".output.dense.", ".mlp.fc2."))
 VIT_FOLDER_CONFIG = {"architectures": ["ViTModel"], "model_type": "vit", "hidden_act": "gelu", "qkv_bias": True,
                      "layer_norm_eps": LAYER_NORM_EPS, "initializer_range": INIT_STD}
+#: The folder fields that change what a layer computes: a folder must have this module's.
+LAYER_FIELDS = ("hidden_act", "qkv_bias", "layer_norm_eps")
+#: The ViTSettings fields a folder fixes (the dropout is the model's).
+VIT_SHAPE_FIELDS = tuple(field.name for field in fields(ViTSettings) if "dropout" not in field.name)
 
 
-def _current_name(name: str) -> str:
+def _renamed_legacy_vit_name(name: str) -> str:
     for old, new in LEGACY_VIT_NAMES:
         name = name.replace(old, new)
     return name
@@ -221,11 +239,18 @@ def load_vit_folder(folder: Path, hidden_dropout: float = 0.0, attention_dropout
             raise InvalidInput(f"pretrained_vit {folder} is not a local ViT folder (no {name}); give a folder saved "
                                "by `hapfi pretrain-vit` (or ViTModel.save_pretrained), or none to train from scratch")
     saved = json.loads((folder / "config.json").read_text())
-    shape = {field.name: saved[field.name] for field in fields(ViTSettings) if "dropout" not in field.name}
-    vit = ViT(ViTSettings(**shape, hidden_dropout_prob=hidden_dropout, attention_probs_dropout_prob=attention_dropout))
-    weights = {_current_name(name): tensor for name, tensor in load_file(folder / "model.safetensors").items()
+    other = [f"{name} {saved[name]!r} (this ViT: {value!r})" for name, value in VIT_FOLDER_CONFIG.items()
+             if name in LAYER_FIELDS and name in saved and saved[name] != value]
+    if other:
+        raise InvalidInput(f"pretrained_vit {folder} is another kind of ViT: {', '.join(other)}")
+    shape = {name: saved[name] for name in VIT_SHAPE_FIELDS}
+    with torch.device("meta"):  # no weights drawn, as transformers' from_pretrained: the seed's draws stay the same
+        vit = ViT(ViTSettings(**shape, hidden_dropout_prob=hidden_dropout,
+                              attention_probs_dropout_prob=attention_dropout))
+    saved_weights = load_file(folder / "model.safetensors")
+    weights = {_renamed_legacy_vit_name(name): tensor for name, tensor in saved_weights.items()
                if not name.startswith("pooler.")}
-    missing, unexpected = vit.load_state_dict(weights, strict=False)
+    missing, unexpected = vit.load_state_dict(weights, strict=False, assign=True)
     if missing or unexpected:
         raise InvalidInput(f"pretrained_vit {folder} does not hold this ViT's weights: missing {missing[:3]}, "
                            f"unexpected {unexpected[:3]}")
@@ -251,7 +276,7 @@ class BertEmbeddings(nn.Module):
         self.word_embeddings = nn.Embedding(settings.vocab_size, width, padding_idx=settings.pad_token_id)
         self.position_embeddings = nn.Embedding(settings.max_position_embeddings, width)
         self.token_type_embeddings = nn.Embedding(settings.type_vocab_size, width)
-        self.LayerNorm = nn.LayerNorm(width, eps=LAYER_NORM_EPS)  # noqa: N815 (transformers' parameter name)
+        self.LayerNorm = nn.LayerNorm(width, eps=LAYER_NORM_EPS)
         self.dropout = nn.Dropout(settings.hidden_dropout_prob)
 
     def forward(self, ids: Tensor) -> Tensor:
@@ -263,16 +288,18 @@ class BertEmbeddings(nn.Module):
 
 
 class BertSelfAttention(nn.Module):
+    """Multi-head self-attention under a mask (``BertLayer``'s)."""
+
     def __init__(self, settings: BertSettings):
         super().__init__()
         width = settings.hidden_size
-        self.heads, self.dropout = settings.num_attention_heads, settings.attention_probs_dropout_prob
+        self.heads, self.attention_dropout = settings.num_attention_heads, settings.attention_probs_dropout_prob
         self.query, self.key, self.value = nn.Linear(width, width), nn.Linear(width, width), nn.Linear(width, width)
 
     def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
         query, key, value = (_split_heads(projection(x), self.heads)
                              for projection in (self.query, self.key, self.value))
-        return attention(query, key, value, mask, self.dropout if self.training else 0.0)
+        return attention(query, key, value, mask, self.attention_dropout if self.training else 0.0)
 
 
 class BertResidual(nn.Module):
@@ -281,7 +308,7 @@ class BertResidual(nn.Module):
     def __init__(self, width_in: int, width: int, dropout: float):
         super().__init__()
         self.dense = nn.Linear(width_in, width)
-        self.LayerNorm = nn.LayerNorm(width, eps=LAYER_NORM_EPS)  # noqa: N815 (transformers' parameter name)
+        self.LayerNorm = nn.LayerNorm(width, eps=LAYER_NORM_EPS)
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: Tensor, residual: Tensor) -> Tensor:
@@ -289,6 +316,8 @@ class BertResidual(nn.Module):
 
 
 class BertAttention(nn.Module):
+    """Self-attention, then ``BertResidual`` around it."""
+
     def __init__(self, settings: BertSettings):
         super().__init__()
         self.self = BertSelfAttention(settings)
@@ -299,6 +328,8 @@ class BertAttention(nn.Module):
 
 
 class BertIntermediate(nn.Module):
+    """Linear to the MLP width, GELU."""
+
     def __init__(self, settings: BertSettings):
         super().__init__()
         self.dense = nn.Linear(settings.hidden_size, settings.intermediate_size)
@@ -323,6 +354,9 @@ class BertLayer(nn.Module):
 
 
 class BertEncoder(nn.Module):
+    """The layers, under transformers' module path (``encoder.layer.N``) so that the parameter names stay; ``Bert``
+    runs them."""
+
     def __init__(self, settings: BertSettings):
         super().__init__()
         self.layer = nn.ModuleList([BertLayer(settings) for _ in range(settings.num_hidden_layers)])
@@ -354,4 +388,4 @@ def padding_attention_mask(mask: Tensor) -> Tensor | None:
     if not tracing and bool(mask.all()):
         return None
     tokens = mask.shape[1]
-    return (torch.arange(tokens, device=mask.device)[None, None, :, None] >= 0) & mask[:, None, None, :]
+    return mask[:, None, None, :].expand(-1, 1, tokens, -1).contiguous()  # materialised, as transformers builds it
