@@ -2,11 +2,11 @@
 (instruction and sub-goal text, the stage-2 text layer).
 
 Parameter names are those of Hugging Face transformers' ``ViTModel``, ``BertModel`` and ``BertLayer`` (5.x), so
-every checkpoint saved while the encoders were those classes loads unchanged, and ``ViTFolder`` reads and writes
-their ``save_pretrained`` folders (``models/vit-synth``). Each layer does the same operations in the same order
-(SDPA attention, exact GELU, LayerNorm eps 1e-12) and a fresh model draws its weights as they did, so outputs,
-gradients and seeded initialisations are the same bit for bit; what is gone is their import (about 3 s of every
-process start) and their per-call dispatch.
+every checkpoint saved while the encoders were those classes loads unchanged, and ``load_vit_folder`` reads their
+``save_pretrained`` folders (``models/vit-synth``), which ``save_vit_folder`` writes. Each layer does the same
+operations in the same order (SDPA attention, exact GELU, LayerNorm eps 1e-12) and a fresh model draws its weights
+as they did, so outputs, gradients and seeded initialisations are the same bit for bit; what is gone is their
+import (about 3 s of every process start) and their per-call dispatch.
 """
 
 from __future__ import annotations
